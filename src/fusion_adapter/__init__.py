@@ -1,0 +1,58 @@
+"""fusion-adapter: trainable fusion adapters between a frozen tracker's backbone and head.
+
+    import fusion_adapter as fa
+    net = fa.trackers.create("tomp50", checkpoint="tomp50.pth.tar")
+    side = fa.side_branches.create("trans2seg_tiny")
+    adapter = fa.FeatureFusionAdapter(main_dim=256, side_dims=(256,))
+    fused = fa.attach(net, adapter, side, tracker="tomp50")
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0"
+
+from . import trackers  # noqa: E402
+from .adapter import AdapterConfig, FeatureFusionAdapter  # noqa: E402
+from .attach import FusedModel, attach  # noqa: E402
+from .checkpoint import AdapterInfo, load_adapter, save_adapter  # noqa: E402
+from .registry import SIDE_BRANCHES as side_branches  # noqa: E402
+from .registry import TrackerBinding, register_side_branch, register_tracker  # noqa: E402
+from .spec import HookSpec  # noqa: E402
+
+_LAZY_ATTRIBUTES = {
+    "export_onnx": ("fusion_adapter.export", "export_onnx"),
+    "TwoStepTrainer": ("fusion_adapter.train", "TwoStepTrainer"),
+}
+_LAZY_MODULES = ("data", "eval", "train", "side", "export")
+
+__all__ = [
+    "AdapterConfig",
+    "AdapterInfo",
+    "FeatureFusionAdapter",
+    "FusedModel",
+    "HookSpec",
+    "TrackerBinding",
+    "__version__",
+    "attach",
+    "load_adapter",
+    "register_side_branch",
+    "register_tracker",
+    "save_adapter",
+    "side_branches",
+    "trackers",
+    *_LAZY_ATTRIBUTES,
+    *_LAZY_MODULES,
+]
+
+
+def __getattr__(name: str) -> Any:
+    """Import heavier parts (datasets, evaluation, training, export) only when first used."""
+    if name in _LAZY_ATTRIBUTES:
+        module_name, attribute = _LAZY_ATTRIBUTES[name]
+        return getattr(importlib.import_module(module_name), attribute)
+    if name in _LAZY_MODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module 'fusion_adapter' has no attribute {name!r}")

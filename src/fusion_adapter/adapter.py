@@ -1,0 +1,389 @@
+"""FeatureFusionAdapter: TOTEM's per-pixel fusion of a frozen tracker's features with side features.
+
+At every pixel the tokens ``[main, side_1 .. side_K, query]`` pass through a short post-norm
+transformer encoder (no positional embedding, no attention across pixels); the query token's output
+goes through the projection phi (1x1 conv d -> 4d -> main_dim with ReLU) and an output normalisation
+that matches the frozen feature space (pytracking's InstanceL2Norm by default), so the fused map can
+replace the tracker's own features in front of its head.
+
+All pixels of all images form one batch of sequences of length K+2. Tokens are kept as a
+(T, N, d) block so every projection is one large matrix multiply, attention over T=3 tokens is a
+few broadcast products instead of a fused kernel made for long sequences, and the last layer
+computes only the token that is read out.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields
+
+import kornia
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .nn.normalization import InstanceL2Norm
+
+CONFIG_VERSION = 1
+FUSIONS = ("transformer", "ffn")
+PROJECTIONS = ("mlp", "none")
+OUT_NORMS = ("l2", "instance", "none")
+
+
+@dataclass
+class AdapterConfig:
+    """Everything that defines an adapter's architecture; saved in adapter.json and rebuilt from it.
+
+    ``fusion="ffn"`` is the paper's FFN ablation (an MLP over the concatenated tokens, sized to the
+    transformer's parameter count); ``use_query=False`` reads the output at the main token;
+    ``projection="none"`` drops phi; ``side_only=True`` is step 1 of the recipe, in which the first
+    side stream stands in for the main features.
+    """
+
+    main_dim: int
+    side_dims: tuple[int, ...] = (256,)
+    d_model: int = 256
+    num_layers: int = 4
+    nhead: int = 8
+    dim_feedforward: int = 2048
+    dropout: float = 0.1
+    use_query: bool = True
+    fusion: str = "transformer"
+    projection: str = "mlp"
+    projection_dim: int = 1024
+    out_norm: str = "l2"
+    out_norm_scale: float | None = None
+    ffn_layers: int = 8
+    side_only: bool = False
+    version: int = field(default=CONFIG_VERSION)
+
+    def __post_init__(self) -> None:
+        self.side_dims = tuple(int(c) for c in self.side_dims)
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first inconsistent option and how to fix it."""
+        def positive(name: str) -> None:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"AdapterConfig.{name} must be a positive int, got {value!r}")
+
+        for name in ("main_dim", "d_model", "num_layers", "nhead", "dim_feedforward", "projection_dim", "ffn_layers"):
+            positive(name)
+        if not self.side_dims or any(c <= 0 for c in self.side_dims):
+            raise ValueError(
+                f"AdapterConfig.side_dims must list the channel count of each side stream (at least one), "
+                f"got {self.side_dims!r}"
+            )
+        if self.d_model % self.nhead:
+            raise ValueError(f"d_model={self.d_model} is not divisible by nhead={self.nhead}; pick nhead dividing d_model")
+        if self.fusion not in FUSIONS:
+            raise ValueError(f"unknown fusion {self.fusion!r}; choose one of {FUSIONS}")
+        if self.projection not in PROJECTIONS:
+            raise ValueError(f"unknown projection {self.projection!r}; choose one of {PROJECTIONS}")
+        if self.out_norm not in OUT_NORMS:
+            raise ValueError(f"unknown out_norm {self.out_norm!r}; choose one of {OUT_NORMS}")
+        if self.projection == "none" and self.d_model != self.main_dim:
+            raise ValueError(
+                f'projection="none" needs d_model == main_dim (got {self.d_model} and {self.main_dim}); '
+                'keep projection="mlp" or set d_model to the main feature dimension'
+            )
+        if self.fusion == "ffn" and self.ffn_layers < 2:
+            raise ValueError("fusion='ffn' needs ffn_layers >= 2 (input and output layers)")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+    @property
+    def num_tokens(self) -> int:
+        """Tokens per pixel: main, each side stream, and the query token when used (never in FFN fusion)."""
+        return 1 + len(self.side_dims) + int(self.use_query and self.fusion == "transformer")
+
+    def to_dict(self) -> dict:
+        data = asdict(self)
+        data["side_dims"] = list(self.side_dims)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "AdapterConfig":
+        """Rebuild from a saved dict; keys from a newer release are ignored with a warning."""
+        version = int(data.get("version", CONFIG_VERSION))
+        if version > CONFIG_VERSION:
+            raise ValueError(
+                f"adapter config version {version} is newer than this fusion-adapter understands "
+                f"({CONFIG_VERSION}); upgrade fusion-adapter to load it"
+            )
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            warnings.warn(f"ignoring adapter config keys this version does not know: {unknown}", stacklevel=2)
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+
+class FusionEncoderLayer(nn.Module):
+    """A post-norm transformer encoder layer (DETR/ToMP style, ReLU) over a (T, N, d) token block.
+
+    Parameters mirror nn.TransformerEncoderLayer (in_proj = the stacked q/k/v projection), so the two
+    compute the same function; ``read_only`` makes the layer return only one token's output.
+    """
+
+    def __init__(self, d_model: int, nhead: int, dim_feedforward: int, dropout: float) -> None:
+        super().__init__()
+        self.nhead = nhead
+        self.in_proj = nn.Linear(d_model, 3 * d_model)
+        self.out_proj = nn.Linear(d_model, d_model)
+        self.linear1 = nn.Linear(d_model, dim_feedforward)
+        self.linear2 = nn.Linear(dim_feedforward, d_model)
+        self.norm1 = nn.LayerNorm(d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+        self.dropout = dropout
+
+    def forward(self, tokens: torch.Tensor, read_only: int | None = None) -> torch.Tensor:
+        """(T, N, d) -> (T, N, d), or (N, d) for token ``read_only`` when given."""
+        num_tokens, num_pixels, d_model = tokens.shape
+        head_dim = d_model // self.nhead
+        drop = self.dropout if self.training else 0.0
+        scale = head_dim**-0.5
+        if read_only is None:
+            qkv = self.in_proj(tokens.reshape(-1, d_model)).view(num_tokens, num_pixels, 3, self.nhead, head_dim)
+            q, k, v = qkv.unbind(2)
+            # scores[t, s, n, h] = <q_t, k_s>: broadcast products beat batched 3x3 matmuls at this length
+            scores = (q.unsqueeze(1) * k.unsqueeze(0)).sum(-1).mul_(scale)
+            weights = F.dropout(scores.softmax(dim=1), drop, self.training)
+            mixed = (weights.unsqueeze(-1) * v.unsqueeze(0)).sum(1)
+            residual = tokens
+        else:
+            kv = F.linear(tokens.reshape(-1, d_model), self.in_proj.weight[d_model:], self.in_proj.bias[d_model:])
+            k, v = kv.view(num_tokens, num_pixels, 2, self.nhead, head_dim).unbind(2)
+            residual = tokens[read_only]
+            q = F.linear(residual, self.in_proj.weight[:d_model], self.in_proj.bias[:d_model])
+            q = q.view(num_pixels, self.nhead, head_dim)
+            scores = (q.unsqueeze(0) * k).sum(-1).mul_(scale)
+            weights = F.dropout(scores.softmax(dim=0), drop, self.training)
+            mixed = (weights.unsqueeze(-1) * v).sum(0)
+        shape = residual.shape
+        # In-place ops below touch only tensors autograd does not save, so they are safe in training too.
+        attended = F.dropout(self.out_proj(mixed.reshape(-1, d_model)), drop, self.training)
+        x = self.norm1(attended.add_(residual.reshape(-1, d_model)))
+        hidden = F.dropout(F.relu(self.linear1(x), inplace=True), drop, self.training)
+        x = self.norm2(F.dropout(self.linear2(hidden), drop, self.training).add_(x))
+        return x.view(shape)
+
+
+class FusionMLP(nn.Module):
+    """The FFN-fusion ablation: an MLP over the concatenated tokens of one pixel."""
+
+    def __init__(self, in_dim: int, width: int, out_dim: int, num_layers: int, dropout: float) -> None:
+        super().__init__()
+        dims = [in_dim] + [width] * (num_layers - 1) + [out_dim]
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.dropout = dropout
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(T, N, d) -> (N, out_dim)."""
+        x = tokens.permute(1, 0, 2).reshape(tokens.shape[1], -1)
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if i < len(self.layers) - 1:
+                x = F.dropout(F.relu(x), self.dropout, self.training)
+        return x
+
+
+def encoder_parameter_count(d_model: int, num_layers: int, dim_feedforward: int, use_query: bool = True) -> int:
+    """Parameters of the transformer fusion (layers plus query token), the FFN ablation's budget."""
+    per_layer = 4 * d_model * d_model + 4 * d_model + 2 * d_model * dim_feedforward + dim_feedforward + d_model + 4 * d_model
+    return num_layers * per_layer + (d_model if use_query else 0)
+
+
+def matched_ffn_width(in_dim: int, out_dim: int, num_layers: int, budget: int) -> int:
+    """Hidden width of a ``num_layers`` MLP in_dim -> w ... w -> out_dim with about ``budget`` parameters."""
+    hidden = num_layers - 2  # w x w layers
+    # hidden*(w^2 + w) + (in_dim + 1) * w + w * out_dim + out_dim = budget
+    a, b, c = hidden, hidden + in_dim + 1 + out_dim, out_dim - budget
+    if a == 0:
+        return max(1, round(-c / b))
+    return max(1, round((-b + math.sqrt(b * b - 4 * a * c)) / (2 * a)))
+
+
+class FeatureFusionAdapter(nn.Module):
+    """TOTEM's fusion module: ``adapter(main, sides) -> fused`` with main (B,C,h,w), sides [(B,C_k,h_k,w_k)].
+
+    Side maps of another size are resampled (bilinear) to the main grid; side and main channels
+    that differ from ``d_model`` are projected by 1x1 convolutions (as linear maps on the tokens).
+    Defaults are the paper's module (about 5.78 M parameters for 256-d main and side features).
+    """
+
+    def __init__(
+        self,
+        main_dim: int,
+        side_dims: Sequence[int] = (256,),
+        d_model: int = 256,
+        num_layers: int = 4,
+        nhead: int = 8,
+        dim_feedforward: int = 2048,
+        dropout: float = 0.1,
+        use_query: bool = True,
+        fusion: str = "transformer",
+        projection: str = "mlp",
+        projection_dim: int = 1024,
+        out_norm: str = "l2",
+        out_norm_scale: float | None = None,
+        ffn_layers: int = 8,
+        side_only: bool = False,
+    ) -> None:
+        super().__init__()
+        self.config = AdapterConfig(
+            main_dim=main_dim, side_dims=tuple(side_dims), d_model=d_model, num_layers=num_layers, nhead=nhead,
+            dim_feedforward=dim_feedforward, dropout=dropout, use_query=use_query, fusion=fusion,
+            projection=projection, projection_dim=projection_dim, out_norm=out_norm,
+            out_norm_scale=out_norm_scale, ffn_layers=ffn_layers, side_only=side_only,
+        )
+        cfg = self.config
+        self.main_in = nn.Linear(main_dim, d_model) if main_dim != d_model else None
+        self.side_in = nn.ModuleList(nn.Linear(c, d_model) if c != d_model else nn.Identity() for c in cfg.side_dims)
+        self.query = nn.Parameter(torch.empty(1, d_model)) if use_query and fusion == "transformer" else None
+        if fusion == "transformer":
+            self.encoder = nn.ModuleList(
+                FusionEncoderLayer(d_model, nhead, dim_feedforward, dropout) for _ in range(num_layers)
+            )
+            self.ffn = None
+        else:
+            budget = encoder_parameter_count(d_model, num_layers, dim_feedforward, use_query)
+            in_dim = (1 + len(cfg.side_dims)) * d_model
+            width = matched_ffn_width(in_dim, d_model, ffn_layers, budget)
+            self.encoder = None
+            self.ffn = FusionMLP(in_dim, width, d_model, ffn_layers, dropout)
+        if projection == "mlp":
+            self.phi = nn.Sequential(nn.Linear(d_model, projection_dim), nn.ReLU(inplace=True), nn.Linear(projection_dim, main_dim))
+        else:
+            self.phi = None
+        if out_norm == "l2":
+            scale = out_norm_scale if out_norm_scale is not None else math.sqrt(1.0 / main_dim)
+            self.out_norm = InstanceL2Norm(scale=scale)
+        elif out_norm == "instance":
+            self.out_norm = nn.InstanceNorm2d(main_dim)
+        else:
+            self.out_norm = nn.Identity()
+        self.reset_parameters()
+
+    @classmethod
+    def from_config(cls, config: AdapterConfig) -> "FeatureFusionAdapter":
+        kwargs = config.to_dict()
+        kwargs.pop("version")
+        return cls(**kwargs)
+
+    @property
+    def side_only(self) -> bool:
+        """Step-1 mode: the first side stream stands in for the main features."""
+        return self.config.side_only
+
+    @side_only.setter
+    def side_only(self, value: bool) -> None:
+        self.config.side_only = bool(value)
+
+    def reset_parameters(self) -> None:
+        """Xavier-uniform weights, zero biases, unit LayerNorms (as DETR/ToMP initialise transformers)."""
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                nn.init.xavier_uniform_(module.weight)
+                nn.init.zeros_(module.bias)
+            elif isinstance(module, nn.LayerNorm):
+                nn.init.ones_(module.weight)
+                nn.init.zeros_(module.bias)
+        if self.query is not None:
+            nn.init.xavier_uniform_(self.query)
+
+    def flops(self, height: int, width: int) -> int:
+        """Multiply-add FLOPs (2 per MAC) the module must do for one image on a height x width grid."""
+        cfg = self.config
+        d, tokens = cfg.d_model, cfg.num_tokens
+        macs = sum(m.in_features * m.out_features for m in self.side_in if isinstance(m, nn.Linear))
+        if self.main_in is not None and not cfg.side_only:
+            macs += cfg.main_dim * d
+        if self.encoder is not None:
+            full_layer = tokens * (4 * d * d + 2 * d * cfg.dim_feedforward) + 2 * tokens * tokens * d
+            last_layer = tokens * 2 * d * d + 2 * d * d + 2 * tokens * d + 2 * d * cfg.dim_feedforward
+            macs += (cfg.num_layers - 1) * full_layer + last_layer
+        else:
+            macs += sum(layer.in_features * layer.out_features for layer in self.ffn.layers)
+        if self.phi is not None:
+            macs += d * cfg.projection_dim + cfg.projection_dim * cfg.main_dim
+        return 2 * macs * height * width
+
+    def forward(self, main: torch.Tensor, sides: Sequence[torch.Tensor]) -> torch.Tensor:
+        """Fuse main (B,C,h,w) with the side maps and return features in the main space (B,C,h,w)."""
+        cfg = self.config
+        self._check_inputs(main, sides)
+        batch, _, height, width = main.shape
+        num_pixels = batch * height * width
+        side_tokens = [
+            proj(self._to_tokens(self._resample(side, height, width, k))) for k, (side, proj) in enumerate(zip(sides, self.side_in))
+        ]
+        if cfg.side_only:
+            main_tokens = side_tokens[0]
+        else:
+            main_tokens = self._to_tokens(main)
+            if self.main_in is not None:
+                main_tokens = self.main_in(main_tokens)
+        tokens = [main_tokens, *side_tokens]
+        if self.query is not None:
+            tokens.append(self.query.expand(num_pixels, -1))
+        block = torch.stack(tokens)
+        read_index = block.shape[0] - 1 if self.query is not None else 0
+        if self.encoder is not None:
+            for layer in self.encoder[:-1]:
+                block = layer(block)
+            out = self.encoder[-1](block, read_only=read_index)
+        else:
+            out = self.ffn(block)
+        if self.phi is not None:
+            out = self.phi(out)
+        fused = out.view(batch, height, width, cfg.main_dim).permute(0, 3, 1, 2).contiguous()
+        return self.out_norm(fused)
+
+    @staticmethod
+    def _to_tokens(feature_map: torch.Tensor) -> torch.Tensor:
+        return feature_map.permute(0, 2, 3, 1).reshape(-1, feature_map.shape[1])
+
+    @staticmethod
+    def _resample(side: torch.Tensor, height: int, width: int, index: int) -> torch.Tensor:
+        if side.shape[-2:] == (height, width):
+            return side
+        return kornia.geometry.transform.resize(side, (height, width), interpolation="bilinear", align_corners=False)
+
+    def _check_inputs(self, main: torch.Tensor, sides: Sequence[torch.Tensor]) -> None:
+        cfg = self.config
+        if not isinstance(main, torch.Tensor) or main.dim() != 4:
+            raise ValueError(f"main features must be a (B,C,h,w) tensor, got {_describe(main)}")
+        if main.shape[1] != cfg.main_dim:
+            raise ValueError(
+                f"main features have {main.shape[1]} channels but the adapter was built for main_dim={cfg.main_dim}; "
+                f"build it with main_dim={main.shape[1]} or hook the feature module it was made for"
+            )
+        if isinstance(sides, torch.Tensor) or not isinstance(sides, Sequence):
+            raise TypeError(f"sides must be a list of (B,C,h,w) tensors, one per side stream; got {_describe(sides)}")
+        if len(sides) != len(cfg.side_dims):
+            raise ValueError(
+                f"the adapter expects {len(cfg.side_dims)} side stream(s) with channels {cfg.side_dims} "
+                f"but got {len(sides)}; give one map per stream or rebuild with side_dims of the branches you use"
+            )
+        for k, (side, channels) in enumerate(zip(sides, cfg.side_dims)):
+            if not isinstance(side, torch.Tensor) or side.dim() != 4 or min(side.shape[-2:], default=0) <= 0:
+                raise ValueError(f"side stream {k} must be a non-empty (B,C,h,w) map to resample, got {_describe(side)}")
+            if side.shape[0] != main.shape[0]:
+                raise ValueError(
+                    f"side stream {k} has batch {side.shape[0]} but the main features have batch {main.shape[0]}: "
+                    "each side map must come from the same images as the main features"
+                )
+            if side.shape[1] != channels:
+                raise ValueError(
+                    f"side stream {k} has {side.shape[1]} channels but the adapter expects {channels}; "
+                    f"rebuild with side_dims={tuple(s.shape[1] for s in sides)}"
+                )
+
+
+def _describe(value: object) -> str:
+    if isinstance(value, torch.Tensor):
+        return f"tensor of shape {tuple(value.shape)}"
+    return type(value).__name__

@@ -1,0 +1,518 @@
+"""attach(): put a fusion adapter into a frozen tracker network through forward hooks.
+
+Two hooks, named by a HookSpec:
+
+* at ``image_module`` (the backbone) a forward hook reads the images (its first positional argument),
+  runs the side branches on them, and files each sample's side features under a fingerprint of every
+  per-sample tensor the backbone returned (and of the image itself);
+* at ``feature_module`` a forward hook fingerprints each sample of its first input, fetches that
+  sample's side features, and replaces the module's output (or one entry of it) by the adapter's
+  fused features.
+
+Pairing by content, not by call order, is what keeps fusion right when a tracker stores backbone
+features and re-runs the head's feature extractor on copies of them later, in other batch sizes
+(pytracking's ToMP tracker does this with its memory frames every frame). The fingerprint is exact
+and batch-invariant: an XOR reduction of every element's bits plus the values at fixed positions.
+Both caches are LRU-bounded. In eval mode without autograd, a sample whose fused result is cached is
+not recomputed, so a tracker pays the adapter once per new frame.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import threading
+import weakref
+from collections import OrderedDict
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any
+
+import torch
+from torch import nn
+
+from .adapter import FeatureFusionAdapter
+from .registry import TrackerBinding, resolve_binding
+from .spec import HookSpec
+
+_SAMPLED_POSITIONS = 64
+_ATTACHED: "weakref.WeakKeyDictionary[nn.Module, FusedModel]" = weakref.WeakKeyDictionary()
+_ATTACH_LOCK = threading.Lock()
+
+
+def fingerprints(batch: torch.Tensor) -> list[bytes]:
+    """One exact, batch-invariant digest per sample of ``batch`` (copies of a sample get the same one)."""
+    flat = batch.detach().reshape(batch.shape[0], -1)
+    numel = flat.shape[1]
+    positions = _sample_positions(numel, flat.device)
+    xor_hash = torch.hash_tensor(flat, dim=1).cpu().numpy() if numel else None
+    sampled = flat[:, positions].float().cpu().numpy()
+    header = f"{tuple(batch.shape[1:])}{batch.dtype}".encode()
+    digests = []
+    for i in range(flat.shape[0]):
+        h = hashlib.blake2b(header, digest_size=16)
+        if xor_hash is not None:
+            h.update(xor_hash[i].tobytes())
+        h.update(sampled[i].tobytes())
+        digests.append(h.digest())
+    return digests
+
+
+_POSITIONS_CACHE: dict[tuple[int, str], torch.Tensor] = {}
+
+
+def _sample_positions(numel: int, device: torch.device) -> torch.Tensor:
+    key = (numel, str(device))
+    positions = _POSITIONS_CACHE.get(key)
+    if positions is None:
+        generator = torch.Generator().manual_seed(numel)
+        count = min(numel, _SAMPLED_POSITIONS)
+        positions = torch.randperm(numel, generator=generator)[:count].to(device)
+        _POSITIONS_CACHE[key] = positions
+    return positions
+
+
+class _LRU:
+    """A thread-safe bounded mapping; ``capacity`` grows to hold at least two of the largest batches."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._items: OrderedDict[bytes, Any] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def put(self, key: bytes, value: Any) -> None:
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+
+    def get(self, key: bytes) -> Any | None:
+        with self._lock:
+            value = self._items.get(key)
+            if value is not None:
+                self._items.move_to_end(key)
+            return value
+
+    def reserve(self, batch: int) -> None:
+        with self._lock:
+            self.capacity = max(self.capacity, 2 * batch)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+
+
+def _resolve_module(net: nn.Module, path: str, role: str) -> nn.Module:
+    if path == "":
+        return net
+    try:
+        return net.get_submodule(path)
+    except AttributeError:
+        names = [name for name, _ in net.named_modules() if name]
+        close = difflib.get_close_matches(path, names, n=5, cutoff=0.5)
+        hint = f" Close matches: {', '.join(close)}." if close else ""
+        raise ValueError(
+            f"HookSpec.{role}={path!r} is not a submodule of {type(net).__name__}.{hint} "
+            "Give the dotted path as printed by net.named_modules()."
+        ) from None
+
+
+def _as_side_list(side: nn.Module | Sequence[nn.Module]) -> list[nn.Module]:
+    branches = [side] if isinstance(side, nn.Module) else list(side)
+    if not branches or not all(isinstance(b, nn.Module) for b in branches):
+        raise TypeError("side must be an nn.Module or a non-empty list of nn.Modules (images -> feature map(s))")
+    return branches
+
+
+class _FusionHooks:
+    """The low-level injection: hook handles, caches and switches of one fused network."""
+
+    def __init__(
+        self,
+        net: nn.Module,
+        adapter: FeatureFusionAdapter,
+        side: list[nn.Module],
+        spec: HookSpec,
+        cache_size: int,
+        check_finite: bool,
+    ) -> None:
+        self.net = net
+        self.adapter = adapter
+        self.side = side
+        self.spec = spec
+        self.check_finite = check_finite
+        self.side_cache = _LRU(cache_size)
+        self.fused_cache = _LRU(cache_size)
+        self.fused_reused = 0
+        self.fused_computed = 0
+        self._local = threading.local()
+        image_module = _resolve_module(net, spec.image_module, "image_module")
+        self.feature_module = _resolve_module(net, spec.feature_module, "feature_module")
+        self.handles = [
+            image_module.register_forward_hook(self._on_images),
+            self.feature_module.register_forward_hook(self._on_features),
+        ]
+
+    # --- per-thread switches -------------------------------------------------------------------
+    @property
+    def enabled(self) -> bool:
+        return not getattr(self._local, "disabled", 0)
+
+    @contextmanager
+    def disabled(self) -> Iterator[None]:
+        self._local.disabled = getattr(self._local, "disabled", 0) + 1
+        try:
+            yield
+        finally:
+            self._local.disabled -= 1
+
+    def calls(self) -> tuple[int, int]:
+        """(image-module calls, feature-module calls) seen by this thread."""
+        return getattr(self._local, "image_calls", 0), getattr(self._local, "feature_calls", 0)
+
+    # --- hooks ---------------------------------------------------------------------------------
+    def _on_images(self, module: nn.Module, args: tuple, output: Any) -> None:
+        if not self.enabled:
+            return
+        self._local.image_calls = getattr(self._local, "image_calls", 0) + 1
+        if not args or not isinstance(args[0], torch.Tensor) or args[0].dim() != 4:
+            raise ValueError(
+                f"fusion hook at {self.spec.image_module!r} expects images (B,3,H,W) as the first positional "
+                f"argument, got {type(args[0]).__name__ if args else 'no positional argument'}; "
+                "point HookSpec.image_module at the module that takes the images"
+            )
+        images = args[0]
+        batch = images.shape[0]
+        side_features = self._run_side(images)
+        self.side_cache.reserve(batch * (2 + _count_tensors(output)))
+        self.fused_cache.reserve(batch)
+        samples = [tuple(f[i].clone() for f in side_features) for i in range(batch)]
+        for tensor in [images, *_iter_tensors(output)]:
+            if tensor.dim() >= 1 and tensor.shape[0] == batch:
+                for digest, sample in zip(fingerprints(tensor), samples):
+                    self.side_cache.put(digest, sample)
+
+    def _run_side(self, images: torch.Tensor) -> list[torch.Tensor]:
+        trainable = any(p.requires_grad for branch in self.side for p in branch.parameters())
+        outputs: list[torch.Tensor] = []
+        with torch.set_grad_enabled(trainable and torch.is_grad_enabled()):
+            for index, branch in enumerate(self.side):
+                result = branch(images)
+                maps = [result] if isinstance(result, torch.Tensor) else list(result) if isinstance(result, (list, tuple)) else None
+                if maps is None or not all(isinstance(m, torch.Tensor) and m.dim() == 4 for m in maps):
+                    raise TypeError(
+                        f"side branch {index} ({type(branch).__name__}) must return a (B,C,h,w) tensor or a list of "
+                        f"them, got {type(result).__name__}"
+                    )
+                for m in maps:
+                    if m.shape[0] != images.shape[0]:
+                        raise ValueError(
+                            f"side branch {index} ({type(branch).__name__}) returned batch {m.shape[0]} for "
+                            f"{images.shape[0]} images; it must return one map per image"
+                        )
+                outputs.extend(maps)
+        return outputs
+
+    def _on_features(self, module: nn.Module, args: tuple, output: Any) -> Any:
+        if not self.enabled:
+            return None
+        self._local.feature_calls = getattr(self._local, "feature_calls", 0) + 1
+        main = _select(output, self.spec)
+        if not args or not isinstance(args[0], torch.Tensor) or args[0].shape[0] != main.shape[0]:
+            raise ValueError(
+                f"fusion hook at {self.spec.feature_module!r}: its first positional argument must be the per-sample "
+                "backbone features (or images) the fused output comes from"
+            )
+        digests = fingerprints(args[0])
+        fused = self._fuse(main, digests)
+        return _replace(output, self.spec, fused)
+
+    def _fuse(self, main: torch.Tensor, digests: list[bytes]) -> torch.Tensor:
+        reuse = not self.adapter.training and not torch.is_grad_enabled()
+        state = self._state_token() if reuse else b""
+        keys = [digest + state for digest in digests]
+        cached = [self.fused_cache.get(key) for key in keys] if reuse else [None] * len(keys)
+        todo = [i for i, c in enumerate(cached) if c is None]
+        self.fused_reused += len(keys) - len(todo)
+        if not todo:
+            return torch.stack(cached)
+        sides = []
+        for i in todo:
+            sample = self.side_cache.get(digests[i])
+            if sample is None:
+                raise RuntimeError(
+                    f"{self.spec.feature_module!r} received features whose image never passed "
+                    f"{self.spec.image_module!r} while the adapter was attached (or whose side features were "
+                    f"evicted from the cache of {self.side_cache.capacity} samples). Its first input must be "
+                    "(a copy of) a tensor the image module returned; raise cache_size in fa.attach() if a tracker "
+                    "keeps more memory frames than that."
+                )
+            sides.append(sample)
+        side_batches = [torch.stack([s[k] for s in sides]) for k in range(len(sides[0]))]
+        index = torch.tensor(todo, device=main.device)
+        computed = self.adapter(main.index_select(0, index), side_batches)
+        self.fused_computed += len(todo)
+        if self.check_finite and not torch.isfinite(computed).all():
+            where = "main features" if not torch.isfinite(main).all() else (
+                "side features" if not all(torch.isfinite(s).all() for s in side_batches) else "adapter weights or output"
+            )
+            raise FloatingPointError(
+                f"the fused output at {self.spec.feature_module!r} holds NaN/Inf (first non-finite input: {where}); "
+                "check the inputs and the adapter weights, or lower the learning rate if this happened in training"
+            )
+        if len(todo) == len(keys):
+            result = computed
+        else:
+            pieces = list(cached)
+            for j, i in enumerate(todo):
+                pieces[i] = computed[j]
+            result = torch.stack(pieces)
+        if reuse:
+            for j, i in enumerate(todo):
+                self.fused_cache.put(keys[i], computed[j].clone())
+        return result
+
+    def _state_token(self) -> bytes:
+        """Changes whenever adapter or feature-module weights change (in-place updates bump _version)."""
+        params = list(self.adapter.parameters()) + list(self.feature_module.parameters())
+        parts = [(p._version, p.data_ptr()) for p in params]
+        return repr((parts, self.adapter.side_only)).encode()
+
+    def remove(self) -> None:
+        for handle in self.handles:
+            handle.remove()
+        self.handles.clear()
+        self.side_cache.clear()
+        self.fused_cache.clear()
+
+
+def _iter_tensors(value: Any) -> Iterator[torch.Tensor]:
+    if isinstance(value, torch.Tensor):
+        yield value
+    elif isinstance(value, dict):
+        for item in value.values():
+            yield from _iter_tensors(item)
+    elif isinstance(value, (list, tuple)):
+        for item in value:
+            yield from _iter_tensors(item)
+
+
+def _count_tensors(value: Any) -> int:
+    return sum(1 for _ in _iter_tensors(value))
+
+
+def _select(output: Any, spec: HookSpec) -> torch.Tensor:
+    key = spec.feature_key
+    where = f"output of {spec.feature_module!r}"
+    if key is None:
+        if not isinstance(output, torch.Tensor):
+            raise TypeError(
+                f"the {where} is a {type(output).__name__}; set HookSpec.feature_key to the entry to fuse"
+                + (f" (one of {list(output)})" if isinstance(output, dict) else "")
+            )
+        selected = output
+    elif isinstance(output, dict):
+        if key not in output:
+            raise KeyError(f"HookSpec.feature_key={key!r} is not in the {where}; its keys are {list(output)}")
+        selected = output[key]
+    elif isinstance(output, (list, tuple)):
+        if not isinstance(key, int) or not -len(output) <= key < len(output):
+            raise KeyError(f"HookSpec.feature_key={key!r} is not a valid index into the {where} (length {len(output)})")
+        selected = output[key]
+    else:
+        raise TypeError(f"HookSpec.feature_key={key!r} was given but the {where} is a {type(output).__name__}")
+    if not isinstance(selected, torch.Tensor) or selected.dim() != 4:
+        raise TypeError(f"the features to fuse ({where}, key {key!r}) must be a (B,C,h,w) tensor")
+    return selected
+
+
+def _replace(output: Any, spec: HookSpec, fused: torch.Tensor) -> Any:
+    key = spec.feature_key
+    if key is None:
+        return fused
+    if isinstance(output, dict):
+        replaced = type(output)(output) if not isinstance(output, OrderedDict) else OrderedDict(output)
+        replaced[key] = fused
+        return replaced
+    items = list(output)
+    items[key] = fused
+    return type(output)(*items) if hasattr(output, "_fields") else type(output)(items)
+
+
+class FusedModel(nn.Module):
+    """A frozen tracker network with a fusion adapter in it; behaves like the network it wraps.
+
+    Attribute access falls through to the network (``fused.extract_backbone(...)``), ``fused(...)``
+    calls it, ``train()`` trains only the adapter (frozen parts stay in eval mode), ``disabled()``
+    gives back the original tracker inside a ``with`` block (in the calling thread), and ``detach()``
+    removes every hook and restores the network's flags.
+    """
+
+    def __init__(
+        self,
+        net: nn.Module,
+        adapter: FeatureFusionAdapter,
+        side: list[nn.Module],
+        spec: HookSpec,
+        binding: TrackerBinding | None,
+        tracker_name: str | None,
+        cache_size: int,
+        check_finite: bool,
+    ) -> None:
+        super().__init__()
+        self.net = net
+        self.adapter = adapter
+        self.side = nn.ModuleList(side)
+        self.spec = spec
+        self.binding = binding
+        self.tracker_name = tracker_name
+        self._saved_flags = {
+            "requires_grad": {id(p): p.requires_grad for m in (net, *side) for p in m.parameters()},
+            "training": {id(m): m.training for root in (net, *side) for m in root.modules()},
+        }
+        for module in (net, *side):
+            module.requires_grad_(False)
+            module.eval()
+        adapter.requires_grad_(True)
+        self._hooks: _FusionHooks | None = _FusionHooks(net, adapter, side, spec, cache_size, check_finite)
+        self.train(adapter.training)
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            modules = self.__dict__.get("_modules", {})
+            if "net" in modules:
+                return getattr(modules["net"], name)
+            raise
+
+    @property
+    def attached(self) -> bool:
+        return self._hooks is not None
+
+    @property
+    def hooks(self) -> _FusionHooks:
+        if self._hooks is None:
+            raise RuntimeError("this FusedModel was detached; call fa.attach() again to fuse")
+        return self._hooks
+
+    def forward(self, *args: Any, **kwargs: Any) -> Any:
+        """Call the network; raises if its image module ran but its feature module did not."""
+        hooks = self.hooks
+        images_before, features_before = hooks.calls()
+        output = self.net(*args, **kwargs)
+        images_after, features_after = hooks.calls()
+        if hooks.enabled and images_after > images_before and features_after == features_before:
+            raise RuntimeError(
+                f"the network ran {self.spec.image_module!r} but never {self.spec.feature_module!r}, so nothing "
+                "was fused; check HookSpec.feature_module"
+            )
+        return output
+
+    def train(self, mode: bool = True) -> "FusedModel":
+        """Train only the adapter; the network and side branches stay in eval mode (BatchNorm frozen)."""
+        self.training = mode
+        self.adapter.train(mode)
+        self.net.eval()
+        self.side.eval()
+        return self
+
+    @contextmanager
+    def disabled(self) -> Iterator["FusedModel"]:
+        """Inside the block the network computes exactly what it did before attach (this thread only)."""
+        with self.hooks.disabled():
+            yield self
+
+    def detach(self) -> nn.Module:
+        """Remove every hook, restore requires_grad and train/eval flags, and return the network."""
+        if self._hooks is None:
+            return self.net
+        self._hooks.remove()
+        self._hooks = None
+        for root in (self.net, *self.side):
+            for p in root.parameters():
+                p.requires_grad_(self._saved_flags["requires_grad"].get(id(p), p.requires_grad))
+            for m in root.modules():
+                m.training = self._saved_flags["training"].get(id(m), m.training)
+        with _ATTACH_LOCK:
+            if _ATTACHED.get(self.net) is self:
+                del _ATTACHED[self.net]
+        return self.net
+
+    def online_tracker(self, **params: Any) -> Any:
+        """The binding's online tracker running on this fused network."""
+        if self.binding is None or self.binding.tracker_factory is None:
+            raise RuntimeError("this network's binding has no online tracker; attach with tracker=NAME of one that has")
+        return self.binding.tracker_factory(self.net, **params)
+
+    def trainable_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
+        """(name, parameter) of everything that would train."""
+        return ((n, p) for n, p in self.named_parameters() if p.requires_grad)
+
+    def trainable_parameters_report(self) -> str:
+        """PEFT-style one-liner: trainable / all parameters."""
+        trainable = sum(p.numel() for _, p in self.trainable_parameters())
+        total = sum(p.numel() for p in self.parameters())
+        return f"trainable params: {trainable:,} || all params: {total:,} || trainable%: {100.0 * trainable / max(total, 1):.4f}"
+
+    def print_trainable_parameters(self) -> None:
+        print(self.trainable_parameters_report())
+
+
+def attach(
+    net: nn.Module,
+    adapter: FeatureFusionAdapter,
+    side: nn.Module | Sequence[nn.Module],
+    *,
+    tracker: str | TrackerBinding | None = None,
+    spec: HookSpec | None = None,
+    cache_size: int = 64,
+    check_finite: bool = True,
+) -> FusedModel:
+    """Fuse ``side``'s features into ``net`` with ``adapter``; the hook points come from ``tracker`` or ``spec``.
+
+    The network and side branches are frozen (requires_grad False, eval mode) and the adapter moves
+    to the network's device. ``cache_size`` bounds the per-sample side-feature and fused-result caches.
+    """
+    if (tracker is None) == (spec is None):
+        raise ValueError("give exactly one of tracker=NAME (a registered binding) or spec=fa.HookSpec(...)")
+    if not isinstance(net, nn.Module):
+        raise TypeError(f"net must be an nn.Module, got {type(net).__name__}")
+    if hasattr(net, "_orig_mod"):
+        raise TypeError("net is a torch.compile'd module: attach the adapter first, then compile the FusedModel")
+    if not isinstance(adapter, FeatureFusionAdapter):
+        raise TypeError(f"adapter must be a fa.FeatureFusionAdapter, got {type(adapter).__name__}")
+    branches = _as_side_list(side)
+    binding = resolve_binding(tracker) if tracker is not None else None
+    tracker_name = tracker if isinstance(tracker, str) else None
+    if binding is not None:
+        spec = binding.hook_spec
+        if adapter.config.main_dim != binding.feature_dim:
+            raise ValueError(
+                f"the adapter has main_dim={adapter.config.main_dim} but {tracker_name or 'the binding'} fuses "
+                f"{binding.feature_dim}-channel features; build it with main_dim={binding.feature_dim}"
+            )
+    recorded = getattr(adapter, "checkpoint_info", None)
+    if recorded is not None and recorded.tracker and tracker_name and recorded.tracker != tracker_name:
+        raise ValueError(
+            f"this adapter was trained for tracker {recorded.tracker!r} but is being attached to {tracker_name!r}; "
+            "load the adapter made for this tracker"
+        )
+    if cache_size < 1:
+        raise ValueError("cache_size must be at least 1")
+    with _ATTACH_LOCK:
+        if net in _ATTACHED:
+            raise RuntimeError(
+                "this network already has a fusion adapter attached; call fused.detach() on the existing FusedModel "
+                "before attaching another"
+            )
+        reference = next(net.parameters(), None)
+        if reference is not None:
+            adapter.to(device=reference.device)
+        fused = FusedModel(net, adapter, branches, spec, binding, tracker_name, cache_size, check_finite)
+        _ATTACHED[net] = fused
+    return fused

@@ -1,0 +1,190 @@
+"""Adapter-only checkpoints: ``adapter.safetensors`` (weights) + ``adapter.json`` (what they are).
+
+The JSON records the library version, the adapter's config, the tracker binding and hook spec it was
+made for, the side branch, and free-form training information, plus the weights' SHA-256 so that a
+truncated or corrupted weight file is refused. Both files are written atomically (temporary file,
+then rename), the JSON last, so a directory never holds a half-written checkpoint. Nothing is ever
+unpickled.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as load_safetensors_bytes
+from safetensors.torch import save as save_safetensors_bytes
+
+from . import __version__
+from .adapter import AdapterConfig, FeatureFusionAdapter
+from .registry import TrackerBinding, resolve_binding
+from .spec import HookSpec
+
+FORMAT_NAME = "fusion-adapter"
+FORMAT_VERSION = 1
+WEIGHTS_FILE = "adapter.safetensors"
+CONFIG_FILE = "adapter.json"
+
+
+@dataclass
+class AdapterInfo:
+    """What adapter.json says about an adapter besides its weights."""
+
+    config: AdapterConfig
+    library_version: str
+    tracker: str | None = None
+    hook_spec: HookSpec | None = None
+    feature_dim: int | None = None
+    side: str | None = None
+    side_config: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the whole new one, never a part."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_adapter(
+    directory: str | os.PathLike,
+    adapter: FeatureFusionAdapter,
+    *,
+    tracker: str | TrackerBinding | None = None,
+    side: str | None = None,
+    side_config: dict[str, Any] | None = None,
+    **extra: Any,
+) -> Path:
+    """Write the adapter's weights and description to ``directory``; returns the directory.
+
+    ``tracker`` is the binding name the adapter was trained for (its hook spec and feature size are
+    recorded), ``side`` the side branch's registered name, ``extra`` any JSON-serialisable training
+    information (recipe, losses, ...).
+    """
+    if not isinstance(adapter, FeatureFusionAdapter):
+        raise TypeError(f"save_adapter saves a fa.FeatureFusionAdapter, got {type(adapter).__name__}")
+    directory = Path(directory)
+    tracker_name = tracker if isinstance(tracker, str) else None
+    binding = resolve_binding(tracker) if tracker is not None else None
+    state = {k: v.detach().contiguous().cpu() for k, v in adapter.state_dict().items()}
+    weights = save_safetensors_bytes(state, metadata={"format": FORMAT_NAME})
+    description = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "library_version": __version__,
+        "adapter": adapter.config.to_dict(),
+        "tracker": None if binding is None else {
+            "name": tracker_name,
+            "hook_spec": binding.hook_spec.to_dict(),
+            "feature_dim": binding.feature_dim,
+            "feature_stride": binding.feature_stride,
+        },
+        "side": None if side is None else {"name": side, "config": side_config or {}},
+        "weights_sha256": hashlib.sha256(weights).hexdigest(),
+        "extra": extra,
+    }
+    try:
+        text = json.dumps(description, indent=2, sort_keys=True)
+    except TypeError as exc:
+        raise TypeError(f"save_adapter: extra information must be JSON-serialisable ({exc})") from None
+    atomic_write_bytes(directory / WEIGHTS_FILE, weights)
+    atomic_write_bytes(directory / CONFIG_FILE, (text + "\n").encode())
+    return directory
+
+
+def load_adapter(
+    directory: str | os.PathLike,
+    *,
+    tracker: str | None = None,
+    map_location: str | torch.device = "cpu",
+) -> tuple[FeatureFusionAdapter, AdapterInfo]:
+    """Rebuild an adapter from ``directory`` and load its weights strictly.
+
+    Refuses a missing, truncated or corrupted weight file, a description from a newer format, weights
+    that do not match the recorded architecture, and (when ``tracker`` is given) an adapter made for
+    another tracker. The returned adapter carries ``checkpoint_info`` so that ``fa.attach`` can check it.
+    """
+    directory = Path(directory)
+    config_path, weights_path = directory / CONFIG_FILE, directory / WEIGHTS_FILE
+    for path in (config_path, weights_path):
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} does not exist; an adapter directory holds {CONFIG_FILE} and {WEIGHTS_FILE}")
+    try:
+        description = json.loads(config_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{config_path} is not valid JSON ({exc}); the checkpoint is damaged") from None
+    if description.get("format") != FORMAT_NAME:
+        raise ValueError(f"{config_path} is not a fusion-adapter description (format={description.get('format')!r})")
+    version = int(description.get("format_version", 0))
+    if version > FORMAT_VERSION:
+        raise ValueError(
+            f"{config_path} was written by fusion-adapter {description.get('library_version')} in format version "
+            f"{version}; this fusion-adapter ({__version__}) reads up to {FORMAT_VERSION}: upgrade fusion-adapter"
+        )
+    weights = weights_path.read_bytes()
+    expected = description.get("weights_sha256")
+    if expected and hashlib.sha256(weights).hexdigest() != expected:
+        raise ValueError(
+            f"{weights_path} does not match the checksum recorded in {CONFIG_FILE}: the file is truncated or "
+            "corrupted; copy it again"
+        )
+    try:
+        state = load_safetensors_bytes(weights)
+    except (SafetensorError, ValueError) as exc:
+        raise ValueError(f"{weights_path} is not a readable safetensors file ({exc}); copy it again") from None
+    config = AdapterConfig.from_dict(description["adapter"])
+    adapter = FeatureFusionAdapter.from_config(config)
+    missing, unexpected = _compare_keys(adapter.state_dict(), state)
+    if missing or unexpected:
+        raise ValueError(
+            f"{weights_path} does not fit the adapter described in {CONFIG_FILE}: "
+            f"missing {missing or 'none'}, unexpected {unexpected or 'none'}"
+        )
+    adapter.load_state_dict(state, strict=True)
+    adapter.to(map_location)
+    recorded_tracker = description.get("tracker") or {}
+    recorded_side = description.get("side") or {}
+    info = AdapterInfo(
+        config=config,
+        library_version=description.get("library_version", "unknown"),
+        tracker=recorded_tracker.get("name"),
+        hook_spec=HookSpec.from_dict(recorded_tracker["hook_spec"]) if recorded_tracker.get("hook_spec") else None,
+        feature_dim=recorded_tracker.get("feature_dim"),
+        side=recorded_side.get("name"),
+        side_config=recorded_side.get("config", {}),
+        extra=description.get("extra", {}),
+        path=directory,
+    )
+    if tracker is not None and info.tracker is not None and info.tracker != tracker:
+        raise ValueError(f"{directory} holds an adapter for tracker {info.tracker!r}, not {tracker!r}")
+    adapter.checkpoint_info = info
+    return adapter, info
+
+
+def _compare_keys(expected: dict[str, torch.Tensor], found: dict[str, torch.Tensor]) -> tuple[list[str], list[str]]:
+    missing = sorted(set(expected) - set(found))
+    unexpected = sorted(set(found) - set(expected))
+    mismatched = [
+        f"{k} {tuple(found[k].shape)} != {tuple(expected[k].shape)}"
+        for k in sorted(set(expected) & set(found))
+        if found[k].shape != expected[k].shape
+    ]
+    return missing, unexpected + mismatched

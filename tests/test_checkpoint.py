@@ -1,0 +1,117 @@
+"""save_adapter / load_adapter: adapter-only, atomic, strict, never unpickling."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+import fusion_adapter as fa
+from fusion_adapter.checkpoint import CONFIG_FILE, WEIGHTS_FILE
+from tests.tiny_models import TINY_SPEC, TinySide, TinyTracker, tiny_adapter
+
+BINDING = fa.TrackerBinding(hook_spec=TINY_SPEC, feature_dim=8, feature_stride=8, build_network=TinyTracker)
+
+
+@pytest.fixture
+def saved(tmp_path):
+    torch.manual_seed(0)
+    adapter = tiny_adapter(use_query=False).eval()
+    fa.save_adapter(tmp_path / "ckpt", adapter, tracker=BINDING, side="tiny_side", side_config={"channels": 6}, epochs=3)
+    return adapter, tmp_path / "ckpt"
+
+
+def test_round_trip_gives_the_same_function_and_description(saved):
+    adapter, directory = saved
+    loaded, info = fa.load_adapter(directory)
+    main, side = torch.randn(2, 8, 4, 4), [torch.randn(2, 6, 4, 4)]
+    torch.testing.assert_close(loaded.eval()(main, side), adapter(main, side), rtol=0, atol=0)
+    assert info.config == adapter.config and info.library_version == fa.__version__
+    assert info.hook_spec == TINY_SPEC and info.feature_dim == 8
+    assert info.side == "tiny_side" and info.side_config == {"channels": 6} and info.extra == {"epochs": 3}
+
+
+def test_directory_holds_only_the_adapter(saved):
+    _, directory = saved
+    assert sorted(p.name for p in directory.iterdir()) == [CONFIG_FILE, WEIGHTS_FILE]
+    description = json.loads((directory / CONFIG_FILE).read_text())
+    assert description["library_version"] == fa.__version__ and description["adapter"]["use_query"] is False
+
+
+def test_truncated_weights_are_refused(saved):
+    _, directory = saved
+    path = directory / WEIGHTS_FILE
+    path.write_bytes(path.read_bytes()[:-100])
+    with pytest.raises(ValueError, match="truncated or corrupted"):
+        fa.load_adapter(directory)
+
+
+def test_corrupted_weights_without_checksum_are_refused(saved):
+    _, directory = saved
+    description = json.loads((directory / CONFIG_FILE).read_text())
+    del description["weights_sha256"]
+    (directory / CONFIG_FILE).write_text(json.dumps(description))
+    (directory / WEIGHTS_FILE).write_bytes(b"\x00" * 64)
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
+        fa.load_adapter(directory)
+
+
+def test_newer_format_is_refused(saved):
+    _, directory = saved
+    description = json.loads((directory / CONFIG_FILE).read_text())
+    description["format_version"] = 2
+    (directory / CONFIG_FILE).write_text(json.dumps(description))
+    with pytest.raises(ValueError, match="upgrade fusion-adapter"):
+        fa.load_adapter(directory)
+
+
+def test_weights_that_do_not_fit_the_config_are_refused(saved):
+    _, directory = saved
+    description = json.loads((directory / CONFIG_FILE).read_text())
+    description["adapter"]["num_layers"] = 3
+    description.pop("weights_sha256")
+    (directory / CONFIG_FILE).write_text(json.dumps(description))
+    with pytest.raises(ValueError, match="missing"):
+        fa.load_adapter(directory)
+
+
+def test_missing_files_say_what_a_checkpoint_holds(tmp_path):
+    with pytest.raises(FileNotFoundError, match="adapter.json"):
+        fa.load_adapter(tmp_path)
+
+
+def test_another_tracker_is_refused_at_load_and_at_attach(tmp_path):
+    fa.register_tracker("tiny_ckpt_test", BINDING)
+    try:
+        fa.save_adapter(tmp_path, tiny_adapter(), tracker="tiny_ckpt_test")
+        with pytest.raises(ValueError, match="not 'tomp50'"):
+            fa.load_adapter(tmp_path, tracker="tomp50")
+        adapter, info = fa.load_adapter(tmp_path)
+        assert info.tracker == "tiny_ckpt_test"
+        fa.register_tracker("tiny_ckpt_other", BINDING)
+        with pytest.raises(ValueError, match="trained for tracker 'tiny_ckpt_test'"):
+            fa.attach(TinyTracker(), adapter, TinySide(), tracker="tiny_ckpt_other")
+        fa.attach(TinyTracker(), adapter, TinySide(), tracker="tiny_ckpt_test").detach()
+    finally:
+        fa.trackers.TRACKERS.unregister("tiny_ckpt_test")
+        if "tiny_ckpt_other" in fa.trackers.TRACKERS:
+            fa.trackers.TRACKERS.unregister("tiny_ckpt_other")
+
+
+def test_a_failed_write_leaves_the_previous_checkpoint_intact(saved, monkeypatch):
+    adapter, directory = saved
+    before = {p.name: p.read_bytes() for p in directory.iterdir()}
+
+    def explode(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr("fusion_adapter.checkpoint.os.replace", explode)
+    with pytest.raises(OSError, match="disk full"):
+        fa.save_adapter(directory, tiny_adapter(), tracker=BINDING)
+    assert {p.name: p.read_bytes() for p in directory.iterdir()} == before
+
+
+def test_extra_must_be_json(tmp_path):
+    with pytest.raises(TypeError, match="JSON-serialisable"):
+        fa.save_adapter(tmp_path, tiny_adapter(), losses=torch.zeros(2))
