@@ -1,0 +1,82 @@
+"""Sequence datasets: TOTB, LaSOT, GOT-10k, image folders and video files, with named splits.
+
+ds = fa.data.load_totb("TOTB", split="totem-test", on_error="skip")
+print(ds.summary())
+seq = ds["Beaker_1"]; image = seq.frame(0); box = seq.init_box
+"""
+
+from .dataset import (
+    SPLITS,
+    TOTB_CLASSES,
+    TOTEM_TEST_CLASSES,
+    TOTEM_TRAIN_CLASSES,
+    Dataset,
+    DatasetError,
+    SkippedSequence,
+    Split,
+    apply_split,
+    get_split,
+    video_index,
+)
+from .readers import (
+    DATASETS,
+    build_sequence,
+    find_frames,
+    load_dataset,
+    load_got10k,
+    load_image_folder,
+    load_lasot,
+    load_totb,
+    load_video,
+    parse_attribute_line,
+    parse_boxes,
+    parse_flags,
+    read_attribute_table,
+)
+from .sequence import (
+    ATTRIBUTE_NAMES,
+    ATTRIBUTES,
+    FrameReadError,
+    FrameSource,
+    ImageFrames,
+    Sequence,
+    VideoFrames,
+    count_video_frames,
+    read_image,
+)
+
+__all__ = [
+    "ATTRIBUTES",
+    "ATTRIBUTE_NAMES",
+    "DATASETS",
+    "SPLITS",
+    "TOTB_CLASSES",
+    "TOTEM_TEST_CLASSES",
+    "TOTEM_TRAIN_CLASSES",
+    "Dataset",
+    "DatasetError",
+    "FrameReadError",
+    "FrameSource",
+    "ImageFrames",
+    "Sequence",
+    "SkippedSequence",
+    "Split",
+    "VideoFrames",
+    "apply_split",
+    "build_sequence",
+    "count_video_frames",
+    "find_frames",
+    "get_split",
+    "load_dataset",
+    "load_got10k",
+    "load_image_folder",
+    "load_lasot",
+    "load_totb",
+    "load_video",
+    "parse_attribute_line",
+    "parse_boxes",
+    "parse_flags",
+    "read_attribute_table",
+    "read_image",
+    "video_index",
+]

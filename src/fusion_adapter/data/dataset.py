@@ -1,0 +1,164 @@
+"""Datasets of sequences, bad-data reporting and named splits."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Iterator
+from collections.abc import Sequence as SequenceABC
+from dataclasses import dataclass
+from pathlib import Path
+from typing import overload
+
+from .sequence import Sequence
+
+TOTB_CLASSES: tuple[str, ...] = (
+    "Beaker", "BubbleBalloon", "Bulb", "Flask", "GlassBall", "GlassBottle", "GlassCup", "GlassJar",
+    "GlassSlab", "JuggleBubble", "MagnifyingGlass", "ShotGlass", "TransparentAnimal", "WineGlass",
+    "WubbleBubble",
+)  # fmt: skip
+TOTEM_TRAIN_CLASSES: tuple[str, ...] = ("Beaker", "GlassBall", "WubbleBubble")
+TOTEM_TEST_CLASSES: tuple[str, ...] = tuple(c for c in TOTB_CLASSES if c not in TOTEM_TRAIN_CLASSES)
+ON_ERROR = ("raise", "skip")
+
+
+class DatasetError(ValueError):
+    """Bad data in a dataset: names the file (and line) and what is wrong with it."""
+
+    def __init__(self, message: str, path: str | Path | None = None, line: int | None = None) -> None:
+        self.path = None if path is None else Path(path)
+        self.line = line
+        where = "" if path is None else f"{path}:{line}: " if line is not None else f"{path}: "
+        super().__init__(where + message)
+
+
+@dataclass(frozen=True)
+class SkippedSequence:
+    """A sequence a reader left out with ``on_error='skip'``, and why."""
+
+    name: str
+    reason: str
+
+
+class Dataset(SequenceABC[Sequence]):
+    """An ordered collection of sequences with a record of what was skipped; index by int or name."""
+
+    def __init__(
+        self,
+        name: str,
+        sequences: list[Sequence],
+        skipped: list[SkippedSequence] | None = None,
+        root: Path | None = None,
+    ) -> None:
+        self.name = name
+        self.root = root
+        self.sequences = list(sequences)
+        self.skipped = list(skipped or [])
+        self._by_name = {s.name: s for s in self.sequences}
+        if len(self._by_name) != len(self.sequences):
+            raise ValueError(f"dataset {name}: two sequences share a name; names must be unique")
+
+    def __len__(self) -> int:
+        return len(self.sequences)
+
+    @overload
+    def __getitem__(self, key: int | str) -> Sequence: ...
+
+    @overload
+    def __getitem__(self, key: slice) -> list[Sequence]: ...
+
+    def __getitem__(self, key: int | str | slice) -> Sequence | list[Sequence]:
+        if isinstance(key, str):
+            try:
+                return self._by_name[key]
+            except KeyError:
+                raise KeyError(f"no sequence {key!r} in dataset {self.name}") from None
+        return self.sequences[key]
+
+    def __iter__(self) -> Iterator[Sequence]:
+        return iter(self.sequences)
+
+    def __contains__(self, item: object) -> bool:
+        return item in self._by_name or item in self.sequences
+
+    def __repr__(self) -> str:
+        return f"Dataset({self.name!r}, sequences={len(self)}, skipped={len(self.skipped)})"
+
+    @property
+    def names(self) -> list[str]:
+        return [s.name for s in self.sequences]
+
+    @property
+    def classes(self) -> list[str]:
+        return sorted({s.class_name for s in self.sequences if s.class_name})
+
+    def summary(self) -> str:
+        """A human-readable account of what was loaded and every sequence that was skipped, with why."""
+        lines = [f"{self.name}: {len(self)} sequences, {sum(len(s) for s in self)} frames"]
+        if self.skipped:
+            lines.append(f"skipped {len(self.skipped)} sequence(s):")
+            lines.extend(f"  {s.name}: {s.reason}" for s in self.skipped)
+        return "\n".join(lines)
+
+    def filter(self, keep: Callable[[Sequence], bool], name: str | None = None) -> Dataset:
+        """A new dataset of the sequences ``keep`` accepts (the skip record is carried over)."""
+        return Dataset(name or self.name, [s for s in self if keep(s)], self.skipped, self.root)
+
+
+@dataclass(frozen=True)
+class Split:
+    """A named subset of a dataset: by class, or by each video's index within its class."""
+
+    name: str
+    classes: frozenset[str] | None = None
+    indices: frozenset[int] | None = None
+
+    def accepts(self, sequence: Sequence) -> bool:
+        if self.classes is not None and sequence.class_name not in self.classes:
+            return False
+        if self.indices is not None:
+            index = video_index(sequence.name)
+            return index is not None and index in self.indices
+        return True
+
+
+SPLITS: dict[str, Split] = {
+    "totem-train": Split("totem-train", classes=frozenset(TOTEM_TRAIN_CLASSES)),
+    "totem-test": Split("totem-test", classes=frozenset(TOTEM_TEST_CLASSES)),
+}
+
+_INDEX_SPLIT = re.compile(r"^videos:(\d+(?:-\d+)?(?:,\d+(?:-\d+)?)*)$")
+
+
+def video_index(name: str) -> int | None:
+    """The trailing number of a sequence name: 7 for 'Beaker_7', 'airplane-7' or 'GOT-10k_Train_000007'."""
+    match = re.search(r"(\d+)$", name)
+    return int(match.group(1)) if match else None
+
+
+def get_split(name: str) -> Split:
+    """Look a split up by name: 'totem-train', 'totem-test', or 'videos:1-10' / 'videos:1,3,11-15'.
+
+    'videos:...' keeps the sequences whose trailing number (the video's index within its class) is in
+    the given ranges, e.g. 'videos:1-10' for a per-video train split of TOTB and 'videos:11-15' for test.
+    """
+    if name in SPLITS:
+        return SPLITS[name]
+    match = _INDEX_SPLIT.match(name)
+    if match is None:
+        raise ValueError(f"unknown split {name!r}; use one of {', '.join(SPLITS)} or 'videos:A-B[,C-D...]'")
+    indices: set[int] = set()
+    for part in match.group(1).split(","):
+        low, _, high = part.partition("-")
+        first, last = int(low), int(high or low)
+        if last < first:
+            raise ValueError(f"split {name!r}: range {part} is empty; write the smaller index first")
+        indices.update(range(first, last + 1))
+    return Split(name, indices=frozenset(indices))
+
+
+def apply_split(dataset: Dataset, split: str | Split | None) -> Dataset:
+    """Restrict a dataset to a split (None keeps everything)."""
+    if split is None:
+        return dataset
+    chosen = get_split(split) if isinstance(split, str) else split
+    return dataset.filter(chosen.accepts, name=f"{dataset.name}[{chosen.name}]")

@@ -1,0 +1,409 @@
+"""Readers for TOTB, LaSOT, GOT-10k, a plain image folder and a video file.
+
+Each returns a ``Dataset``. Bad data (a groundtruth line with NaN, fewer or more than 4 numbers or a
+negative size; a missing or unreadable frame; more boxes than frames; flag files of the wrong length)
+raises ``DatasetError`` naming the file and line with ``on_error="raise"``, or leaves the sequence out
+with ``on_error="skip"`` and records why in ``dataset.skipped`` (see ``dataset.summary()``).
+"""
+
+from __future__ import annotations
+
+import configparser
+import csv
+import math
+import re
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .dataset import ON_ERROR, Dataset, DatasetError, SkippedSequence, apply_split
+from .sequence import ATTRIBUTES, FrameReadError, ImageFrames, Sequence, VideoFrames, count_video_frames, read_image
+
+IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"})
+FRAME_FOLDERS = ("img", "color")
+GROUNDTRUTH_FILES = ("groundtruth.txt", "groundtruth_rect.txt")
+DATASETS = ("totb", "lasot", "got10k", "folder", "video")
+_SEPARATOR = re.compile(r"[,\s;]+")
+
+
+def parse_boxes(path: str | Path) -> np.ndarray:
+    """Read an x,y,w,h box per line (comma, tab or space separated) and check every line."""
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"cannot read the ground-truth file ({exc})", path) from None
+    while lines and not lines[-1].strip():
+        lines.pop()
+    if not lines:
+        raise DatasetError("the ground-truth file is empty; it needs one x,y,w,h line per frame", path)
+    boxes = np.empty((len(lines), 4), dtype=np.float64)
+    for number, line in enumerate(lines, start=1):
+        fields = [f for f in _SEPARATOR.split(line.strip()) if f]
+        if len(fields) != 4:
+            raise DatasetError(f"expected 4 numbers (x,y,w,h), found {len(fields)} in {line.strip()!r}", path, number)
+        try:
+            values = [float(f) for f in fields]
+        except ValueError:
+            raise DatasetError(f"not a number in {line.strip()!r}", path, number) from None
+        if any(math.isnan(v) for v in values):
+            raise DatasetError(f"NaN in {line.strip()!r}; mark absent frames in the flag files instead", path, number)
+        if any(math.isinf(v) for v in values):
+            raise DatasetError(f"infinite value in {line.strip()!r}", path, number)
+        if values[2] < 0 or values[3] < 0:
+            raise DatasetError(f"negative width or height in {line.strip()!r}", path, number)
+        boxes[number - 1] = values
+    return boxes
+
+
+def parse_flags(path: str | Path, count: int, allowed: Iterable[int] = (0, 1)) -> np.ndarray:
+    """Read per-frame integer labels (one line of comma-separated values, or one per line)."""
+    path = Path(path)
+    allowed = set(allowed)
+    values: list[int] = []
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"cannot read the label file ({exc})", path) from None
+    for number, line in enumerate(text.splitlines(), start=1):
+        for field in (f for f in _SEPARATOR.split(line.strip()) if f):
+            try:
+                value = float(field)
+            except ValueError:
+                raise DatasetError(f"not a number: {field!r}", path, number) from None
+            if value not in allowed:
+                raise DatasetError(f"value {field!r} is not one of {sorted(allowed)}", path, number)
+            values.append(int(value))
+    if len(values) != count:
+        raise DatasetError(f"has {len(values)} per-frame values but the ground truth has {count} boxes", path)
+    return np.array(values, dtype=np.int64)
+
+
+def parse_attribute_line(line: str, path: Path, number: int) -> frozenset[str]:
+    """Turn 12 comma-separated 0/1 values (order IV,POC,DEF,MB,ROT,BC,SV,FOC,FM,OV,LR,ARC) into names."""
+    fields = [f for f in _SEPARATOR.split(line.strip()) if f]
+    if len(fields) != len(ATTRIBUTES) or any(f not in ("0", "1") for f in fields):
+        raise DatasetError(
+            f"expected {len(ATTRIBUTES)} comma-separated 0/1 values ({','.join(ATTRIBUTES)}), got {line.strip()!r}",
+            path,
+            number,
+        )
+    return frozenset(name for name, flag in zip(ATTRIBUTES, fields) if flag == "1")
+
+
+def read_attribute_table(path: str | Path) -> dict[str, frozenset[str]]:
+    """Read a benchmark-level ``attributes.csv`` (header ``sequence,IV,POC,...``) into name -> attributes."""
+    path = Path(path)
+    with path.open(newline="") as handle:
+        rows = list(csv.reader(handle))
+    if not rows or not rows[0] or rows[0][0].strip().lower() != "sequence":
+        raise DatasetError("the first line must be the header 'sequence,IV,POC,...'", path, 1)
+    header = [h.strip() for h in rows[0][1:]]
+    unknown = [h for h in header if h not in ATTRIBUTES]
+    if unknown:
+        raise DatasetError(f"unknown attribute columns {unknown}; use {', '.join(ATTRIBUTES)}", path, 1)
+    table: dict[str, frozenset[str]] = {}
+    for number, row in enumerate(rows[1:], start=2):
+        if not any(cell.strip() for cell in row):
+            continue
+        if len(row) != len(header) + 1 or any(c.strip() not in ("0", "1") for c in row[1:]):
+            raise DatasetError(f"expected a name and {len(header)} 0/1 values, got {','.join(row)!r}", path, number)
+        table[row[0].strip()] = frozenset(h for h, c in zip(header, row[1:]) if c.strip() == "1")
+    return table
+
+
+def _natural_key(path: Path) -> list[Any]:
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
+
+
+def _numbered_images(folder: Path) -> dict[int, Path]:
+    numbered: dict[int, Path] = {}
+    for path in folder.iterdir():
+        if path.suffix.lower() not in IMAGE_SUFFIXES or not path.is_file():
+            continue
+        match = re.search(r"(\d+)$", path.stem)
+        if match is None:
+            continue
+        number = int(match.group(1))
+        if number in numbered:
+            raise DatasetError(
+                f"two files carry frame number {number}: {numbered[number].name} and {path.name}", folder
+            )
+        numbered[number] = path
+    return numbered
+
+
+def find_frames(sequence_dir: Path) -> tuple[Path, ...]:
+    """The numbered frames of a sequence (in img/, color/ or the folder itself), checked for gaps."""
+    for folder in [sequence_dir / name for name in FRAME_FOLDERS] + [sequence_dir]:
+        if folder.is_dir():
+            numbered = _numbered_images(folder)
+            if numbered:
+                break
+    else:
+        raise DatasetError("no frames found (looked in img/, color/ and the sequence folder)", sequence_dir)
+    first = min(numbered)
+    if first not in (0, 1):
+        raise DatasetError(
+            f"frame numbering starts at {numbered[first].name}; frames 0 or 1 onwards are missing", folder
+        )
+    expected = range(first, first + len(numbered))
+    if set(expected) != set(numbered):
+        missing = min(set(range(first, max(numbered) + 1)) - set(numbered))
+        raise DatasetError(f"frame number {missing} is missing (frames run from {first} to {max(numbered)})", folder)
+    for number in expected:
+        if numbered[number].stat().st_size == 0:
+            raise DatasetError("frame file is empty", numbered[number])
+    return tuple(numbered[n] for n in expected)
+
+
+def _find_masks(sequence_dir: Path, frames: tuple[Path, ...]) -> tuple[Path, ...] | None:
+    mask_dir = sequence_dir / "mask"
+    if not mask_dir.is_dir():
+        return None
+    masks = _numbered_images(mask_dir)
+    paths = []
+    for frame in frames:
+        number = int(re.search(r"(\d+)$", frame.stem).group(1))  # type: ignore[union-attr]
+        if number not in masks:
+            raise DatasetError(f"no mask for frame {frame.name} (mask numbering must follow the frames)", mask_dir)
+        paths.append(masks[number])
+    return tuple(paths)
+
+
+def _read_meta_info(path: Path) -> dict[str, str]:
+    parser = configparser.ConfigParser(interpolation=None)
+    try:
+        parser.read_string(path.read_text())
+    except configparser.Error as exc:
+        raise DatasetError(f"cannot parse ({exc.__class__.__name__})", path) from None
+    return {key: value for section in parser.sections() for key, value in parser.items(section)}
+
+
+def build_sequence(
+    sequence_dir: Path,
+    *,
+    name: str | None = None,
+    class_name: str | None = None,
+    dataset: str = "",
+    attributes: frozenset[str] | None = None,
+    groundtruth: Path | None = None,
+    check_frames: bool = False,
+) -> Sequence:
+    """Read one sequence folder of any supported layout (TOTB, LaSOT, GOT-10k, plain image folder)."""
+    sequence_dir = Path(sequence_dir)
+    if groundtruth is None:
+        groundtruth = next((sequence_dir / f for f in GROUNDTRUTH_FILES if (sequence_dir / f).is_file()), None)
+        if groundtruth is None:
+            raise DatasetError(f"no ground-truth file ({' or '.join(GROUNDTRUTH_FILES)})", sequence_dir)
+    boxes = parse_boxes(groundtruth)
+    frames = find_frames(sequence_dir)
+    if len(boxes) > len(frames):
+        raise DatasetError(f"{len(boxes)} boxes but only {len(frames)} frames; frames are missing", groundtruth)
+    meta: dict[str, Any] = {}
+    if 1 < len(boxes) < len(frames):
+        meta["unannotated_frames"] = len(frames) - len(boxes)  # frames past the last box are not used
+        frames = frames[: len(boxes)]
+    if check_frames:
+        for frame in frames:
+            read_image(frame)
+    absent = np.zeros(len(boxes), dtype=bool)
+    for flag_file in ("full_occlusion.txt", "out_of_view.txt", "absence.label"):
+        if (sequence_dir / flag_file).is_file():
+            flags = parse_flags(sequence_dir / flag_file, len(boxes)).astype(bool)
+            meta[flag_file.split(".")[0]] = flags
+            absent |= flags
+    if (sequence_dir / "cover.label").is_file():
+        meta["cover"] = parse_flags(sequence_dir / "cover.label", len(boxes), allowed=range(9))
+    if (sequence_dir / "meta_info.ini").is_file():
+        meta["meta_info"] = _read_meta_info(sequence_dir / "meta_info.ini")
+        class_name = class_name or meta["meta_info"].get("object_class")
+    if (sequence_dir / "nlp.txt").is_file():
+        meta["nlp"] = (sequence_dir / "nlp.txt").read_text().strip()
+    if (sequence_dir / "attributes.txt").is_file():
+        lines = [(n, line) for n, line in enumerate((sequence_dir / "attributes.txt").read_text().splitlines(), 1)]
+        lines = [(n, line) for n, line in lines if line.strip()]
+        if len(lines) != 1:
+            raise DatasetError(
+                f"expected one line of {len(ATTRIBUTES)} values, found {len(lines)}", sequence_dir / "attributes.txt"
+            )
+        attributes = parse_attribute_line(lines[0][1], sequence_dir / "attributes.txt", lines[0][0])
+    return Sequence(
+        name=name or sequence_dir.name,
+        frames=ImageFrames(frames),
+        gt_boxes=boxes,
+        absent=absent,
+        class_name=class_name,
+        attributes=attributes or frozenset(),
+        mask_paths=_find_masks(sequence_dir, frames),
+        dataset=dataset,
+        path=sequence_dir,
+        meta=meta,
+    )
+
+
+def _check_on_error(on_error: str) -> None:
+    if on_error not in ON_ERROR:
+        raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
+
+
+def _collect(
+    dataset: str, root: Path | None, candidates: Iterable[tuple[str, Callable[[], Sequence]]], on_error: str
+) -> Dataset:
+    sequences, skipped = [], []
+    for name, build in candidates:
+        try:
+            sequences.append(build())
+        except (DatasetError, FrameReadError) as exc:
+            if on_error == "raise":
+                raise
+            skipped.append(SkippedSequence(name, str(exc)))
+    return Dataset(dataset, sequences, skipped, root)
+
+
+def _looks_like_sequence(folder: Path) -> bool:
+    return any((folder / f).is_file() for f in GROUNDTRUTH_FILES) or any((folder / d).is_dir() for d in FRAME_FOLDERS)
+
+
+def _class_layout(root: Path, separator: str) -> list[tuple[Path, str]]:
+    """(sequence folder, class) pairs for roots with or without a class level (or one sequence folder)."""
+    if not root.is_dir():
+        raise DatasetError("dataset root is not a folder; pass the folder that holds the sequences", root)
+    if _looks_like_sequence(root):
+        return [(root, root.name.rsplit(separator, 1)[0])]
+    found = []
+    for child in sorted((p for p in root.iterdir() if p.is_dir()), key=_natural_key):
+        if _looks_like_sequence(child):
+            found.append((child, child.name.rsplit(separator, 1)[0]))
+            continue
+        for grandchild in sorted((p for p in child.iterdir() if p.is_dir()), key=_natural_key):
+            if _looks_like_sequence(grandchild):
+                found.append((grandchild, child.name))
+    if not found:
+        raise DatasetError("no sequences found (a sequence folder holds groundtruth.txt and img/ or color/)", root)
+    return found
+
+
+def load_totb(
+    root: str | Path, *, split: str | None = None, on_error: str = "raise", check_frames: bool = False
+) -> Dataset:
+    """TOTB (or a TOTB-layout benchmark such as the synthetic one), optionally restricted to a split."""
+    _check_on_error(on_error)
+    root = Path(root)
+    table = read_attribute_table(root / "attributes.csv") if (root / "attributes.csv").is_file() else {}
+    candidates = [
+        (
+            folder.name,
+            lambda folder=folder, cls=cls: build_sequence(
+                folder, class_name=cls, dataset="totb", attributes=table.get(folder.name), check_frames=check_frames
+            ),
+        )
+        for folder, cls in _class_layout(root, "_")
+    ]
+    return apply_split(_collect("totb", root, candidates, on_error), split)
+
+
+def load_lasot(
+    root: str | Path, *, split: str | None = None, on_error: str = "raise", check_frames: bool = False
+) -> Dataset:
+    """LaSOT (``class/class-N/img/00000001.jpg`` with groundtruth.txt and visibility flags)."""
+    _check_on_error(on_error)
+    root = Path(root)
+    candidates = [
+        (
+            folder.name,
+            lambda folder=folder, cls=cls: build_sequence(
+                folder, class_name=cls, dataset="lasot", check_frames=check_frames
+            ),
+        )
+        for folder, cls in _class_layout(root, "-")
+    ]
+    return apply_split(_collect("lasot", root, candidates, on_error), split)
+
+
+def load_got10k(
+    root: str | Path,
+    *,
+    subset: str | None = None,
+    split: str | None = None,
+    on_error: str = "raise",
+    check_frames: bool = False,
+) -> Dataset:
+    """GOT-10k: ``root`` is the dataset folder (give ``subset`` train/val/test) or one subset folder."""
+    _check_on_error(on_error)
+    root = Path(root)
+    folder = root / subset if subset else root
+    if not folder.is_dir():
+        raise DatasetError(f"no GOT-10k subset folder {subset!r} here; pass subset='train', 'val' or 'test'", root)
+    list_file = folder / "list.txt"
+    if list_file.is_file():
+        names = [line.strip() for line in list_file.read_text().splitlines() if line.strip()]
+    else:
+        names = [p.name for p in sorted(folder.iterdir(), key=_natural_key) if p.is_dir()]
+    if not names:
+        raise DatasetError("no GOT-10k sequences found (folders with groundtruth.txt and frames)", folder)
+    candidates = [
+        (name, lambda name=name: build_sequence(folder / name, dataset="got10k", check_frames=check_frames))
+        for name in names
+    ]
+    return apply_split(_collect(f"got10k-{subset}" if subset else "got10k", folder, candidates, on_error), split)
+
+
+def load_image_folder(
+    folder: str | Path,
+    *,
+    groundtruth: str | Path | None = None,
+    name: str | None = None,
+    on_error: str = "raise",
+    check_frames: bool = False,
+) -> Dataset:
+    """One sequence from a folder of numbered images and a ground-truth file (default: in the folder)."""
+    _check_on_error(on_error)
+    folder = Path(folder)
+    gt = None if groundtruth is None else Path(groundtruth)
+    seq_name = name or folder.name
+
+    def build() -> Sequence:
+        return build_sequence(folder, name=seq_name, dataset="folder", groundtruth=gt, check_frames=check_frames)
+
+    return _collect("folder", folder, [(seq_name, build)], on_error)
+
+
+def load_video(
+    path: str | Path, *, groundtruth: str | Path | None = None, name: str | None = None, on_error: str = "raise"
+) -> Dataset:
+    """One sequence from a video file read with cv2.VideoCapture; ground truth defaults to ``<video>.txt``."""
+    _check_on_error(on_error)
+    path = Path(path)
+    gt = path.with_suffix(".txt") if groundtruth is None else Path(groundtruth)
+    seq_name = name or path.stem
+
+    def build() -> Sequence:
+        if not path.is_file():
+            raise DatasetError("video file not found", path)
+        boxes = parse_boxes(gt)
+        count = count_video_frames(path)
+        if len(boxes) > count:
+            raise DatasetError(f"{len(boxes)} boxes but the video has only {count} readable frames", gt)
+        used = len(boxes) if len(boxes) > 1 else count
+        return Sequence(
+            seq_name, VideoFrames(path, used), boxes, np.zeros(len(boxes), bool), dataset="video", path=path
+        )
+
+    return _collect("video", path.parent, [(seq_name, build)], on_error)
+
+
+def load_dataset(kind: str, root: str | Path, **options: Any) -> Dataset:
+    """Open a dataset by kind ('totb', 'lasot', 'got10k', 'folder', 'video'); options go to its reader."""
+    readers: dict[str, Callable[..., Dataset]] = {
+        "totb": load_totb,
+        "lasot": load_lasot,
+        "got10k": load_got10k,
+        "folder": load_image_folder,
+        "video": load_video,
+    }
+    if kind not in readers:
+        raise ValueError(f"unknown dataset kind {kind!r}; choose one of {', '.join(DATASETS)}")
+    return readers[kind](root, **options)

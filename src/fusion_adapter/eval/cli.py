@@ -1,0 +1,82 @@
+"""``fusion-adapter eval``: score existing result folders on a benchmark and write a report."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "score result folders on a benchmark: SUC/PRE/NPRE table, attribute table, plots"
+
+
+def _result_set(text: str) -> tuple[str, Path]:
+    name, sep, folder = text.partition("=")
+    if not sep:
+        return Path(text).name, Path(text)
+    if not name or not folder:
+        raise argparse.ArgumentTypeError(f"expected NAME=DIR or DIR, got {text!r}")
+    return name, Path(folder)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..data.readers import DATASETS
+    from .metrics import CONVENTIONS
+
+    parser.add_argument("--dataset-root", required=True, type=Path, help="benchmark folder (or video/image folder)")
+    parser.add_argument("--dataset", default="totb", choices=DATASETS, help="dataset layout (default: totb)")
+    parser.add_argument("--split", help="named split: totem-train, totem-test, videos:1-10, ... (default: all)")
+    parser.add_argument("--subset", help="GOT-10k subset folder: train, val or test")
+    parser.add_argument(
+        "--results", required=True, nargs="+", type=_result_set, metavar="NAME=DIR",
+        help="result folders of <sequence>.txt files; NAME defaults to the folder name",
+    )  # fmt: skip
+    parser.add_argument("--out", type=Path, help="write markdown/CSV tables and PNG plots here")
+    parser.add_argument("--convention", default="pytracking", choices=CONVENTIONS, help="metric convention")
+    parser.add_argument("--exclude-invalid-frames", action="store_true", help="pytracking: leave invalid frames out")
+    parser.add_argument("--skip-missing", action="store_true", help="score only sequences every result set has")
+    parser.add_argument("--on-error", default="raise", choices=("raise", "skip"), help="bad sequences: stop or skip")
+    parser.add_argument("--per-sequence", action="store_true", help="also print every sequence's scores")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..data.readers import load_dataset
+    from .report import attribute_table, sequence_table, summary_table, write_report
+    from .results import evaluate
+
+    names = [name for name, _ in args.results]
+    if len(set(names)) != len(names):
+        print(f"error: result set names must differ, got {names}; write NAME=DIR to name them")
+        return 2
+    options: dict[str, object] = {"on_error": args.on_error}
+    if args.dataset in ("totb", "lasot", "got10k"):
+        options["split"] = args.split
+    elif args.split:
+        print(f"error: --split applies to totb, lasot and got10k, not {args.dataset}")
+        return 2
+    if args.subset:
+        if args.dataset != "got10k":
+            print("error: --subset is for GOT-10k (train, val or test)")
+            return 2
+        options["subset"] = args.subset
+    dataset = load_dataset(args.dataset, args.dataset_root, **options)
+    print(dataset.summary())
+    evaluation = evaluate(
+        dataset,
+        dict(args.results),
+        convention=args.convention,
+        exclude_invalid_frames=args.exclude_invalid_frames,
+        skip_missing=args.skip_missing,
+        dataset_name=dataset.name,
+    )
+    for name, missing in evaluation.missing.items():
+        print(f"{name}: no results for {len(missing)} sequence(s), left out for all: {', '.join(missing)}")
+    print()
+    print(summary_table(evaluation).to_text())
+    print()
+    print(attribute_table(evaluation).to_text())
+    if args.per_sequence:
+        print()
+        print(sequence_table(evaluation).to_text())
+    if args.out:
+        paths = write_report(evaluation, args.out)
+        print(f"\nwrote {len(paths)} files to {args.out}: {', '.join(sorted(p.name for p in paths.values()))}")
+    return 0

@@ -1,0 +1,111 @@
+"""The runner: pytracking-format results, resume, sharding over workers and ranks, bad frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fusion_adapter.data import load_totb
+from fusion_adapter.eval import Tracker, is_finished, read_results, run_tracker, times_path
+from tests.test_data_readers import make_totb
+
+
+class ShiftTracker:
+    """Returns the initial box moved 1 px right per frame; counts its calls."""
+
+    def __init__(self) -> None:
+        self.box = None
+        self.calls = 0
+
+    def initialize(self, image: np.ndarray, box: tuple[float, float, float, float]) -> None:
+        assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
+        self.box = list(box)
+
+    def track(self, image: np.ndarray):
+        self.calls += 1
+        self.box[0] += 1.7
+        return tuple(self.box), 0.9
+
+
+@pytest.fixture()
+def dataset(tmp_path):
+    return load_totb(make_totb(tmp_path / "totb", classes=("Beaker", "Bulb"), per_class=2, n=4))
+
+
+def test_protocol_is_structural():
+    assert isinstance(ShiftTracker(), Tracker)
+
+
+def test_results_files_and_resume(dataset, tmp_path):
+    out = tmp_path / "results"
+    tracker = ShiftTracker()
+    summary = run_tracker(tracker, dataset, out, progress=False)
+    assert summary.tracked == dataset.names and summary.frames == 16 and tracker.calls == 12
+    text = (out / "Beaker_1.txt").read_text().splitlines()
+    assert text[0] == "2\t3\t10\t8"  # the initial box, tab separated integers
+    assert text[2] == "5\t3\t10\t8"  # 2 + 2 * 1.7 = 5.4, truncated as pytracking does
+    np.testing.assert_array_equal(read_results(out / "Beaker_1.txt")[1], [3, 3, 10, 8])
+    times = np.loadtxt(times_path(out, "Beaker_1"))
+    assert times.shape == (4,) and (times >= 0).all()
+    assert not list(out.glob(".*tmp"))  # no temporary files left
+    again = ShiftTracker()
+    resumed = run_tracker(again, dataset, out, progress=False)
+    assert resumed.tracked == [] and resumed.already_done == dataset.names and again.calls == 0
+    (out / "Bulb_2.txt").unlink()
+    assert not is_finished(out, dataset["Bulb_2"])
+    assert run_tracker(ShiftTracker(), dataset, out, progress=False).tracked == ["Bulb_2"]
+
+
+def test_factory_per_sequence_and_worker_processes(dataset, tmp_path):
+    made = []
+
+    def factory():
+        made.append(1)
+        return ShiftTracker()
+
+    run_tracker(factory, dataset, tmp_path / "one", progress=False)
+    assert len(made) == 4
+    assert run_tracker(ShiftTracker, dataset, tmp_path / "cls", progress=False).frames == 16  # a class is a factory
+    summary = run_tracker(factory, dataset, tmp_path / "two", workers=2, progress=False)
+    assert sorted(summary.tracked) == sorted(dataset.names) and summary.frames == 16
+    for name in dataset.names:
+        assert (tmp_path / "one" / f"{name}.txt").read_text() == (tmp_path / "two" / f"{name}.txt").read_text()
+
+
+def test_torchrun_ranks_take_strided_shards(dataset, tmp_path, monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "1")
+    summary = run_tracker(ShiftTracker(), dataset, tmp_path / "r", progress=False)
+    assert summary.tracked == dataset.names[1::2]
+    monkeypatch.setenv("RANK", "0")
+    assert run_tracker(ShiftTracker(), dataset, tmp_path / "r", progress=False).tracked == dataset.names[0::2]
+    monkeypatch.setenv("RANK", "2")
+    with pytest.raises(ValueError, match="RANK=2 is not in range"):
+        run_tracker(ShiftTracker(), dataset, tmp_path / "r", progress=False)
+
+
+def test_unreadable_frame_is_skipped_or_raised(dataset, tmp_path):
+    (dataset["Bulb_1"].frames.paths[2]).write_bytes(b"broken")
+    summary = run_tracker(ShiftTracker(), dataset, tmp_path / "s", on_error="skip", progress=False)
+    assert "Bulb_1" not in summary.tracked and summary.skipped[0].name == "Bulb_1"
+    assert "cannot decode frame" in summary.skipped[0].reason and "skipped Bulb_1" in str(summary)
+    assert not (tmp_path / "s" / "Bulb_1.txt").exists()
+    with pytest.raises(Exception, match="cannot decode frame"):
+        run_tracker(ShiftTracker(), dataset, tmp_path / "s", progress=False)
+
+
+def test_tracker_returning_garbage_is_a_clear_error(dataset, tmp_path):
+    class Broken(ShiftTracker):
+        def track(self, image):
+            return "lost"
+
+    class ArrayBox(ShiftTracker):
+        def track(self, image):
+            box, score = super().track(image)
+            return np.array(box), score
+
+    with pytest.raises(TypeError, match=r"must return \(\(x, y, w, h\), score\)"):
+        run_tracker(Broken(), dataset, tmp_path / "b", progress=False)
+    assert run_tracker(ArrayBox(), dataset, tmp_path / "a", progress=False).frames == 16
+    with pytest.raises(TypeError, match="needs a tracker"):
+        run_tracker(42, dataset, tmp_path / "b", progress=False)
