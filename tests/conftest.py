@@ -7,7 +7,8 @@ import torch
 
 from tests.tiny_models import TinySide, TinyTracker, tiny_adapter
 
-torch.set_num_threads(2)
+# Test models are tiny: intra-op threads only add synchronisation (and thrash on a busy machine).
+torch.set_num_threads(1)
 
 
 @pytest.fixture

@@ -444,10 +444,10 @@ class FusedModel(nn.Module):
         return self.net
 
     def online_tracker(self, **params: Any) -> Any:
-        """The binding's online tracker running on this fused network."""
+        """The binding's online tracker running on this fused network, in eval mode (fused results reused)."""
         if self.binding is None or self.binding.tracker_factory is None:
             raise RuntimeError("this network's binding has no online tracker; attach with tracker=NAME of one that has")
-        return self.binding.tracker_factory(self.net, **params)
+        return self.binding.tracker_factory(self.eval(), **params)
 
     def trainable_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
         """(name, parameter) of everything that would train."""

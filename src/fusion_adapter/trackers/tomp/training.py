@@ -1,0 +1,199 @@
+"""ToMP's training objective: labels, the 2-train + 1-test training forward, GIoU + LBHinge loss.
+
+The trainer stays tracker-agnostic by talking to ``binding.objective`` only through this interface::
+
+    objective.num_train_frames, objective.num_test_frames     # 2, 1: frames per sequence in a batch
+    objective.crop_size, objective.search_area_factor          # crops the sampler must cut (288 px, 5x)
+    objective.center_jitter_factor, objective.scale_jitter_factor   # {"train": ..., "test": ...}
+    loss, stats = objective(net, batch)                        # = objective.loss(objective.forward(net, batch), batch)
+
+``batch`` is a dict of tensors on the network's device:
+
+- ``"train_images"`` (num_train_frames, B, 3, S, S) and ``"test_images"`` (num_test_frames, B, 3, S, S):
+  RGB crops as floats in [0, 1] (S = crop_size); the objective applies ToMP's ImageNet normalisation.
+- ``"train_boxes"`` (num_train_frames, B, 4) and ``"test_boxes"`` (num_test_frames, B, 4): target
+  boxes x, y, w, h in crop pixels.
+
+``forward`` returns ``{"target_scores": (F_te, B, H, W), "bbox_preds": (1, F_te*B, 4, H, W)}``;
+``loss`` returns the weighted scalar loss (differentiable) and float stats
+``{"loss", "loss_giou", "loss_clf", "mean_iou"}``. ``objective.labels(boxes)`` exposes the label
+generation alone (Gaussian centre labels, ltrb regression targets, sample-region masks).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import nn
+
+from .network import normalize_images
+
+
+def gaussian_labels(boxes: torch.Tensor, feature_sz: int, stride: int, sigma: float) -> torch.Tensor:
+    """Gaussian centre labels (..., F, F) on the feature grid for boxes (..., 4) (x, y, w, h in crop pixels).
+
+    Cell k's centre lies at crop pixel ``(k + 0.5) * stride``; sigma is in feature cells.
+    """
+    cells = (torch.arange(feature_sz, dtype=boxes.dtype, device=boxes.device) + 0.5) * stride
+    cx = (boxes[..., 0] + 0.5 * boxes[..., 2]).unsqueeze(-1)
+    cy = (boxes[..., 1] + 0.5 * boxes[..., 3]).unsqueeze(-1)
+    gx = torch.exp(-0.5 * ((cells - cx) / (stride * sigma)) ** 2)
+    gy = torch.exp(-0.5 * ((cells - cy) / (stride * sigma)) ** 2)
+    return gy.unsqueeze(-1) * gx.unsqueeze(-2)
+
+
+def ltrb_targets(boxes: torch.Tensor, feature_sz: int, stride: int, crop_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Dense regression targets for boxes (..., 4): distances from every cell centre to the box's
+    left, top, right and bottom edges over the crop size (..., 4, F, F), and the mask (..., 1, F, F)
+    of cells whose centre lies inside the box (where the box loss is computed)."""
+    cells = (torch.arange(feature_sz, dtype=boxes.dtype, device=boxes.device) + 0.5) * stride
+    x1, y1 = boxes[..., 0, None, None], boxes[..., 1, None, None]
+    x2, y2 = x1 + boxes[..., 2, None, None], y1 + boxes[..., 3, None, None]
+    xs, ys = cells.view(1, -1), cells.view(-1, 1)
+    ltrb = torch.stack(torch.broadcast_tensors(xs - x1, ys - y1, x2 - xs, y2 - ys), dim=-3) / crop_size
+    inside = (ltrb.min(dim=-3, keepdim=True).values > 0).to(boxes.dtype)
+    return ltrb, inside
+
+
+def giou_loss(
+    pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None, smooth: float = 1.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalised-IoU loss of dense ltrb predictions; returns (mean loss over weighted cells, their IoUs).
+
+    ``pred``/``target``: (..., 4, H, W) ltrb distances; ``weights``: (..., 1, H, W) sample-region mask.
+    ``smooth`` is added to intersection and union as in ToMP's training (1.0); 0 gives the plain IoU.
+    """
+    if pred.shape[-3] != 4 or target.shape[-3:] != pred.shape[-3:]:
+        raise ValueError(f"pred and target must be (..., 4, H, W); got {tuple(pred.shape)} and {tuple(target.shape)}")
+    p = pred.movedim(-3, -1).reshape(-1, 4)
+    t = target.movedim(-3, -1).reshape(-1, 4)
+    target_area = (t[:, 0] + t[:, 2]) * (t[:, 1] + t[:, 3])
+    pred_area = (p[:, 0] + p[:, 2]) * (p[:, 1] + p[:, 3])
+    w_inter = torch.minimum(p[:, 0], t[:, 0]) + torch.minimum(p[:, 2], t[:, 2])
+    h_inter = torch.minimum(p[:, 1], t[:, 1]) + torch.minimum(p[:, 3], t[:, 3])
+    w_hull = torch.maximum(p[:, 0], t[:, 0]) + torch.maximum(p[:, 2], t[:, 2])
+    h_hull = torch.maximum(p[:, 1], t[:, 1]) + torch.maximum(p[:, 3], t[:, 3])
+    hull = w_hull * h_hull + 1e-7
+    inter = w_inter * h_inter
+    union = target_area + pred_area - inter
+    ious = (inter + smooth) / (union + smooth + 1e-7)
+    losses = 1.0 - (ious - (hull - union) / hull)
+    if weights is not None:
+        selected = weights.movedim(-3, -1).reshape(-1) > 0
+        if selected.any():
+            return losses[selected].mean(), ious[selected]
+    return losses.mean(), ious
+
+
+def lbhinge_loss(prediction: torch.Tensor, label: torch.Tensor, threshold: float = 0.05) -> torch.Tensor:
+    """Hinge-like MSE for score maps: below ``threshold`` the label counts as background and only
+    positive scores are penalised; elsewhere the score regresses the label."""
+    negative = (label < threshold).to(prediction.dtype)
+    positive = 1.0 - negative
+    prediction = negative * torch.relu(prediction) + positive * prediction
+    return torch.mean((prediction - positive * label) ** 2)
+
+
+_REQUIRED = ("train_images", "test_images", "train_boxes", "test_boxes")
+
+
+@dataclass
+class ToMPObjective:
+    """ToMP's training objective for a network of the given geometry (see the module docstring)."""
+
+    crop_size: int = 288
+    feature_sz: int = 18
+    stride: int = 16
+    search_area_factor: float = 5.0
+    output_sigma_factor: float = 0.25
+    num_train_frames: int = 2
+    num_test_frames: int = 1
+    center_jitter_factor: dict[str, float] = field(default_factory=lambda: {"train": 0.0, "test": 4.5})
+    scale_jitter_factor: dict[str, float] = field(default_factory=lambda: {"train": 0.0, "test": 0.5})
+    giou_weight: float = 1.0
+    clf_weight: float = 100.0
+    hinge_threshold: float = 0.05
+    giou_smooth: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.feature_sz * self.stride != self.crop_size:
+            raise ValueError(
+                f"crop_size ({self.crop_size}) must equal feature_sz * stride ({self.feature_sz} * {self.stride})"
+            )
+
+    @property
+    def sigma(self) -> float:
+        """Label standard deviation in feature cells: sigma factor over the search area, times the grid size."""
+        return self.output_sigma_factor / self.search_area_factor * self.feature_sz
+
+    def labels(self, boxes: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Labels of boxes (frames, B, 4) in crop pixels: ``label`` (frames, B, F, F), ``ltrb_target``
+        (frames, B, 4, F, F) and ``sample_region`` (frames, B, 1, F, F)."""
+        ltrb, region = ltrb_targets(boxes, self.feature_sz, self.stride, self.crop_size)
+        return {
+            "label": gaussian_labels(boxes, self.feature_sz, self.stride, self.sigma),
+            "ltrb_target": ltrb,
+            "sample_region": region,
+        }
+
+    def _check_batch(self, net: nn.Module, batch: dict[str, Any]) -> None:
+        missing = [k for k in _REQUIRED if k not in batch]
+        if missing:
+            raise KeyError(f"ToMP objective: batch lacks {missing}; it needs {list(_REQUIRED)}")
+        for key, frames in (("train_images", self.num_train_frames), ("test_images", self.num_test_frames)):
+            shape = tuple(batch[key].shape)
+            if len(shape) != 5 or shape[0] != frames or shape[2] != 3 or shape[3:] != (self.crop_size, self.crop_size):
+                raise ValueError(
+                    f"ToMP objective: {key} must be ({frames}, B, 3, {self.crop_size}, {self.crop_size}), got {shape}"
+                )
+        for key, images in (("train_boxes", "train_images"), ("test_boxes", "test_images")):
+            if tuple(batch[key].shape) != tuple(batch[images].shape[:2]) + (4,):
+                raise ValueError(f"ToMP objective: {key} must be {tuple(batch[images].shape[:2]) + (4,)}, got {tuple(batch[key].shape)}")
+        config = getattr(_tomp_module(net), "config", None)
+        if config is not None and (config.feature_sz, config.stride) != (self.feature_sz, self.stride):
+            raise ValueError(
+                f"ToMP objective for {self.feature_sz}x{self.feature_sz} features at stride {self.stride} got a network "
+                f"built for {config.feature_sz} at {config.stride}; use that network's binding objective"
+            )
+
+    def forward(self, net: nn.Module, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """The training pass: labels from the train boxes, the network on 2 train + 1 test frames."""
+        self._check_batch(net, batch)
+        train = self.labels(batch["train_boxes"])
+        target_scores, bbox_preds = net(
+            normalize_images(batch["train_images"]),
+            normalize_images(batch["test_images"]),
+            batch["train_boxes"],
+            train["label"],
+            train["ltrb_target"],
+        )
+        return {"target_scores": target_scores, "bbox_preds": bbox_preds}
+
+    def loss(self, outputs: dict[str, torch.Tensor], batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """GIoU on the test frame's in-box cells (weight 1) + LBHinge on its score map (weight 100)."""
+        test = self.labels(batch["test_boxes"])
+        bbox_preds = outputs["bbox_preds"].reshape(test["ltrb_target"].shape)
+        loss_giou, ious = giou_loss(bbox_preds, test["ltrb_target"], test["sample_region"], self.giou_smooth)
+        loss_clf = lbhinge_loss(outputs["target_scores"], test["label"], self.hinge_threshold)
+        loss = self.giou_weight * loss_giou + self.clf_weight * loss_clf
+        stats = {
+            "loss": float(loss.detach()),
+            "loss_giou": float(loss_giou.detach()),
+            "loss_clf": float(loss_clf.detach()),
+            "mean_iou": float(ious.detach().mean()) if ious.numel() else 0.0,
+        }
+        return loss, stats
+
+    def __call__(self, net: nn.Module, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        return self.loss(self.forward(net, batch), batch)
+
+
+def _tomp_module(net: nn.Module) -> nn.Module:
+    """The ToMPnet inside a wrapper (e.g. a FusedModel) or the net itself."""
+    for name in ("model", "net", "module"):
+        inner = getattr(net, name, None)
+        if isinstance(inner, nn.Module) and hasattr(inner, "head"):
+            return inner
+    return net
