@@ -31,26 +31,33 @@ def median_seconds(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def standard_encoder(adapter: fa.FeatureFusionAdapter) -> nn.TransformerEncoder:
-    """The adapter's layers as a stock post-norm nn.TransformerEncoder with the same weights."""
-    cfg = adapter.config
-    layer = nn.TransformerEncoderLayer(cfg.d_model, cfg.nhead, cfg.dim_feedforward, dropout=0.0)
-    encoder = nn.TransformerEncoder(layer, cfg.num_layers, enable_nested_tensor=False)
-    for ours, theirs in zip(adapter.encoder, encoder.layers):
-        with torch.no_grad():
-            theirs.self_attn.in_proj_weight.copy_(ours.in_proj.weight)
-            theirs.self_attn.in_proj_bias.copy_(ours.in_proj.bias)
-        theirs.self_attn.out_proj.load_state_dict(ours.out_proj.state_dict())
-        for name in ("linear1", "linear2", "norm1", "norm2"):
-            getattr(theirs, name).load_state_dict(getattr(ours, name).state_dict())
-    return encoder.eval()
+def standard_encoder(adapter: fa.FeatureFusionAdapter, batch_first: bool) -> nn.Module:
+    """The adapter's layers as stock post-norm nn.TransformerEncoderLayers with the same weights.
+
+    Seq-first is how DETR and ToMP write their encoders (nn.MultiheadAttention); batch-first lets
+    nn.TransformerEncoder take PyTorch's fused inference path.
+    """
+    layers = [layer.to_standard().eval() for layer in adapter.encoder]
+    if not batch_first:
+        return nn.Sequential(*layers)
+    fast = nn.TransformerEncoderLayer(adapter.config.d_model, adapter.config.nhead, adapter.config.dim_feedforward,
+                                      dropout=0.0, batch_first=True)
+    encoder = nn.TransformerEncoder(fast, len(layers), enable_nested_tensor=False).eval()
+    for target, source in zip(encoder.layers, layers):
+        target.load_state_dict(source.state_dict())
+    return encoder
 
 
-def straightforward_forward(adapter, encoder, main, side):
+def straightforward_forward(adapter, encoder, batch_first: bool, main, side):
+    """Three tokens per pixel through the whole stock encoder; the query token's output read afterwards."""
     b, c, h, w = main.shape
     tokens = torch.stack([main.permute(0, 2, 3, 1).reshape(-1, c), side.permute(0, 2, 3, 1).reshape(-1, c),
                           adapter.query.expand(b * h * w, -1)])
-    out = adapter.phi(encoder(tokens)[-1])
+    if batch_first:
+        read = encoder(tokens.transpose(0, 1))[:, -1]
+    else:
+        read = encoder(tokens)[-1]
+    out = adapter.phi(read)
     return adapter.out_norm(out.view(b, h, w, c).permute(0, 3, 1, 2))
 
 
@@ -62,24 +69,29 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     adapter = fa.FeatureFusionAdapter(main_dim=256, side_dims=(256,)).eval()
-    encoder = standard_encoder(adapter)
+    baselines = {"seq-first": standard_encoder(adapter, False), "batch-first": standard_encoder(adapter, True)}
     flops = adapter.flops(18, 18)
     print(f"torch {torch.__version__}, {args.threads} threads; adapter FLOPs per frame: {flops / 1e9:.3f} GFLOP")
-    print("| batch | ours ms/frame | GFLOP/s | matmul GFLOP/s | % of matmul | straightforward ms/frame | speed-up |")
-    print("|---|---|---|---|---|---|---|")
+    print("| batch | ours ms/frame | ours GFLOP/s | matmul GFLOP/s | % of matmul "
+          "| seq-first ms/frame | speed-up | batch-first (fused path) ms/frame | speed-up |")
+    print("|---|---|---|---|---|---|---|---|---|")
     with torch.inference_mode():
         for batch in (1, 3):
             main_map, side_map = torch.randn(batch, 256, 18, 18), torch.randn(batch, 256, 18, 18)
+            ours_out = adapter(main_map, [side_map])
             ours = median_seconds(lambda: adapter(main_map, [side_map]), args.repeats) / batch
-            plain = median_seconds(lambda: straightforward_forward(adapter, encoder, main_map, [side_map][0]), args.repeats) / batch
             n = round((flops * batch / 2) ** (1 / 3))
             a, b = torch.randn(n, n), torch.randn(n, n)
             matmul_rate = 2 * n**3 / median_seconds(lambda: a @ b, args.repeats)
             rate = flops / ours
-            print(f"| {batch} | {ours * 1e3:.1f} | {rate / 1e9:.1f} | {matmul_rate / 1e9:.1f} | {100 * rate / matmul_rate:.0f}% "
-                  f"| {plain * 1e3:.1f} | {plain / ours:.2f}x |")
-            torch.testing.assert_close(adapter(main_map, [side_map]), straightforward_forward(adapter, encoder, main_map, side_map),
-                                       atol=1e-4, rtol=1e-4)
+            row = f"| {batch} | {ours * 1e3:.1f} | {rate / 1e9:.0f} | {matmul_rate / 1e9:.0f} | {100 * rate / matmul_rate:.0f}% "
+            for name, encoder in baselines.items():
+                batch_first = name == "batch-first"
+                run = lambda: straightforward_forward(adapter, encoder, batch_first, main_map, side_map)  # noqa: E731
+                torch.testing.assert_close(run(), ours_out, atol=1e-4, rtol=1e-4)
+                plain = median_seconds(run, args.repeats) / batch
+                row += f"| {plain * 1e3:.1f} | {plain / ours:.2f}x "
+            print(row + "|")
 
 
 if __name__ == "__main__":

@@ -14,24 +14,12 @@ from fusion_adapter.adapter import AdapterConfig, FusionEncoderLayer
 from tests.tiny_models import tiny_adapter
 
 
-def copy_into_standard(layer: FusionEncoderLayer) -> nn.TransformerEncoderLayer:
-    d_model = layer.in_proj.in_features
-    standard = nn.TransformerEncoderLayer(d_model, layer.nhead, layer.linear1.out_features, dropout=0.0)
-    with torch.no_grad():
-        standard.self_attn.in_proj_weight.copy_(layer.in_proj.weight)
-        standard.self_attn.in_proj_bias.copy_(layer.in_proj.bias)
-    standard.self_attn.out_proj.load_state_dict(layer.out_proj.state_dict())
-    for name in ("linear1", "linear2", "norm1", "norm2"):
-        getattr(standard, name).load_state_dict(getattr(layer, name).state_dict())
-    return standard.eval()
-
-
 def straightforward(adapter: fa.FeatureFusionAdapter, main: torch.Tensor, sides: list[torch.Tensor]) -> torch.Tensor:
     """The module as a stock post-norm encoder over [main, sides, query], read at the query afterwards."""
     b, c, h, w = main.shape
     seq = torch.stack([m.permute(0, 2, 3, 1).reshape(-1, c) for m in [main, *sides]] + [adapter.query.expand(b * h * w, -1)])
     for layer in adapter.encoder:
-        seq = copy_into_standard(layer)(seq)
+        seq = layer.to_standard().eval()(seq)
     out = adapter.phi(seq[-1])
     return adapter.out_norm(out.view(b, h, w, c).permute(0, 3, 1, 2))
 
@@ -51,7 +39,7 @@ def test_encoder_layer_computes_what_the_standard_layer_computes():
     for p in layer.parameters():
         nn.init.normal_(p, std=0.2)
     tokens = torch.randn(3, 50, 32)
-    expected = copy_into_standard(layer)(tokens)
+    expected = layer.to_standard()(tokens)
     torch.testing.assert_close(layer(tokens), expected, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(layer(tokens, read_only=2), expected[2], atol=1e-5, rtol=1e-5)
 

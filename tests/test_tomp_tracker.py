@@ -115,7 +115,9 @@ def test_fused_tomp_tiny_tracks():
         plain.initialize(images[0], boxes[0])
         plain_results = [plain.track(image) for image in images[1:]]
     assert any(abs(f[1] - p[1]) > 1e-6 for f, p in zip(fused_results, plain_results))  # fusion changed the scores
+    fused.train()
     through_wrapper = fused.online_tracker()
+    assert not adapter.training  # regression: the bare net was passed and the adapter kept dropout on
     through_wrapper.initialize(images[0], boxes[0])
     assert np.isfinite(through_wrapper.track(images[1])[1])
     fused.detach()

@@ -170,6 +170,18 @@ class FusionEncoderLayer(nn.Module):
         x = self.norm2(F.dropout(self.linear2(hidden), drop, self.training).add_(x))
         return x.view(shape)
 
+    def to_standard(self) -> nn.TransformerEncoderLayer:
+        """The same layer as a stock seq-first nn.TransformerEncoderLayer (for checks and benchmarks)."""
+        d_model = self.in_proj.in_features
+        standard = nn.TransformerEncoderLayer(d_model, self.nhead, self.linear1.out_features, dropout=self.dropout)
+        with torch.no_grad():
+            standard.self_attn.in_proj_weight.copy_(self.in_proj.weight)
+            standard.self_attn.in_proj_bias.copy_(self.in_proj.bias)
+        standard.self_attn.out_proj.load_state_dict(self.out_proj.state_dict())
+        for name in ("linear1", "linear2", "norm1", "norm2"):
+            getattr(standard, name).load_state_dict(getattr(self, name).state_dict())
+        return standard.train(self.training)
+
 
 class FusionMLP(nn.Module):
     """The FFN-fusion ablation: an MLP over the concatenated tokens of one pixel."""
