@@ -1,0 +1,29 @@
+"""Synthetic TOTB-style benchmark: transparent and opaque objects rendered over procedural scenes.
+
+    from fusion_adapter.data.synthetic import render_benchmark, contact_sheet
+    render_benchmark("synth", preset="totb-mini", seed=0)
+    contact_sheet("synth", "sheet.png")
+"""
+
+from __future__ import annotations
+
+from .benchmark import render_benchmark, sequence_names, write_sequence
+from .contact import contact_sheet
+from .presets import PRESETS, SynthPreset, get_preset
+from .scene import ATTRIBUTES, OPAQUE_CLASSES, THRESHOLDS, TRANSPARENT_CLASSES, Sequence, render_sequence
+
+__all__ = [
+    "ATTRIBUTES",
+    "OPAQUE_CLASSES",
+    "PRESETS",
+    "THRESHOLDS",
+    "TRANSPARENT_CLASSES",
+    "Sequence",
+    "SynthPreset",
+    "contact_sheet",
+    "get_preset",
+    "render_benchmark",
+    "render_sequence",
+    "sequence_names",
+    "write_sequence",
+]
