@@ -21,3 +21,13 @@ def tiny_parts():
 def images():
     torch.manual_seed(1)
     return torch.rand(3, 3, 32, 32)
+
+
+@pytest.fixture(scope="session")
+def synthetic_tiny(tmp_path_factory):
+    """The 'tiny' synthetic TOTB-format benchmark, rendered once per test session (a few seconds)."""
+    from fusion_adapter.data.synthetic import render_benchmark
+
+    root = tmp_path_factory.mktemp("synthetic-tiny")
+    render_benchmark(root, preset="tiny", seed=0, classes=["Beaker", "GlassBall", "OpaqueBall"], progress=False)
+    return root

@@ -375,3 +375,14 @@ def test_compiled_networks_are_refused(tiny_parts):
     net, adapter, side = tiny_parts
     with pytest.raises(TypeError, match="attach the adapter first"):
         fa.attach(torch.compile(net), adapter, side, spec=TINY_SPEC)
+
+
+def test_side_branches_that_declare_feature_info_are_checked_at_attach(tiny_parts):
+    net, adapter, side = tiny_parts
+
+    class Info:
+        channels = 5
+
+    side.feature_info = [Info()]
+    with pytest.raises(ValueError, match=r"side_dims=\(5,\)"):
+        fa.attach(net, adapter, side, spec=TINY_SPEC)

@@ -115,3 +115,27 @@ def test_a_failed_write_leaves_the_previous_checkpoint_intact(saved, monkeypatch
 def test_extra_must_be_json(tmp_path):
     with pytest.raises(TypeError, match="JSON-serialisable"):
         fa.save_adapter(tmp_path, tiny_adapter(), losses=torch.zeros(2))
+
+
+def test_load_fused_rebuilds_network_side_and_hooks(tmp_path):
+    torch.manual_seed(0)
+    fa.register_tracker("tiny_fused_test", BINDING)
+    fa.register_side_branch("tiny_side_fused_test", TinySide)
+    try:
+        adapter = tiny_adapter().eval()
+        fa.save_adapter(tmp_path, adapter, tracker="tiny_fused_test", side="tiny_side_fused_test", side_config={"channels": 6})
+        net, side = TinyTracker(), TinySide()
+        fused = fa.load_fused(tmp_path, net=net, side=side)
+        images = torch.rand(2, 3, 32, 32)
+        with torch.no_grad():
+            out = fused(images)
+            with fused.disabled():
+                plain = net(images)
+        assert out.shape == plain.shape and not torch.equal(out, plain)
+        fused.detach()
+        rebuilt = fa.load_fused(tmp_path)
+        assert isinstance(rebuilt.net, TinyTracker) and isinstance(rebuilt.side[0], TinySide)
+        rebuilt.detach()
+    finally:
+        fa.trackers.TRACKERS.unregister("tiny_fused_test")
+        fa.side_branches.unregister("tiny_side_fused_test")

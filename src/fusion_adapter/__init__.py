@@ -17,7 +17,7 @@ __version__ = "0.1.0"
 from . import trackers  # noqa: E402
 from .adapter import AdapterConfig, FeatureFusionAdapter  # noqa: E402
 from .attach import FusedModel, attach  # noqa: E402
-from .checkpoint import AdapterInfo, load_adapter, save_adapter  # noqa: E402
+from .checkpoint import AdapterInfo, load_adapter, load_fused, save_adapter  # noqa: E402
 from .registry import SIDE_BRANCHES as side_branches  # noqa: E402
 from .registry import TrackerBinding, register_side_branch, register_tracker  # noqa: E402
 from .spec import HookSpec  # noqa: E402
@@ -38,6 +38,7 @@ __all__ = [
     "__version__",
     "attach",
     "load_adapter",
+    "load_fused",
     "register_side_branch",
     "register_tracker",
     "save_adapter",

@@ -121,6 +121,14 @@ def _resolve_module(net: nn.Module, path: str, role: str) -> nn.Module:
         ) from None
 
 
+def _declared_side_channels(branches: list[nn.Module]) -> tuple[int, ...] | None:
+    """Channels of every side stream from the branches' timm-style ``feature_info``, if all declare it."""
+    infos = [getattr(branch, "feature_info", None) for branch in branches]
+    if any(info is None for info in infos):
+        return None
+    return tuple(int(item.channels) for info in infos for item in info)
+
+
 def _as_side_list(side: nn.Module | Sequence[nn.Module]) -> list[nn.Module]:
     branches = [side] if isinstance(side, nn.Module) else list(side)
     if not branches or not all(isinstance(b, nn.Module) for b in branches):
@@ -501,6 +509,12 @@ def attach(
         raise ValueError(
             f"this adapter was trained for tracker {recorded.tracker!r} but is being attached to {tracker_name!r}; "
             "load the adapter made for this tracker"
+        )
+    declared = _declared_side_channels(branches)
+    if declared is not None and declared != adapter.config.side_dims:
+        raise ValueError(
+            f"the side branches declare outputs with channels {declared} (their feature_info) but the adapter "
+            f"expects side_dims={adapter.config.side_dims}; build the adapter with side_dims={declared}"
         )
     if cache_size < 1:
         raise ValueError("cache_size must be at least 1")

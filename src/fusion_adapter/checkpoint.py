@@ -15,7 +15,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from safetensors import SafetensorError
@@ -26,6 +26,9 @@ from . import __version__
 from .adapter import AdapterConfig, FeatureFusionAdapter
 from .registry import TrackerBinding, resolve_binding
 from .spec import HookSpec
+
+if TYPE_CHECKING:
+    from .attach import FusedModel
 
 FORMAT_NAME = "fusion-adapter"
 FORMAT_VERSION = 1
@@ -177,6 +180,38 @@ def load_adapter(
         raise ValueError(f"{directory} holds an adapter for tracker {info.tracker!r}, not {tracker!r}")
     adapter.checkpoint_info = info
     return adapter, info
+
+
+def load_fused(
+    directory: str | os.PathLike,
+    *,
+    net: torch.nn.Module | None = None,
+    side: torch.nn.Module | list[torch.nn.Module] | None = None,
+    **network_kwargs: Any,
+) -> "FusedModel":
+    """Rebuild a whole fused tracker from an adapter directory: network, side branch, adapter, hooks.
+
+    The network comes from the recorded tracker binding (``network_kwargs``, e.g. ``checkpoint=`` or
+    ``pretrained=True``, go to its builder) unless ``net`` is given; the side branch is recreated from
+    its recorded registry name and config unless ``side`` is given.
+    """
+    from .attach import attach
+    from .registry import SIDE_BRANCHES, TRACKERS
+
+    adapter, info = load_adapter(directory)
+    if net is None:
+        if info.tracker is None:
+            raise ValueError(f"{directory} records no tracker binding; pass net= (and attach with its HookSpec)")
+        net = TRACKERS.create(info.tracker, **network_kwargs)
+    if side is None:
+        if info.side is None:
+            raise ValueError(f"{directory} records no side branch; pass side= (the module the adapter was trained with)")
+        side = SIDE_BRANCHES.create(info.side, **info.side_config)
+    if info.tracker is not None:
+        return attach(net, adapter, side, tracker=info.tracker)
+    if info.hook_spec is None:
+        raise ValueError(f"{directory} records neither a tracker nor a hook spec; attach it yourself with fa.attach")
+    return attach(net, adapter, side, spec=info.hook_spec)
 
 
 def _compare_keys(expected: dict[str, torch.Tensor], found: dict[str, torch.Tensor]) -> tuple[list[str], list[str]]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 HELP = "score result folders on a benchmark: SUC/PRE/NPRE table, attribute table, plots"
@@ -17,14 +18,44 @@ def _result_set(text: str) -> tuple[str, Path]:
     return name, Path(folder)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
+def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options that name a benchmark: shared by ``eval`` and ``track``."""
     from ..data.readers import DATASETS
-    from .metrics import CONVENTIONS
 
     parser.add_argument("--dataset-root", required=True, type=Path, help="benchmark folder (or video/image folder)")
     parser.add_argument("--dataset", default="totb", choices=DATASETS, help="dataset layout (default: totb)")
     parser.add_argument("--split", help="named split: totem-train, totem-test, videos:1-10, ... (default: all)")
     parser.add_argument("--subset", help="GOT-10k subset folder: train, val or test")
+    parser.add_argument("--on-error", default="raise", choices=("raise", "skip"), help="bad sequences: stop or skip")
+
+
+def _usage_error(message: str) -> None:
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def load_dataset_from_args(args: argparse.Namespace):  # -> Dataset
+    """The dataset the options of :func:`add_dataset_arguments` name; SystemExit(2) with a message on misuse."""
+    from ..data.readers import load_dataset
+
+    options: dict[str, object] = {"on_error": args.on_error}
+    if args.dataset in ("totb", "lasot", "got10k"):
+        options["split"] = args.split
+    elif args.split:
+        _usage_error(f"--split applies to totb, lasot and got10k, not {args.dataset}")
+    if args.subset:
+        if args.dataset != "got10k":
+            _usage_error("--subset is for GOT-10k (train, val or test)")
+        options["subset"] = args.subset
+    dataset = load_dataset(args.dataset, args.dataset_root, **options)
+    print(dataset.summary())
+    return dataset
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from .metrics import CONVENTIONS
+
+    add_dataset_arguments(parser)
     parser.add_argument(
         "--results", required=True, nargs="+", type=_result_set, metavar="NAME=DIR",
         help="result folders of <sequence>.txt files; NAME defaults to the folder name",
@@ -33,12 +64,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--convention", default="pytracking", choices=CONVENTIONS, help="metric convention")
     parser.add_argument("--exclude-invalid-frames", action="store_true", help="pytracking: leave invalid frames out")
     parser.add_argument("--skip-missing", action="store_true", help="score only sequences every result set has")
-    parser.add_argument("--on-error", default="raise", choices=("raise", "skip"), help="bad sequences: stop or skip")
     parser.add_argument("--per-sequence", action="store_true", help="also print every sequence's scores")
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..data.readers import load_dataset
     from .report import attribute_table, sequence_table, summary_table, write_report
     from .results import evaluate
 
@@ -46,19 +75,7 @@ def run(args: argparse.Namespace) -> int:
     if len(set(names)) != len(names):
         print(f"error: result set names must differ, got {names}; write NAME=DIR to name them")
         return 2
-    options: dict[str, object] = {"on_error": args.on_error}
-    if args.dataset in ("totb", "lasot", "got10k"):
-        options["split"] = args.split
-    elif args.split:
-        print(f"error: --split applies to totb, lasot and got10k, not {args.dataset}")
-        return 2
-    if args.subset:
-        if args.dataset != "got10k":
-            print("error: --subset is for GOT-10k (train, val or test)")
-            return 2
-        options["subset"] = args.subset
-    dataset = load_dataset(args.dataset, args.dataset_root, **options)
-    print(dataset.summary())
+    dataset = load_dataset_from_args(args)
     evaluation = evaluate(
         dataset,
         dict(args.results),

@@ -1,0 +1,51 @@
+"""``fusion-adapter track``: run a plain or fused tracker over a benchmark and write its results."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .cli import add_dataset_arguments, load_dataset_from_args
+
+HELP = "run a registered tracker, plain or with a trained adapter, over a benchmark (resumable)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_dataset_arguments(parser)
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--tracker", help="registered tracker binding to run as it is (see fusion-adapter list)")
+    which.add_argument("--adapter", type=Path, help="adapter directory: runs its recorded tracker fused with it")
+    weights = parser.add_mutually_exclusive_group()
+    weights.add_argument("--checkpoint", type=Path, help="tracker network weights (pytracking .pth.tar or safetensors)")
+    weights.add_argument("--pretrained", action="store_true", help="use the weights bundled with the package")
+    parser.add_argument("--out", required=True, type=Path, help="results folder (<sequence>.txt, <sequence>_time.txt)")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (sequences are sharded)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import fusion_adapter as fa
+
+    from .runner import run_tracker
+
+    network_kwargs: dict[str, object] = {}
+    if args.checkpoint is not None:
+        network_kwargs["checkpoint"] = args.checkpoint
+    if args.pretrained:
+        network_kwargs["pretrained"] = True
+    dataset = load_dataset_from_args(args)
+    if args.adapter is not None:
+        fused = fa.load_fused(args.adapter, **network_kwargs)
+        tracker = fused.online_tracker()
+        name = f"{fused.tracker_name} + {args.adapter}"
+    else:
+        binding = fa.trackers.get(args.tracker)
+        if binding.tracker_factory is None:
+            print(f"error: tracker {args.tracker!r} has no online tracker to run")
+            return 2
+        tracker = binding.tracker_factory(fa.trackers.create(args.tracker, **network_kwargs))
+        name = args.tracker
+    summary = run_tracker(tracker, dataset, args.out, workers=args.workers, on_error=args.on_error)
+    print(f"{name}: {summary}")
+    print(f"results in {args.out}; score them with: fusion-adapter eval --dataset-root {args.dataset_root} "
+          f"--results {args.out}")
+    return 0
