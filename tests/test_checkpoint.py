@@ -139,3 +139,10 @@ def test_load_fused_rebuilds_network_side_and_hooks(tmp_path):
     finally:
         fa.trackers.TRACKERS.unregister("tiny_fused_test")
         fa.side_branches.unregister("tiny_side_fused_test")
+
+
+def test_checkpoint_files_are_readable_by_others(saved):
+    """Regression: mkstemp's private 0600 mode leaked into every atomically written file."""
+    _, directory = saved
+    for path in directory.iterdir():
+        assert path.stat().st_mode & 0o044 == 0o044, path

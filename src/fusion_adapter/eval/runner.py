@@ -14,7 +14,6 @@ import multiprocessing
 import os
 import queue as queue_module
 import re
-import tempfile
 import time
 import traceback
 from collections.abc import Callable, Iterable
@@ -28,6 +27,7 @@ from tqdm.auto import tqdm
 
 from ..data.dataset import ON_ERROR, DatasetError, SkippedSequence
 from ..data.sequence import FrameReadError, Sequence
+from ..fileio import atomic_write_text
 from .protocol import Box, Tracker
 
 TrackerOrFactory = Tracker | Callable[[], Tracker]
@@ -69,24 +69,13 @@ def times_path(results_dir: str | Path, name: str) -> Path:
     return Path(results_dir) / f"{name}_time.txt"
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w") as stream:
-            stream.write(text)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
 def write_results(results_dir: str | Path, name: str, boxes: np.ndarray, times: Iterable[float]) -> Path:
     """Write one sequence's boxes (tab separated, truncated to int as pytracking does) and times, atomically."""
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
     rows = np.asarray(boxes, dtype=np.float64).astype(np.int64)
-    _atomic_write(times_path(results_dir, name), "".join(f"{t:f}\n" for t in times))
-    _atomic_write(results_path(results_dir, name), "".join("\t".join(str(v) for v in row) + "\n" for row in rows))
+    atomic_write_text(times_path(results_dir, name), "".join(f"{t:f}\n" for t in times))
+    atomic_write_text(results_path(results_dir, name), "".join("\t".join(str(v) for v in row) + "\n" for row in rows))
     return results_path(results_dir, name)
 
 

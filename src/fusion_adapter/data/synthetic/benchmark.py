@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ...fileio import atomic_write_text
 from .presets import SynthPreset, get_preset
 from .scene import ATTRIBUTES, TRANSPARENT_CLASSES, Sequence, render_sequence
 
@@ -73,9 +74,7 @@ def _entry_from_files(folder: Path, class_name: str, root: Path) -> dict[str, An
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(data, indent=1) + "\n")
 
 
 def _render_one(preset: SynthPreset, seed: int, class_name: str, index: int, root: Path) -> dict[str, Any]:
