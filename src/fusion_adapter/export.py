@@ -1,0 +1,320 @@
+"""ONNX export of fusion adapters and of a tracker's fused feature path, with onnxruntime parity checks.
+
+``export_onnx(adapter, path)`` writes the adapter alone: inputs ``main`` (B, C, h, w) and ``side0``,
+``side1``, ... (B, C_k, h_k, w_k), output ``fused`` (B, C, h, w), batch and spatial sizes dynamic
+(side maps are resampled to the main grid inside the graph). ``FusedFeaturePath`` bakes a network's
+backbone -> head feature module -> adapter into one explicit module that calls the modules'
+``forward`` directly, so the hooks of an attached model are never traced or exported.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import warnings
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import kornia
+import numpy as np
+import torch
+from torch import nn
+
+from .adapter import FeatureFusionAdapter
+from .registry import TrackerBinding, resolve_binding
+from .side.base import run_sides, side_dims
+from .spec import HookSpec
+
+MAIN_INPUT = "main"
+IMAGES_INPUT = "images"
+OUTPUT_NAME = "fused"
+DEFAULT_ATOL = 1e-4
+
+
+def side_input_names(count: int) -> list[str]:
+    """ONNX input names of the side maps: side0, side1, ..."""
+    return [f"side{k}" for k in range(count)]
+
+
+def _resample_to(side: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    return kornia.geometry.transform.resize(side, like.shape[-2:], interpolation="bilinear", align_corners=False)
+
+
+class AdapterGraph(nn.Module):
+    """The adapter with positional inputs ``(main, side0, side1, ...)``, each side resampled to main's grid.
+
+    Resampling in the graph (bilinear, as the adapter does) lets every side map keep its own dynamic size;
+    resampling to the same size is the identity.
+    """
+
+    def __init__(self, adapter: FeatureFusionAdapter) -> None:
+        super().__init__()
+        self.adapter = adapter
+
+    def forward(self, main: torch.Tensor, *sides: torch.Tensor) -> torch.Tensor:
+        """main (B, C, h, w) and side maps -> fused (B, C, h, w)."""
+        return self.adapter(main, [_resample_to(side, main) for side in sides])
+
+
+def _module(net: nn.Module, path: str, role: str) -> nn.Module:
+    try:
+        return net.get_submodule(path)
+    except AttributeError:
+        names = [name for name, _ in net.named_modules() if name][:12]
+        raise AttributeError(
+            f"{role} {path!r} is not a submodule of {type(net).__name__}; its modules include {names}"
+        ) from None
+
+
+def _entry(output: Any, key: str | int | None, what: str) -> torch.Tensor:
+    if key is None:
+        if isinstance(output, torch.Tensor):
+            return output
+        if isinstance(output, Mapping) and len(output) == 1:
+            return next(iter(output.values()))
+        choices = list(output) if isinstance(output, Mapping) else f"indices 0..{len(output) - 1}"
+        raise TypeError(f"the {what} is a {type(output).__name__}; name the entry to use (one of {choices})")
+    if isinstance(output, Mapping):
+        if key not in output:
+            raise KeyError(f"{key!r} is not in the {what}; its keys are {list(output)}")
+        return output[key]
+    if isinstance(output, (list, tuple)) and isinstance(key, int):
+        return output[key]
+    raise TypeError(f"key {key!r} was given but the {what} is a {type(output).__name__}")
+
+
+class FusedFeaturePath(nn.Module):
+    """images -> backbone -> head feature module -> adapter, as one explicit module (no hooks).
+
+    ``spec`` (a HookSpec, or a tracker name / binding) names the backbone (``image_module``) and the
+    feature module whose output is fused. ``backbone_key`` selects the backbone output entry the feature
+    module takes (needed when the backbone returns several layers). With ``sides`` (torch side branches)
+    the module takes only images; without, it takes ``(images, side0, side1, ...)`` so that side features
+    from elsewhere (an ONNX side model) can be fed in.
+    """
+
+    def __init__(
+        self,
+        network: nn.Module,
+        adapter: FeatureFusionAdapter,
+        spec: HookSpec | str | TrackerBinding,
+        *,
+        sides: nn.Module | Sequence[nn.Module] | None = None,
+        backbone_key: str | int | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(spec, HookSpec):
+            spec = resolve_binding(spec).hook_spec
+        self.spec = spec
+        self.backbone = _module(network, spec.image_module, "HookSpec.image_module")
+        same = spec.feature_module == spec.image_module
+        self.feature_module = None if same else _module(network, spec.feature_module, "HookSpec.feature_module")
+        self.backbone_key = backbone_key
+        self.adapter = adapter
+        branches = [] if sides is None else ([sides] if isinstance(sides, nn.Module) else list(sides))
+        if branches and side_dims(branches) != adapter.config.side_dims:
+            raise ValueError(
+                f"the side branches give channels {side_dims(branches)} but the adapter expects "
+                f"{adapter.config.side_dims}; pass the branches the adapter was trained with"
+            )
+        self.sides = nn.ModuleList(branches)
+
+    @classmethod
+    def from_fused(cls, fused: nn.Module, *, backbone_key: str | int | None = None) -> "FusedFeaturePath":
+        """The fused path of an attached model (``fa.attach``'s FusedModel): its net, adapter, sides, spec."""
+        for name in ("net", "adapter", "side", "spec"):
+            if not hasattr(fused, name):
+                raise TypeError(f"from_fused takes the FusedModel returned by fa.attach, got {type(fused).__name__}")
+        return cls(fused.net, fused.adapter, fused.spec, sides=list(fused.side), backbone_key=backbone_key)
+
+    @property
+    def num_side_inputs(self) -> int:
+        """Side maps the forward takes after the images (0 when the side branches are inside)."""
+        return 0 if len(self.sides) else len(self.adapter.config.side_dims)
+
+    def main_features(self, images: torch.Tensor) -> torch.Tensor:
+        """The unfused features the tracker's head would see (hooks bypassed)."""
+        backbone_out = self.backbone.forward(images)
+        if self.feature_module is None:
+            return _entry(backbone_out, self.spec.feature_key, f"output of {self.spec.image_module!r}")
+        head_in = _entry(backbone_out, self.backbone_key, f"output of {self.spec.image_module!r} (set backbone_key)")
+        return _entry(self.feature_module.forward(head_in), self.spec.feature_key, f"output of {self.spec.feature_module!r}")
+
+    def forward(self, images: torch.Tensor, *side_features: torch.Tensor) -> torch.Tensor:
+        """Tracker images (B, 3, H, W) (and side maps, when the branches are not inside) -> fused features."""
+        if len(side_features) != self.num_side_inputs:
+            raise ValueError(
+                f"FusedFeaturePath takes images and {self.num_side_inputs} side map(s), got {len(side_features)}"
+            )
+        main = self.main_features(images)
+        sides = run_sides(list(self.sides), images) if len(self.sides) else list(side_features)
+        return self.adapter(main, [_resample_to(side, main) for side in sides])
+
+
+def _example_inputs(
+    module: nn.Module, shapes: Sequence[Sequence[int]], seed: int = 0
+) -> tuple[torch.Tensor, ...]:
+    generator = torch.Generator().manual_seed(seed)
+    reference = next((p for p in module.parameters()), None)
+    device = reference.device if reference is not None else torch.device("cpu")
+    return tuple(torch.randn(*shape, generator=generator).to(device) for shape in shapes)
+
+
+@contextlib.contextmanager
+def _eval_mode(module: nn.Module):
+    modes = {m: m.training for m in module.modules()}
+    module.eval()
+    try:
+        yield
+    finally:
+        for m, mode in modes.items():
+            m.training = mode
+
+
+def _export(
+    module: nn.Module,
+    inputs: tuple[torch.Tensor, ...],
+    path: Path,
+    input_names: list[str],
+    dynamic_shapes: dict[str, dict[int, Any]],
+    opset: int | None,
+    verbose: bool,
+) -> None:
+    """torch.onnx.export (torch.export-based) of ``module(first, *rest)`` with per-input dynamic axes."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sink = io.StringIO()
+    redirect = contextlib.nullcontext() if verbose else contextlib.redirect_stdout(sink)
+    # torch.export wants the shapes nested like the arguments: (first, (rest...)) for forward(first, *rest).
+    rest = tuple(dynamic_shapes[name] for name in input_names[1:])
+    structure = (dynamic_shapes[input_names[0]], rest) if rest else (dynamic_shapes[input_names[0]],)
+    exporter_log = logging.getLogger("torch.onnx")
+    level = exporter_log.level
+    with _eval_mode(module), torch.no_grad(), redirect, warnings.catch_warnings():
+        if not verbose:
+            warnings.simplefilter("ignore")
+            exporter_log.setLevel(logging.ERROR)
+        try:
+            program = torch.onnx.export(
+                module,
+                inputs,
+                input_names=input_names,
+                output_names=[OUTPUT_NAME],
+                dynamic_shapes=structure,
+                opset_version=opset,
+                dynamo=True,
+                verbose=verbose,
+            )
+        except Exception as exc:
+            raise RuntimeError(
+                f"ONNX export of {type(module).__name__} failed: {type(exc).__name__}: {exc}\n{sink.getvalue()[-2000:]}"
+            ) from exc
+        finally:
+            exporter_log.setLevel(level)
+        program.save(str(path), external_data=False)
+
+
+def export_onnx(
+    adapter: FeatureFusionAdapter,
+    path: str | Path,
+    *,
+    feature_size: tuple[int, int] = (18, 18),
+    batch: int = 2,
+    opset: int | None = None,
+    check: bool = True,
+    atol: float = DEFAULT_ATOL,
+    verbose: bool = False,
+) -> Path:
+    """Write ``adapter`` as ONNX (inputs main, side0.., output fused; dynamic batch and spatial size).
+
+    ``feature_size``/``batch`` shape the example inputs the graph is traced with; ``check`` runs the
+    file in onnxruntime at two input sizes and raises if it differs from PyTorch by more than ``atol``.
+    """
+    if not isinstance(adapter, FeatureFusionAdapter):
+        raise TypeError(f"export_onnx exports a fa.FeatureFusionAdapter, got {type(adapter).__name__}")
+    path = Path(path)
+    cfg = adapter.config
+    names = [MAIN_INPUT, *side_input_names(len(cfg.side_dims))]
+    height, width = feature_size
+    graph = AdapterGraph(adapter)
+    shapes = [(batch, cfg.main_dim, height, width)] + [(batch, c, height, width) for c in cfg.side_dims]
+    inputs = _example_inputs(graph, shapes)
+    dim = torch.export.Dim
+    dynamic: dict[str, dict[int, Any]] = {
+        MAIN_INPUT: {0: dim("batch"), 2: dim("height"), 3: dim("width")},
+    }
+    for name in names[1:]:
+        dynamic[name] = {0: dynamic[MAIN_INPUT][0], 2: dim(f"{name}_height"), 3: dim(f"{name}_width")}
+    _export(graph, inputs, path, names, dynamic, opset, verbose)
+    if check:
+        other = [(batch + 1, s[1], height + 3, width + 5) for s in shapes]
+        for trial in (inputs, _example_inputs(graph, other, seed=1)):
+            check_onnx_parity(graph, path, trial, atol=atol)
+    return path
+
+
+def export_fused_path_onnx(
+    path_module: FusedFeaturePath,
+    path: str | Path,
+    *,
+    image_size: tuple[int, int] = (288, 288),
+    batch: int = 1,
+    side_shapes: Sequence[Sequence[int]] | None = None,
+    opset: int | None = None,
+    check: bool = True,
+    atol: float = DEFAULT_ATOL,
+    verbose: bool = False,
+) -> Path:
+    """Write a :class:`FusedFeaturePath` as ONNX: inputs images (+ side0..), output fused; dynamic batch.
+
+    The spatial size is fixed to ``image_size`` (tracker crops have one size). ``side_shapes`` gives the
+    (C, h, w) of each side map input when the side branches are not inside the module.
+    """
+    path = Path(path)
+    count = path_module.num_side_inputs
+    if count and (side_shapes is None or len(side_shapes) != count):
+        raise ValueError(f"this fused path takes {count} side map(s): pass side_shapes=[(C, h, w), ...] for them")
+    shapes = [(batch, 3, *image_size)] + [(batch, *shape) for shape in (side_shapes or [])]
+    names = [IMAGES_INPUT, *side_input_names(count)]
+    inputs = _example_inputs(path_module, shapes)
+    batch_dim = torch.export.Dim("batch")
+    dynamic = {name: {0: batch_dim} for name in names}
+    _export(path_module, inputs, path, names, dynamic, opset, verbose)
+    if check:
+        check_onnx_parity(path_module, path, inputs, atol=atol)
+    return path
+
+
+def onnx_session(path: str | Path, device: str = "cpu") -> Any:
+    """An onnxruntime session for ``path`` on the CPU, or on CUDA when asked for and available."""
+    import onnxruntime as ort
+
+    providers = ["CPUExecutionProvider"]
+    if device.startswith("cuda") and "CUDAExecutionProvider" in ort.get_available_providers():
+        providers.insert(0, "CUDAExecutionProvider")
+    return ort.InferenceSession(str(path), providers=providers)
+
+
+def run_onnx(session: Any, inputs: Sequence[torch.Tensor]) -> torch.Tensor:
+    """Run an exported model on torch tensors (fed to its inputs in order); returns the first output."""
+    feeds = {
+        spec.name: np.ascontiguousarray(tensor.detach().cpu().float().numpy())
+        for spec, tensor in zip(session.get_inputs(), inputs)
+    }
+    return torch.from_numpy(session.run(None, feeds)[0])
+
+
+def check_onnx_parity(
+    module: nn.Module, path: str | Path, inputs: Sequence[torch.Tensor], *, atol: float = DEFAULT_ATOL
+) -> float:
+    """Largest |onnxruntime - PyTorch| of ``module`` on ``inputs``; raises AssertionError above ``atol``."""
+    with _eval_mode(module), torch.no_grad():
+        expected = module(*inputs).cpu()
+    actual = run_onnx(onnx_session(path), inputs)
+    if actual.shape != expected.shape:
+        raise AssertionError(f"ONNX output shape {tuple(actual.shape)} != PyTorch {tuple(expected.shape)} ({path})")
+    error = float((actual - expected).abs().max())
+    if not error <= atol:
+        raise AssertionError(f"ONNX output differs from PyTorch by {error:.3g} > {atol:g} ({path})")
+    return error

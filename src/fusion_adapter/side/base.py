@@ -1,0 +1,186 @@
+"""The side-branch contract: images in the tracker's normalisation -> feature map(s) with metadata.
+
+A side branch is any ``nn.Module`` whose forward takes the tracker's images (B,3,H,W, normalised as
+the tracker normalises them; ImageNet mean/std for pytracking) and returns one feature map or a list
+of them, and whose ``feature_info`` lists a :class:`FeatureInfo` (channels, stride) per output, so an
+adapter sizes itself. :class:`SideBranch` implements the common part: it undoes the tracker's
+normalisation, applies the branch's own, optionally resizes with kornia, and keeps itself frozen.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import kornia
+import torch
+from torch import nn
+
+IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
+IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class FeatureInfo:
+    """One output of a side branch: its channel count and its stride w.r.t. the branch's input images."""
+
+    channels: int
+    stride: int
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.channels, int) or self.channels <= 0:
+            raise ValueError(f"FeatureInfo.channels must be a positive int, got {self.channels!r}")
+        if not isinstance(self.stride, int) or self.stride <= 0:
+            raise ValueError(f"FeatureInfo.stride must be a positive int, got {self.stride!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict (for adapter.json and reports)."""
+        return asdict(self)
+
+
+def _three(values: Sequence[float], what: str) -> tuple[float, float, float]:
+    values = tuple(float(v) for v in values)
+    if len(values) != 3:
+        raise ValueError(f"{what} needs three values (one per RGB channel), got {values!r}")
+    if what.endswith("std") and any(v <= 0 for v in values):
+        raise ValueError(f"{what} values must be positive, got {values!r}")
+    return values  # type: ignore[return-value]
+
+
+class SideBranch(nn.Module):
+    """Base class of built-in side branches: preprocessing, ``feature_info`` and freezing.
+
+    ``tracker_mean``/``tracker_std``: the normalisation the tracker applied to its [0, 1] RGB images
+    (undone here); ``mean``/``std``: the normalisation this branch's network expects (applied here);
+    ``input_size``: resize the images to this (H, W) with kornia before the network (None keeps the
+    tracker's size). Subclasses implement :meth:`forward_features` on the preprocessed images.
+    """
+
+    def __init__(
+        self,
+        feature_info: Sequence[FeatureInfo],
+        *,
+        tracker_mean: Sequence[float] = IMAGENET_MEAN,
+        tracker_std: Sequence[float] = IMAGENET_STD,
+        mean: Sequence[float] = IMAGENET_MEAN,
+        std: Sequence[float] = IMAGENET_STD,
+        input_size: tuple[int, int] | None = None,
+    ) -> None:
+        super().__init__()
+        infos = list(feature_info)
+        if not infos or not all(isinstance(i, FeatureInfo) for i in infos):
+            raise ValueError("a side branch declares at least one FeatureInfo(channels, stride) per output")
+        self._feature_info = infos
+        tracker_mean, tracker_std = _three(tracker_mean, "tracker_mean"), _three(tracker_std, "tracker_std")
+        mean, std = _three(mean, "mean"), _three(std, "std")
+        if input_size is not None:
+            if len(input_size) != 2 or any(int(s) <= 0 for s in input_size):
+                raise ValueError(f"input_size must be (height, width) with positive ints, got {input_size!r}")
+            input_size = (int(input_size[0]), int(input_size[1]))
+        self.input_size = input_size
+        # own = (tracker * tracker_std + tracker_mean - mean) / std, folded into one affine map.
+        scale = torch.tensor(tracker_std) / torch.tensor(std)
+        shift = (torch.tensor(tracker_mean) - torch.tensor(mean)) / torch.tensor(std)
+        self.register_buffer("_norm_scale", scale.view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("_norm_shift", shift.view(1, 3, 1, 1), persistent=False)
+        self._frozen = False
+
+    @property
+    def feature_info(self) -> list[FeatureInfo]:
+        """Channels and stride of each output, in output order."""
+        return list(self._feature_info)
+
+    @property
+    def frozen(self) -> bool:
+        """True while the branch is frozen (the default): no gradients, always in eval mode."""
+        return self._frozen
+
+    def freeze(self) -> "SideBranch":
+        """Eval mode and requires_grad=False for every parameter; ``train()`` keeps it in eval mode."""
+        self._frozen = True
+        for parameter in self.parameters():
+            parameter.requires_grad_(False)
+        super().train(False)
+        return self
+
+    def unfreeze(self) -> "SideBranch":
+        """Make the branch trainable (for training the branch itself or end-to-end fine-tuning)."""
+        self._frozen = False
+        for parameter in self.parameters():
+            parameter.requires_grad_(True)
+        return self
+
+    def train(self, mode: bool = True) -> "SideBranch":
+        """Like nn.Module.train, except that a frozen branch stays in eval mode."""
+        return super().train(mode and not self._frozen)
+
+    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+        """Tracker-normalised (B,3,H,W) images -> this branch's normalisation and input size."""
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(
+                f"{type(self).__name__} expects the tracker's images as (B, 3, H, W), got {tuple(images.shape)}"
+            )
+        x = images * self._norm_scale.to(images.dtype) + self._norm_shift.to(images.dtype)
+        if self.input_size is not None and tuple(x.shape[-2:]) != self.input_size:
+            x = kornia.geometry.transform.resize(x, self.input_size, interpolation="bilinear", antialias=True)
+        return x
+
+    def forward_features(self, x: torch.Tensor) -> torch.Tensor | list[torch.Tensor]:
+        """The network on preprocessed images; one tensor or one per ``feature_info`` entry."""
+        raise NotImplementedError
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor | list[torch.Tensor]:
+        """Feature map(s) of the tracker's images: one tensor, or a list when several are declared."""
+        return self.forward_features(self.preprocess(images))
+
+
+def feature_info_of(side: nn.Module) -> list[FeatureInfo]:
+    """The declared outputs of a side branch; accepts timm-style dicts with 'num_chs'/'reduction' too."""
+    info = getattr(side, "feature_info", None)
+    if info is None:
+        raise TypeError(
+            f"{type(side).__name__} declares no feature_info; wrap it with "
+            "fa.side_branches.create('module', module=..., channels=C, stride=S)"
+        )
+    if hasattr(info, "channels") and callable(info.channels) and hasattr(info, "reduction"):
+        return [FeatureInfo(int(c), int(r)) for c, r in zip(info.channels(), info.reduction())]
+    records = [info] if isinstance(info, (FeatureInfo, dict)) else list(info)
+    result = []
+    for record in records:
+        if isinstance(record, FeatureInfo):
+            result.append(record)
+        elif isinstance(record, dict):
+            channels = record.get("channels", record.get("num_chs"))
+            stride = record.get("stride", record.get("reduction"))
+            result.append(FeatureInfo(int(channels), int(stride), str(record.get("name", record.get("module", "")))))
+        else:
+            result.append(FeatureInfo(int(record.channels), int(record.stride), str(getattr(record, "name", ""))))
+    return result
+
+
+def side_dims(sides: nn.Module | Iterable[nn.Module]) -> tuple[int, ...]:
+    """Channels of every side token, branches in order and each branch's outputs in order.
+
+    Use it to size an adapter: ``FeatureFusionAdapter(main_dim, side_dims(sides))``.
+    """
+    modules = [sides] if isinstance(sides, nn.Module) else list(sides)
+    return tuple(info.channels for side in modules for info in feature_info_of(side))
+
+
+def run_sides(sides: nn.Module | Iterable[nn.Module], images: torch.Tensor) -> list[torch.Tensor]:
+    """Every side feature map for ``images``, flattened in the order of :func:`side_dims`."""
+    modules = [sides] if isinstance(sides, nn.Module) else list(sides)
+    features: list[torch.Tensor] = []
+    for side in modules:
+        out = side(images)
+        maps = [out] if isinstance(out, torch.Tensor) else list(out)
+        expected = len(feature_info_of(side))
+        if len(maps) != expected:
+            raise RuntimeError(
+                f"side branch {type(side).__name__} returned {len(maps)} feature maps but declares "
+                f"{expected} in feature_info; make them agree"
+            )
+        features.extend(maps)
+    return features

@@ -1,0 +1,55 @@
+"""``fusion-adapter train-side ROOT --out side.safetensors``: train a Trans2Seg branch on masks."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+HELP = "train trans2seg_tiny (or trans2seg) for transparent-object segmentation on a dataset's masks"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the command's options."""
+    from .training import CONFIGS, SideTrainConfig
+
+    defaults = SideTrainConfig()
+    parser.add_argument("root", type=Path, help="TOTB-style root: <Class>/<Sequence>/img/00001.jpg + mask/00001.png")
+    parser.add_argument("--out", type=Path, required=True, help="safetensors file to write (branch + seg_head.*)")
+    parser.add_argument("--branch", choices=sorted(CONFIGS), default=defaults.branch)
+    parser.add_argument("--size", type=int, default=defaults.size, help="square training resolution (multiple of 16)")
+    parser.add_argument("--epochs", type=int, default=defaults.epochs)
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument("--lr", type=float, default=defaults.lr)
+    parser.add_argument("--weight-decay", type=float, default=defaults.weight_decay)
+    parser.add_argument("--val-fraction", type=float, default=defaults.val_fraction, help="share of sequences held out")
+    parser.add_argument(
+        "--frames-per-sequence", type=int, default=defaults.frames_per_sequence,
+        help="frames taken evenly from each sequence (0: all)",
+    )
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--device", default=defaults.device, help="'auto' (CUDA when available), 'cpu', 'cuda', ...")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON on the last line")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the command; returns the exit status."""
+    from .training import SideTrainConfig, train_side
+
+    config = SideTrainConfig(
+        branch=args.branch,
+        size=args.size,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        weight_decay=args.weight_decay,
+        val_fraction=args.val_fraction,
+        frames_per_sequence=args.frames_per_sequence or None,
+        seed=args.seed,
+        device=args.device,
+    )
+    result = train_side(args.root, args.out, config)
+    print(f"saved {result.path} (held-out mIoU {result.miou:.4f}, {result.seconds:.1f} s)")
+    if args.json:
+        print(json.dumps(result.to_dict()))
+    return 0

@@ -1,0 +1,278 @@
+"""Train a Trans2Seg side branch for transparent-object segmentation on per-frame masks.
+
+The data are TOTB-style sequence folders with masks, as the synthetic benchmark writes them:
+``<root>/<Class>/<Class>_<N>/img/00001.jpg`` with ``mask/00001.png`` (uint8, 0 background, 255
+transparent object); the class level may be absent. Sequences, not frames, are split into training
+and held-out sets, so the reported mIoU (mean over background and object of the IoU accumulated over
+the held-out frames) measures frames of unseen sequences. A small segmentation head on the encoder
+features exists only for training; it is saved under ``seg_head.*`` and ignored when the branch loads.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import kornia
+import kornia.augmentation as K
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .base import IMAGENET_MEAN, IMAGENET_STD
+from .trans2seg import MEDIUM, TINY, Trans2SegBranch
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+CONFIGS = {"trans2seg_tiny": TINY, "trans2seg": MEDIUM}
+
+
+@dataclass(frozen=True)
+class MaskedSequence:
+    """One sequence folder's frames that have a mask, as (image path, mask path) pairs in frame order."""
+
+    name: str
+    frames: tuple[tuple[Path, Path], ...]
+
+
+def find_mask_sequences(root: str | Path) -> list[MaskedSequence]:
+    """Every folder under ``root`` with ``img/`` (or ``color/``) and ``mask/`` subfolders, sorted by path."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"dataset root {str(root)!r} is not a directory")
+    sequences = []
+    for mask_dir in sorted(root.rglob("mask")):
+        if not mask_dir.is_dir():
+            continue
+        image_dir = next((mask_dir.parent / n for n in ("img", "color") if (mask_dir.parent / n).is_dir()), None)
+        if image_dir is None:
+            continue
+        masks = {p.stem: p for p in mask_dir.iterdir() if p.suffix.lower() == ".png"}
+        frames = tuple(
+            (image, masks[image.stem])
+            for image in sorted(image_dir.iterdir())
+            if image.suffix.lower() in IMAGE_SUFFIXES and image.stem in masks
+        )
+        if frames:
+            sequences.append(MaskedSequence(str(mask_dir.parent.relative_to(root)), frames))
+    if not sequences:
+        raise FileNotFoundError(
+            f"no sequences with masks under {str(root)!r}: expected <Sequence>/img/00001.jpg with "
+            "<Sequence>/mask/00001.png (render some with `fusion-adapter synth`)"
+        )
+    return sequences
+
+
+def split_sequences(
+    sequences: list[MaskedSequence], val_fraction: float, seed: int
+) -> tuple[list[MaskedSequence], list[MaskedSequence]]:
+    """A seeded split by sequence; at least one sequence on each side."""
+    if len(sequences) < 2:
+        raise ValueError("training needs at least two sequences with masks (one is held out for mIoU)")
+    if not 0.0 < val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be between 0 and 1, got {val_fraction}")
+    order = list(sequences)
+    random.Random(seed).shuffle(order)
+    count = min(len(order) - 1, max(1, round(len(order) * val_fraction)))
+    return order[count:], order[:count]
+
+
+def _pick(frames: tuple[tuple[Path, Path], ...], limit: int | None) -> list[tuple[Path, Path]]:
+    if limit is None or len(frames) <= limit:
+        return list(frames)
+    positions = np.linspace(0, len(frames) - 1, limit).round().astype(int)
+    return [frames[i] for i in positions]
+
+
+def load_frames(
+    sequences: list[MaskedSequence], size: int, frames_per_sequence: int | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """uint8 images (N,3,S,S) RGB and masks (N,1,S,S) in {0,1}, resized to ``size`` (kornia)."""
+    images, masks = [], []
+    for sequence in sequences:
+        for image_path, mask_path in _pick(sequence.frames, frames_per_sequence):
+            bgr = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
+            mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
+            if bgr is None or mask is None:
+                raise OSError(f"cannot decode {image_path if bgr is None else mask_path}")
+            image = kornia.color.bgr_to_rgb(kornia.image.image_to_tensor(bgr, keepdim=False).float())
+            target = torch.from_numpy((mask > 127).astype(np.float32))[None, None]
+            images.append(kornia.geometry.transform.resize(image, (size, size), antialias=True).round().clamp(0, 255).byte())
+            masks.append(kornia.geometry.transform.resize(target, (size, size), interpolation="nearest").byte())
+    return torch.cat(images), torch.cat(masks)
+
+
+def tracker_normalise(images: torch.Tensor) -> torch.Tensor:
+    """uint8 RGB -> float, ImageNet-normalised, as a pytracking tracker feeds its backbone."""
+    mean = torch.tensor(IMAGENET_MEAN, device=images.device).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=images.device).view(1, 3, 1, 1)
+    return (images.float() / 255.0 - mean) / std
+
+
+class SegmentationHead(nn.Module):
+    """A training-only head: 3x3 conv-BN-ReLU then 1x1 conv to one logit, upsampled to the image size."""
+
+    def __init__(self, in_channels: int, hidden: int = 64) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(in_channels, hidden, 3, padding=1, bias=False)
+        self.bn = nn.BatchNorm2d(hidden)
+        self.pred = nn.Conv2d(hidden, 1, 1)
+
+    def forward(self, features: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        logits = self.pred(F.relu(self.bn(self.conv(features))))
+        return kornia.geometry.transform.resize(logits, size, interpolation="bilinear", align_corners=False)
+
+
+def segmentation_loss(logits: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy plus soft Dice (robust to the small object area of many frames)."""
+    bce = F.binary_cross_entropy_with_logits(logits, masks)
+    probs = logits.sigmoid()
+    dice = 1 - (2 * (probs * masks).sum((1, 2, 3)) + 1) / (probs.sum((1, 2, 3)) + masks.sum((1, 2, 3)) + 1)
+    return bce + dice.mean()
+
+
+def mean_iou(confusion: torch.Tensor) -> tuple[float, list[float]]:
+    """mIoU and per-class IoU (background, object) from a 2x2 confusion matrix [truth, prediction]."""
+    tp = confusion.diag().double()
+    union = confusion.sum(0).double() + confusion.sum(1).double() - tp
+    ious = [float(t / u) if u > 0 else float("nan") for t, u in zip(tp, union)]
+    valid = [i for i in ious if i == i]
+    return (sum(valid) / len(valid) if valid else float("nan")), ious
+
+
+@torch.no_grad()
+def evaluate(
+    branch: Trans2SegBranch, head: SegmentationHead, images: torch.Tensor, masks: torch.Tensor, batch_size: int
+) -> tuple[float, list[float]]:
+    """Held-out mIoU of branch + head (threshold 0.5 on the object probability)."""
+    branch.eval()
+    head.eval()
+    device = next(head.parameters()).device
+    confusion = torch.zeros(2, 2, dtype=torch.long)
+    for start in range(0, len(images), batch_size):
+        x = tracker_normalise(images[start : start + batch_size].to(device))
+        truth = masks[start : start + batch_size].to(device).long().flatten()
+        pred = (head(branch(x), x.shape[-2:]) > 0).long().flatten()
+        confusion += torch.bincount(truth * 2 + pred, minlength=4).view(2, 2).cpu()
+    return mean_iou(confusion)
+
+
+@dataclass
+class SideTrainConfig:
+    """Options of `fusion-adapter train-side` (defaults train trans2seg_tiny in minutes on a CPU)."""
+
+    branch: str = "trans2seg_tiny"
+    size: int = 128
+    epochs: int = 10
+    batch_size: int = 8
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    val_fraction: float = 0.2
+    frames_per_sequence: int | None = 16
+    seed: int = 0
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.branch not in CONFIGS:
+            raise ValueError(f"train-side trains one of {sorted(CONFIGS)}, got {self.branch!r}")
+        if self.size % 16 or self.size < 32:
+            raise ValueError(f"size must be a multiple of 16 (the branch's stride), at least 32; got {self.size}")
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError("epochs and batch_size must be positive")
+
+
+@dataclass
+class SideTrainResult:
+    """Held-out mIoU (and per-class IoU), data sizes, the loss per epoch and where the weights went."""
+
+    miou: float
+    iou: list[float]
+    train_frames: int
+    val_frames: int
+    train_sequences: list[str]
+    val_sequences: list[str]
+    epoch_losses: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+    path: Path | None = None
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict (printed by --json and stored in the weights' metadata)."""
+        data = asdict(self)
+        data["path"] = None if self.path is None else str(self.path)
+        return data
+
+
+def train_side(
+    root: str | Path,
+    out: str | Path,
+    config: SideTrainConfig | None = None,
+    log: Callable[[str], None] = print,
+) -> SideTrainResult:
+    """Train the branch with a segmentation head on ``root``'s masks; save safetensors to ``out``."""
+    config = config or SideTrainConfig()
+    started = time.perf_counter()
+    torch.manual_seed(config.seed)
+    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if config.device == "auto" else config.device)
+    train_seqs, val_seqs = split_sequences(find_mask_sequences(root), config.val_fraction, config.seed)
+    train_images, train_masks = load_frames(train_seqs, config.size, config.frames_per_sequence)
+    val_images, val_masks = load_frames(val_seqs, config.size, config.frames_per_sequence)
+    log(f"train-side: {len(train_images)} frames of {len(train_seqs)} sequences; held out {len(val_images)} of {len(val_seqs)}")
+
+    branch = Trans2SegBranch(CONFIGS[config.branch], frozen=False).to(device)
+    head = SegmentationHead(branch.feature_info[0].channels).to(device)
+    parameters = [*branch.parameters(), *head.parameters()]
+    optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
+    steps_per_epoch = max(1, len(train_images) // config.batch_size)
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=config.lr, total_steps=config.epochs * steps_per_epoch, pct_start=0.1
+    )
+    augment = K.AugmentationSequential(
+        K.RandomHorizontalFlip(),
+        K.RandomResizedCrop((config.size, config.size), scale=(0.5, 1.0)),
+        K.ColorJitter(0.2, 0.2, 0.2, 0.02, p=0.5),
+        data_keys=["input", "mask"],
+    )
+    generator = torch.Generator().manual_seed(config.seed)
+    losses = []
+    for epoch in range(config.epochs):
+        branch.train()
+        head.train()
+        order = torch.randperm(len(train_images), generator=generator)
+        total = 0.0
+        for step in range(steps_per_epoch):
+            index = order[step * config.batch_size : (step + 1) * config.batch_size]
+            rgb = train_images[index].to(device).float() / 255.0
+            mask = train_masks[index].to(device).float()
+            rgb, mask = augment(rgb, mask)
+            x = tracker_normalise((rgb * 255.0).clamp(0, 255))
+            loss = segmentation_loss(head(branch(x), x.shape[-2:]), (mask > 0.5).float())
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            scheduler.step()
+            total += float(loss.detach())
+        losses.append(total / steps_per_epoch)
+        log(f"epoch {epoch + 1}/{config.epochs}: loss {losses[-1]:.4f}")
+
+    miou, ious = evaluate(branch, head, val_images, val_masks, config.batch_size)
+    log(f"held-out mIoU {miou:.4f} (background {ious[0]:.4f}, transparent object {ious[1]:.4f})")
+    result = SideTrainResult(
+        miou=miou,
+        iou=ious,
+        train_frames=len(train_images),
+        val_frames=len(val_images),
+        train_sequences=[s.name for s in train_seqs],
+        val_sequences=[s.name for s in val_seqs],
+        epoch_losses=losses,
+    )
+    branch.freeze()
+    head_state = {f"seg_head.{k}": v for k, v in head.state_dict().items()}
+    result.seconds = time.perf_counter() - started
+    result.path = branch.to("cpu").save(
+        out, extra=head_state, branch=config.branch, train_config=asdict(config), result=result.to_dict()
+    )
+    return result

@@ -1,0 +1,69 @@
+"""`fusion-adapter train-side` at tiny scale on a few frames written here (TOTB-style layout)."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from safetensors import safe_open
+
+import fusion_adapter as fa
+from fusion_adapter.cli import main
+from fusion_adapter.side.training import find_mask_sequences, mean_iou, split_sequences
+
+
+def _write_dataset(root, sequences: int = 4, frames: int = 3, size: int = 48) -> None:
+    rng = np.random.default_rng(0)
+    for s in range(sequences):
+        cls = "GlassCup" if s % 2 == 0 else "Beaker"
+        seq = root / cls / f"{cls}_{s + 1}"
+        (seq / "img").mkdir(parents=True)
+        (seq / "mask").mkdir()
+        for f in range(frames):
+            image = rng.integers(0, 255, (size, size, 3), dtype=np.uint8)
+            mask = np.zeros((size, size), np.uint8)
+            y, x = rng.integers(4, size // 2, 2)
+            mask[y : y + size // 3, x : x + size // 3] = 255
+            image[mask > 0] = image[mask > 0] // 3 + 150  # a brighter, washed-out "transparent" region
+            cv2.imwrite(str(seq / "img" / f"{f + 1:05d}.jpg"), image)
+            cv2.imwrite(str(seq / "mask" / f"{f + 1:05d}.png"), mask)
+        (seq / "groundtruth.txt").write_text("1,1,10,10\n" * frames)
+
+
+def test_finds_sequences_and_splits_by_sequence(tmp_path) -> None:
+    _write_dataset(tmp_path)
+    sequences = find_mask_sequences(tmp_path)
+    assert [s.name for s in sequences] == ["Beaker/Beaker_2", "Beaker/Beaker_4", "GlassCup/GlassCup_1", "GlassCup/GlassCup_3"]
+    assert all(len(s.frames) == 3 and s.frames[0][1].name == "00001.png" for s in sequences)
+    train, val = split_sequences(sequences, 0.25, seed=0)
+    assert len(train) == 3 and len(val) == 1 and not {s.name for s in train} & {s.name for s in val}
+    with pytest.raises(FileNotFoundError, match="no sequences with masks"):
+        find_mask_sequences(tmp_path / "GlassCup" / "GlassCup_1" / "img")
+
+
+def test_mean_iou_from_confusion() -> None:
+    import torch
+
+    miou, ious = mean_iou(torch.tensor([[6, 2], [0, 2]]))
+    assert ious == pytest.approx([0.75, 0.5]) and miou == pytest.approx(0.625)
+
+
+def test_train_side_cli_saves_a_loadable_branch(tmp_path, capsys) -> None:
+    data, out = tmp_path / "data", tmp_path / "side.safetensors"
+    _write_dataset(data)
+    code = main([
+        "train-side", str(data), "--out", str(out), "--size", "48", "--epochs", "2", "--batch-size", "4",
+        "--val-fraction", "0.25", "--json",
+    ])
+    assert code == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    result = json.loads(lines[-1])
+    assert 0.0 <= result["miou"] <= 1.0 and result["train_frames"] == 9 and result["val_frames"] == 3
+    assert any("held-out mIoU" in line for line in lines)
+    with safe_open(str(out), framework="pt") as handle:
+        keys, metadata = set(handle.keys()), handle.metadata()
+    assert any(k.startswith("seg_head.") for k in keys) and json.loads(metadata["result"])["miou"] == result["miou"]
+    side = fa.side_branches.create("trans2seg_tiny", checkpoint=out)
+    assert side.frozen and side.feature_info[0].channels == 128
