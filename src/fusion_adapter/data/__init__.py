@@ -3,6 +3,9 @@
 ds = fa.data.load_totb("TOTB", split="totem-test", on_error="skip")
 print(ds.summary())
 seq = ds["Beaker_1"]; image = seq.frame(0); box = seq.init_box
+
+Training data: ``TripletSampler`` draws 2 train + 1 test frames per sample, ``TripletDataset`` /
+``make_loader`` cut the jittered crops and augment them in batches (kornia).
 """
 
 from .dataset import (
@@ -18,6 +21,7 @@ from .dataset import (
     get_split,
     video_index,
 )
+from .processing import Augmentation, CropSettings, TripletCollate, TripletDataset, cut_region, jittered_crop_box, make_loader
 from .readers import (
     DATASETS,
     build_sequence,
@@ -33,6 +37,7 @@ from .readers import (
     parse_flags,
     read_attribute_table,
 )
+from .sampling import EpochBatchIndices, SamplingError, Triplet, TripletSampler, sample_rng, usable_frames
 from .sequence import (
     ATTRIBUTE_NAMES,
     ATTRIBUTES,
@@ -46,6 +51,19 @@ from .sequence import (
 )
 
 __all__ = [
+    "Augmentation",
+    "CropSettings",
+    "EpochBatchIndices",
+    "SamplingError",
+    "Triplet",
+    "TripletCollate",
+    "TripletDataset",
+    "TripletSampler",
+    "cut_region",
+    "jittered_crop_box",
+    "make_loader",
+    "sample_rng",
+    "usable_frames",
     "ATTRIBUTES",
     "ATTRIBUTE_NAMES",
     "DATASETS",

@@ -1,0 +1,48 @@
+"""Training fusion adapters: recipes (TOML), the two-step trainer, distributed helpers.
+
+recipe = fa.train.load_recipe("adapters/tomp_tiny-synthetic.toml", data_roots={"synthetic": "synth"})
+fused = fa.train.build_fused(recipe)
+result = fa.TwoStepTrainer(fused, recipe, out_dir="runs/tiny").fit()
+"""
+
+from .recipe import (
+    DatasetSpec,
+    DataSpec,
+    ModelSpec,
+    Recipe,
+    RecipeError,
+    StepSpec,
+    check_data_roots,
+    load_recipe,
+    paper_steps,
+    recipe_from_dict,
+)
+from .trainer import (
+    FINETUNED_FILE,
+    NonFiniteLossError,
+    TrainResult,
+    TwoStepTrainer,
+    build_datasets,
+    build_fused,
+    load_finetuned,
+)
+
+__all__ = [
+    "FINETUNED_FILE",
+    "DataSpec",
+    "DatasetSpec",
+    "ModelSpec",
+    "NonFiniteLossError",
+    "Recipe",
+    "RecipeError",
+    "StepSpec",
+    "TrainResult",
+    "TwoStepTrainer",
+    "build_datasets",
+    "build_fused",
+    "check_data_roots",
+    "load_finetuned",
+    "load_recipe",
+    "paper_steps",
+    "recipe_from_dict",
+]

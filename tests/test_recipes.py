@@ -1,0 +1,138 @@
+"""Every recipe in adapters/ loads, validates and sizes an adapter for its tracker and side branch."""
+
+from __future__ import annotations
+
+from functools import cache
+from pathlib import Path
+
+import pytest
+import tomllib
+
+import fusion_adapter as fa
+from fusion_adapter.train import RecipeError, check_data_roots, load_recipe, recipe_from_dict
+
+ADAPTERS = Path(__file__).resolve().parents[1] / "adapters"
+RECIPES = sorted(ADAPTERS.glob("*.toml"))
+
+
+@cache
+def side_channels(name: str) -> tuple[int, ...]:
+    from fusion_adapter.side import side_dims
+
+    return side_dims(fa.side_branches.create(name))
+
+
+def test_the_required_recipes_exist():
+    names = {p.stem for p in RECIPES}
+    assert {
+        "tomp50-trans2seg",
+        "tomp50-trans2seg-one-step",
+        "tomp50-trans2seg-no-query",
+        "tomp50-trans2seg-no-projection",
+        "tomp50-trans2seg-ffn",
+        "tomp_tiny-synthetic",
+    } <= names
+
+
+@pytest.mark.parametrize("path", RECIPES, ids=lambda p: p.stem)
+def test_recipe_loads_and_sizes_its_adapter(path):
+    recipe = load_recipe(path)
+    assert recipe.name == path.stem
+    assert recipe.description
+    binding = fa.trackers.get(recipe.tracker.name)
+    assert recipe.side.name in fa.side_branches.list()
+    config = recipe.adapter_config(binding.feature_dim, side_channels(recipe.side.name))
+    assert config.main_dim == binding.feature_dim
+    adapter = fa.FeatureFusionAdapter.from_config(config)
+    assert sum(p.numel() for p in adapter.parameters()) > 0
+    for dataset in recipe.data.datasets:
+        assert dataset.root is None  # data roots come from the command line
+    with pytest.raises(RecipeError, match="--data"):
+        check_data_roots(recipe)
+    assert recipe.to_dict()["name"] == recipe.name
+
+
+def test_the_paper_recipe_has_the_papers_settings():
+    recipe = load_recipe(ADAPTERS / "tomp50-trans2seg.toml")
+    assert [s.side_only for s in recipe.steps] == [True, False]
+    for step in recipe.steps:
+        assert (step.lr, step.weight_decay, step.batch_size, step.epochs, step.samples_per_epoch) == (
+            1e-4,
+            1e-4,
+            18,
+            25,
+            4000,
+        )
+    assert {d.name: d.split for d in recipe.data.datasets} == {"totb": "totem-train", "lasot": None}
+    config = recipe.adapter_config(256, (256,))
+    paper = fa.FeatureFusionAdapter.from_config(config)
+    assert abs(sum(p.numel() for p in paper.parameters()) - 5.78e6) < 0.05e6
+    assert load_recipe(ADAPTERS / "tomp50-trans2seg-no-query.toml").adapter["use_query"] is False
+    assert load_recipe(ADAPTERS / "tomp50-trans2seg-no-projection.toml").adapter["projection"] == "none"
+    assert load_recipe(ADAPTERS / "tomp50-trans2seg-ffn.toml").adapter["fusion"] == "ffn"
+    assert [s.side_only for s in load_recipe(ADAPTERS / "tomp50-trans2seg-one-step.toml").steps] == [False]
+
+
+def base_recipe() -> dict:
+    return tomllib.loads((ADAPTERS / "tomp_tiny-synthetic.toml").read_text())
+
+
+def test_unknown_keys_are_named_with_the_valid_ones():
+    data = base_recipe()
+    data["steps"][0]["learning_rate"] = 1e-3
+    with pytest.raises(RecipeError, match=r"steps\[0\]\.learning_rate.*valid keys.*\blr\b"):
+        recipe_from_dict(data)
+    data = base_recipe()
+    data["adapter"]["d_modle"] = 32
+    with pytest.raises(RecipeError, match=r"adapter\.d_modle \(did you mean 'd_model'\?\)"):
+        recipe_from_dict(data)
+    data = base_recipe()
+    data["sead"] = 1
+    with pytest.raises(RecipeError, match="did you mean 'seed'"):
+        recipe_from_dict(data)
+
+
+def test_wrong_types_and_values_are_refused():
+    data = base_recipe()
+    data["steps"][0]["epochs"] = "two"
+    with pytest.raises(RecipeError, match="must be an integer"):
+        recipe_from_dict(data)
+    data = base_recipe()
+    data["steps"][1]["scheduler"] = "linear"
+    with pytest.raises(RecipeError, match="choose one of"):
+        recipe_from_dict(data)
+    data = base_recipe()
+    data["data"]["datasets"][0]["kind"] = "otb"
+    with pytest.raises(RecipeError, match="kind='otb' is unknown"):
+        recipe_from_dict(data)
+    data = base_recipe()
+    del data["tracker"]
+    with pytest.raises(RecipeError, match="tracker is required"):
+        recipe_from_dict(data)
+
+
+def test_data_roots_come_from_the_command_line(tmp_path):
+    recipe = recipe_from_dict(base_recipe(), {"synthetic": str(tmp_path)})
+    assert recipe.data.datasets[0].root == str(tmp_path)
+    check_data_roots(recipe)
+    with pytest.raises(RecipeError, match="match no dataset"):
+        recipe_from_dict(base_recipe(), {"totb": str(tmp_path)})
+    missing = recipe_from_dict(base_recipe(), {"synthetic": str(tmp_path / "nope")})
+    with pytest.raises(FileNotFoundError, match="does not exist; pass --data synthetic=PATH"):
+        check_data_roots(missing)
+
+
+def test_adapter_dimensions_must_fit_tracker_and_side():
+    data = base_recipe()
+    data["adapter"]["main_dim"] = 128
+    recipe = recipe_from_dict(data)
+    with pytest.raises(RecipeError, match="adapter.main_dim=128 but the tracker 'tomp_tiny' gives 64"):
+        recipe.adapter_config(64, (128,))
+    data = base_recipe()
+    data["adapter"]["side_dims"] = [256]
+    with pytest.raises(RecipeError, match="side branch 'trans2seg_tiny'"):
+        recipe_from_dict(data).adapter_config(64, (128,))
+    data = base_recipe()
+    data["adapter"]["projection"] = "none"
+    with pytest.raises(RecipeError, match="d_model == main_dim"):
+        recipe_from_dict(data).adapter_config(32, (128,))

@@ -1,0 +1,228 @@
+"""The two-step trainer on tomp_tiny + trans2seg_tiny and the synthetic benchmark, at a few steps.
+
+Key property: a run interrupted after an epoch and resumed ends with bit-identical adapter weights.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import tomllib
+import torch
+from safetensors.torch import load_file
+
+import fusion_adapter as fa
+from fusion_adapter.train import (
+    NonFiniteLossError,
+    RecipeError,
+    TwoStepTrainer,
+    build_fused,
+    load_finetuned,
+    recipe_from_dict,
+)
+from fusion_adapter.train.state import list_checkpoints, load_checkpoint
+
+TINY_RECIPE = """
+name = "tiny-test"
+seed = 7
+[tracker]
+name = "tomp_tiny"
+[side]
+name = "trans2seg_tiny"
+[adapter]
+d_model = 32
+num_layers = 1
+nhead = 4
+dim_feedforward = 64
+projection_dim = 64
+[data]
+max_gap = 4
+num_workers = 0
+[[data.datasets]]
+name = "synthetic"
+kind = "totb"
+split = "totem-train"
+[augment]
+blur = 0.2
+[[steps]]
+name = "side-only"
+side_only = true
+epochs = 1
+samples_per_epoch = 4
+batch_size = 2
+lr = 1e-3
+[[steps]]
+name = "fused"
+epochs = 2
+samples_per_epoch = 4
+batch_size = 2
+lr = 1e-3
+"""
+
+
+def synthetic_root(base: Path) -> Path:
+    """The tiny synthetic benchmark's training classes (rendered once per test session)."""
+    from fusion_adapter.data.synthetic import render_benchmark
+
+    root = base / "synthetic-train"
+    render_benchmark(root, preset="tiny", seed=0, classes=["Beaker", "GlassBall", "WubbleBubble"], progress=False)
+    return root
+
+
+def tiny_recipe(root: Path, **top: object):
+    data = tomllib.loads(TINY_RECIPE)
+    data.update(top)
+    return recipe_from_dict(data, {"synthetic": str(root)})
+
+
+class Scripted:
+    """The binding's objective, with an interruption, a NaN loss or a tampered frozen tensor at call N."""
+
+    def __init__(
+        self, objective, *, interrupt_at: int = 0, nan_at: int = 0, tamper_at: int = 0, poison_at: int = 0
+    ) -> None:
+        self.objective, self.calls = objective, 0
+        self.interrupt_at, self.nan_at, self.tamper_at, self.poison_at = interrupt_at, nan_at, tamper_at, poison_at
+
+    def __getattr__(self, name: str):
+        return getattr(self.__dict__["objective"], name)
+
+    def __call__(self, net, batch):
+        self.calls += 1
+        if self.calls == self.interrupt_at:
+            raise KeyboardInterrupt
+        if self.calls == self.tamper_at:
+            net.net.feature_extractor.bn1.running_mean.add_(1.0)
+        if self.calls == self.poison_at:
+            with torch.no_grad():
+                next(net.adapter.parameters()).fill_(float("nan"))
+        loss, stats = self.objective(net, batch)
+        if self.calls == self.nan_at:
+            loss = loss * float("nan")
+        return loss, stats
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory) -> Path:
+    return synthetic_root(tmp_path_factory.getbasetemp())
+
+
+def train(recipe, out: Path, resume: bool = False, **scripted):
+    fused = build_fused(recipe)
+    objective = Scripted(fused.binding.objective, **scripted) if scripted else None
+    return TwoStepTrainer(fused, recipe, out_dir=out, objective=objective, progress=False).fit(resume=resume)
+
+
+def steps_logged(out: Path) -> list[int]:
+    lines = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    return [entry["step"] for entry in lines if "event" not in entry]
+
+
+def test_interrupted_and_resumed_run_matches_an_uninterrupted_one(root, tmp_path):
+    assert fa.TwoStepTrainer is TwoStepTrainer
+    recipe = tiny_recipe(root)
+    straight = train(recipe, tmp_path / "straight")
+    assert (straight.epochs, straight.steps) == (3, 6)
+    with pytest.raises(KeyboardInterrupt):
+        train(recipe, tmp_path / "resumed", interrupt_at=5)  # first batch of epoch 3 (step 2, second epoch)
+    assert [e for e, _ in list_checkpoints(tmp_path / "resumed" / "checkpoints")] == [1, 2]
+    resumed = train(recipe, tmp_path / "resumed", resume=True)
+    assert resumed.steps == 6
+    a = load_file(tmp_path / "straight" / "adapter" / "adapter.safetensors")
+    b = load_file(tmp_path / "resumed" / "adapter" / "adapter.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert resumed.final_losses == straight.final_losses
+    assert steps_logged(tmp_path / "resumed") == [1, 2, 3, 4, 5, 6]
+
+    adapter, info = fa.load_adapter(tmp_path / "resumed" / "adapter")
+    assert info.tracker == "tomp_tiny" and info.side == "trans2seg_tiny"
+    assert info.extra["recipe"] == recipe.to_dict()
+    assert set(info.extra["final_losses"]) >= {"loss", "loss_giou", "loss_clf"}
+    assert adapter.side_only is False
+    log = (tmp_path / "resumed" / "train.log").read_text()
+    assert "frozen tensors before training" in log and "(unchanged)" in log
+    state = load_checkpoint(list_checkpoints(tmp_path / "resumed" / "checkpoints")[-1][1])
+    assert {"optimizer", "scheduler", "rng", "sampler", "step", "epoch"} <= set(state)
+    assert len([k for k in state["optimizer"]["state"]]) == len(list(adapter.parameters()))
+
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(recipe, tmp_path / "straight")
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        train(recipe, tmp_path / "empty", resume=True)
+    with pytest.raises(RecipeError, match="different recipe.*seed"):
+        train(tiny_recipe(root, seed=8), tmp_path / "resumed", resume=True)
+
+
+def test_nan_loss_stops_naming_the_batch_and_keeps_the_last_good_checkpoint(root, tmp_path):
+    recipe = tiny_recipe(root)
+    with pytest.raises(NonFiniteLossError, match=r"epoch 2, batch 0 \(step 3\) with samples \[\w+_1 frames") as caught:
+        train(recipe, tmp_path / "run", nan_at=3)
+    assert caught.value.checkpoint == tmp_path / "run" / "checkpoints" / "epoch-0001.pt"
+    assert [e for e, _ in list_checkpoints(tmp_path / "run" / "checkpoints")] == [1]
+    assert not (tmp_path / "run" / "adapter").exists()
+    last = json.loads((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()[-1])
+    assert last["event"] == "stopped" and last["step"] == 3
+    with pytest.raises(NonFiniteLossError, match=r"fused output .* NaN.*epoch 1, batch 1 \(step 2\).*none \(no epoch"):
+        train(recipe, tmp_path / "poisoned", poison_at=2)
+
+
+def test_a_changed_frozen_tensor_fails_the_run(root, tmp_path):
+    recipe = tiny_recipe(root, steps=[{"name": "fused", "epochs": 1, "samples_per_epoch": 2, "batch_size": 2}])
+    with pytest.raises(RuntimeError, match=r"frozen tensors changed.*net\.feature_extractor\.bn1\.running_mean"):
+        train(recipe, tmp_path / "run", tamper_at=1)
+
+
+def test_finetune_step_trains_named_tracker_parts_only(root, tmp_path):
+    steps = [
+        {
+            "name": "end-to-end",
+            "epochs": 1,
+            "samples_per_epoch": 4,
+            "batch_size": 2,
+            "lr": 1e-3,
+            "finetune": ["head.classifier"],
+            "finetune_lr": 1e-2,
+        }
+    ]
+    recipe = tiny_recipe(root, steps=steps)
+    before = {n: p.clone() for n, p in build_fused(recipe).net.named_parameters()}
+    result = train(recipe, tmp_path / "run")
+    net = fa.trackers.create("tomp_tiny")
+    loaded = load_finetuned(net, result.adapter_dir)
+    assert loaded and all(n.startswith("head.classifier.") for n in loaded)
+    assert any(not torch.equal(dict(net.named_parameters())[n], before[n]) for n in loaded)
+    with pytest.raises(RecipeError, match="not part of the tracker network; close matches"):
+        TwoStepTrainer(
+            build_fused(tiny_recipe(root, steps=[{**steps[0], "finetune": ["head.clasifier"]}])),
+            tiny_recipe(root, steps=[{**steps[0], "finetune": ["head.clasifier"]}]),
+            out_dir=tmp_path / "x",
+        )
+
+
+def test_cli_trains_a_recipe_and_reports_bad_input(root, tmp_path, capsys):
+    from fusion_adapter.cli import main
+
+    path = tmp_path / "tiny.toml"
+    path.write_text("tensorboard = true\n" + TINY_RECIPE.replace("epochs = 2", "epochs = 1"))
+    out = tmp_path / "out"
+    assert main(["train", str(path), "--data", f"synthetic={root}", "--out", str(out), "--quiet"]) == 0
+    assert "adapter saved to" in capsys.readouterr().out
+    assert (out / "adapter" / "adapter.json").is_file() and (out / "metrics.jsonl").is_file()
+    try:
+        import torch.utils.tensorboard  # noqa: F401
+    except ImportError:
+        assert "TensorBoard but it is not installed" in (out / "train.log").read_text()
+    else:
+        assert (out / "tensorboard").is_dir()
+    assert main(["train", str(path), "--data", f"synthetic={tmp_path / 'missing'}", "--out", str(tmp_path / "o2")]) == 1
+    assert "pass --data synthetic=PATH" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text(TINY_RECIPE.replace("max_gap = 4", "max_gaps = 4"))
+    assert main(["train", str(bad), "--data", f"synthetic={root}", "--out", str(tmp_path / "o3")]) == 1
+    assert "unknown recipe key data.max_gaps (did you mean 'max_gap'?)" in capsys.readouterr().err
+    empty = tmp_path / "empty.toml"
+    empty.write_text(TINY_RECIPE.replace('split = "totem-train"', 'split = "videos:9"'))
+    assert main(["train", str(empty), "--data", f"synthetic={root}", "--out", str(tmp_path / "o4")]) == 1
+    assert "empty after its split" in capsys.readouterr().err
