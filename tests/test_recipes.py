@@ -136,3 +136,12 @@ def test_adapter_dimensions_must_fit_tracker_and_side():
     data["adapter"]["projection"] = "none"
     with pytest.raises(RecipeError, match="d_model == main_dim"):
         recipe_from_dict(data).adapter_config(32, (128,))
+
+
+def test_factory_kwargs_carry_the_checkpoint_so_adapter_json_can_rebuild_the_side():
+    """Regression: adapter.json recorded only the side options, so load_fused lost the side's weights."""
+    from fusion_adapter.train.recipe import ModelSpec
+
+    spec = ModelSpec("trans2seg_tiny", checkpoint="side.safetensors", options={"strict": False})
+    assert spec.factory_kwargs() == {"strict": False, "checkpoint": "side.safetensors"}
+    assert ModelSpec("trans2seg_tiny").factory_kwargs() == {}

@@ -15,7 +15,7 @@ from torch import nn
 import fusion_adapter as fa
 from fusion_adapter.nn import InstanceL2Norm
 from fusion_adapter.nn.position_encoding import LinearSinePositionEncoding
-from fusion_adapter.trackers.tomp import TINY_WEIGHTS, tomp_tiny
+from fusion_adapter.trackers.tomp import tomp_tiny
 from fusion_adapter.trackers.tomp.network import (
     DenseBoxRegressor,
     FilterPredictor,
@@ -131,8 +131,7 @@ def test_builder_options_and_errors():
     assert fa.trackers.create("tomp_tiny", d_model=32, nhead=2).config.d_model == 32
     with pytest.raises(TypeError, match="unknown ToMP option"):
         fa.trackers.create("tomp_tiny", d_modle=32)
-    if not TINY_WEIGHTS.exists():
-        with pytest.raises(FileNotFoundError, match="no bundled weights yet"):
-            fa.trackers.create("tomp_tiny", pretrained=True)
+    with pytest.raises(ValueError, match="not both"):
+        fa.trackers.create("tomp_tiny", pretrained=True, checkpoint="x.safetensors")
     with pytest.raises(ValueError, match="divisible"):
         fa.trackers.create("tomp_tiny", d_model=30, nhead=4)

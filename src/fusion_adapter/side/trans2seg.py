@@ -29,6 +29,7 @@ from torch import nn
 
 from ..nn.resnet import Bottleneck, ResNet
 from ..registry import register_side_branch
+from ..weights import bundled_weights
 from .base import IMAGENET_MEAN, IMAGENET_STD, FeatureInfo, SideBranch
 
 logger = logging.getLogger(__name__)
@@ -426,7 +427,17 @@ def trans2seg(
 
 @register_side_branch("trans2seg_tiny")
 def trans2seg_tiny(
-    checkpoint: str | Path | None = None, *, strict: bool = True, config: Mapping[str, Any] | None = None, **kwargs: Any
+    checkpoint: str | Path | None = None,
+    *,
+    pretrained: bool = False,
+    strict: bool = True,
+    config: Mapping[str, Any] | None = None,
+    **kwargs: Any,
 ) -> Trans2SegBranch:
-    """A small Trans2Seg of the same structure (fast on CPU; the bundled demo trains this one)."""
+    """A small Trans2Seg of the same structure (fast on CPU); ``pretrained=True`` loads the bundled weights,
+    trained on the synthetic benchmark's transparency masks (see docs/results.md)."""
+    if pretrained:
+        if checkpoint is not None:
+            raise ValueError("pass either pretrained=True or checkpoint=..., not both")
+        checkpoint = bundled_weights("trans2seg_tiny")
     return _build(TINY, checkpoint, strict, config, **kwargs)

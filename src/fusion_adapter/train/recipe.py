@@ -38,6 +38,13 @@ class ModelSpec:
     checkpoint: str | None = None
     options: dict[str, Any] = field(default_factory=dict)
 
+    def factory_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for the registry's ``create``: the options plus ``checkpoint`` when set."""
+        kwargs = dict(self.options)
+        if self.checkpoint:
+            kwargs["checkpoint"] = self.checkpoint
+        return kwargs
+
 
 @dataclass
 class DatasetSpec:

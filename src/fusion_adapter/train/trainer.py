@@ -128,12 +128,8 @@ def build_fused(recipe: Recipe, device: torch.device | str = "cpu") -> FusedMode
 
     torch.manual_seed(recipe.seed)
 
-    tracker_kwargs = dict(recipe.tracker.options)
-    if recipe.tracker.checkpoint:
-        tracker_kwargs["checkpoint"] = recipe.tracker.checkpoint
-    side_kwargs = dict(recipe.side.options)
-    if recipe.side.checkpoint:
-        side_kwargs["checkpoint"] = recipe.side.checkpoint
+    tracker_kwargs = recipe.tracker.factory_kwargs()
+    side_kwargs = recipe.side.factory_kwargs()
     binding = fa.trackers.get(recipe.tracker.name)
     net = fa.trackers.create(recipe.tracker.name, **tracker_kwargs).to(device)
     side = fa.side_branches.create(recipe.side.name, **side_kwargs).to(device)
@@ -621,7 +617,7 @@ class TwoStepTrainer:
             self.fused.adapter,
             tracker=self.recipe.tracker.name,
             side=self.recipe.side.name,
-            side_config=dict(self.recipe.side.options),
+            side_config=self.recipe.side.factory_kwargs(),
             recipe=self.recipe.to_dict(),
             final_losses=losses,
             steps=steps,

@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from pathlib import Path
 from typing import Any
 
 from safetensors.torch import load_file
 
 from ...registry import TrackerBinding, register_tracker
 from ...spec import HookSpec
+from ...weights import bundled_weights
 from ..pytracking_checkpoint import load_pytracking_state_dict, load_state_dict_strict
 from .network import ToMPConfig, ToMPnet, build_tomp
 from .tracker import ToMPTracker, ToMPTrackerParams, create_tomp_tracker
@@ -57,7 +57,6 @@ TINY_CONFIG = ToMPConfig(
     feature_sz=10,
 )
 
-TINY_WEIGHTS = Path(__file__).resolve().parents[2] / "weights" / "tomp_tiny.safetensors"
 
 HOOK_SPEC = HookSpec(image_module="feature_extractor", feature_module="head.feature_extractor")
 
@@ -112,12 +111,7 @@ def tomp_tiny(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool
     if pretrained:
         if checkpoint is not None:
             raise ValueError("pass either pretrained=True or checkpoint=..., not both")
-        if not TINY_WEIGHTS.is_file():
-            raise FileNotFoundError(
-                f"no bundled weights yet for tomp_tiny (expected {TINY_WEIGHTS}); "
-                "use pretrained=False, or pass checkpoint=PATH to weights you trained"
-            )
-        checkpoint = TINY_WEIGHTS
+        checkpoint = bundled_weights("tomp_tiny")
     return _build(TINY_CONFIG, checkpoint, overrides)
 
 
