@@ -99,25 +99,42 @@ def test_batched_images_split_later_keep_their_pairing(tiny_parts, images):
     fused.detach()
 
 
-def test_bookkeeping_is_bounded_over_a_long_sequence(tiny_parts):
-    net, adapter, side = tiny_parts
-    fused = fa.attach(net, adapter, side, spec=TINY_SPEC, cache_size=16).eval()
-    hooks = fused.hooks
+class MinimalTracker(nn.Module):
+    """The least network with ToMP's two hook points, so 10,000 frames replay in seconds."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.feature_extractor = nn.Conv2d(3, 4, 4, stride=4)
+        self.head = nn.Module()
+        self.head.feature_extractor = nn.Conv2d(4, 4, 1)
+
+
+def test_bookkeeping_is_bounded_over_a_long_sequence():
     torch.manual_seed(0)
-    initial = torch.rand(1, 3, 32, 32)
+    net = MinimalTracker()
+    adapter = tiny_adapter(main_dim=4, side_dims=(3,), d_model=8, num_layers=1, dim_feedforward=8, projection_dim=8)
+    fused = fa.attach(net, adapter, nn.Conv2d(3, 3, 4, stride=4), spec=TINY_SPEC, cache_size=16).eval()
+    hooks = fused.hooks
+    initial = torch.rand(1, 3, 8, 8)
     with torch.no_grad():
-        init_backbone = net.feature_extractor(initial)["layer3"]
+        init_backbone = net.feature_extractor(initial)
         latest = init_backbone
         for step in range(10_000):
-            frame = initial + 1e-3 * (step + 1)
-            backbone = net.feature_extractor(frame)["layer3"]
+            backbone = net.feature_extractor(initial + 1e-3 * (step + 1))
             net.head.feature_extractor(torch.cat([init_backbone, latest, backbone]))
             if step % 50 == 0:
                 latest = backbone
             assert len(hooks.side_cache) <= hooks.side_cache.capacity <= 16
             assert len(hooks.fused_cache) <= hooks.fused_cache.capacity <= 16
-        torch.testing.assert_close(net.head.feature_extractor(init_backbone), expected_fused(fused, initial))
+        torch.testing.assert_close(net.head.feature_extractor(init_backbone), expected_fused_minimal(fused, initial))
+    assert hooks.fused_computed == 10_000 + 1  # one new frame each step, plus the initial frame once
     fused.detach()
+
+
+def expected_fused_minimal(fused, images):
+    with torch.no_grad(), fused.disabled():
+        main = fused.net.head.feature_extractor(fused.net.feature_extractor(images))
+        return fused.adapter(main, [branch(images) for branch in fused.side])
 
 
 def test_eval_pays_the_adapter_once_per_new_frame_and_training_reuses_nothing(tiny_parts):

@@ -160,6 +160,7 @@ class _FusionHooks:
         self._local = threading.local()
         image_module = _resolve_module(net, spec.image_module, "image_module")
         self.feature_module = _resolve_module(net, spec.feature_module, "feature_module")
+        self._watched = [*adapter.parameters(), *self.feature_module.parameters()]
         self.handles = [
             image_module.register_forward_hook(self._on_images),
             self.feature_module.register_forward_hook(self._on_features),
@@ -244,7 +245,13 @@ class _FusionHooks:
         state = self._state_token() if reuse else b""
         keys = [digest + state for digest in digests]
         cached = [self.fused_cache.get(key) for key in keys] if reuse else [None] * len(keys)
-        todo = [i for i, c in enumerate(cached) if c is None]
+        # Without reuse every sample is computed; with it, each missing key once (a batch may repeat a frame).
+        first_of: dict[bytes, int] = {}
+        todo = []
+        for i, (key, hit) in enumerate(zip(keys, cached)):
+            if hit is None and not (reuse and key in first_of):
+                first_of.setdefault(key, len(todo))
+                todo.append(i)
         self.fused_reused += len(keys) - len(todo)
         if not todo:
             return torch.stack(cached)
@@ -275,10 +282,7 @@ class _FusionHooks:
         if len(todo) == len(keys):
             result = computed
         else:
-            pieces = list(cached)
-            for j, i in enumerate(todo):
-                pieces[i] = computed[j]
-            result = torch.stack(pieces)
+            result = torch.stack([hit if hit is not None else computed[first_of[key]] for key, hit in zip(keys, cached)])
         if reuse:
             for j, i in enumerate(todo):
                 self.fused_cache.put(keys[i], computed[j].clone())
@@ -286,8 +290,7 @@ class _FusionHooks:
 
     def _state_token(self) -> bytes:
         """Changes whenever adapter or feature-module weights change (in-place updates bump _version)."""
-        params = list(self.adapter.parameters()) + list(self.feature_module.parameters())
-        parts = [(p._version, p.data_ptr()) for p in params]
+        parts = [(p._version, p.data_ptr()) for p in self._watched]
         return repr((parts, self.adapter.side_only)).encode()
 
     def remove(self) -> None:
