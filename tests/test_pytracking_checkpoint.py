@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 import sys
 import types
 
@@ -64,7 +65,7 @@ def test_foreign_objects_load_without_pytracking(tmp_path, tiny_state, legacy):
     path = tmp_path / "tomp_tiny.pth.tar"
     _save_with_foreign_objects(path, tiny_state, legacy=legacy)
     assert "ltr" not in sys.modules
-    with pytest.raises(Exception):
+    with pytest.raises(pickle.UnpicklingError):  # plain weights-only loading refuses the foreign classes
         torch.load(path, weights_only=True)
     checkpoint = load_pytracking_checkpoint(path)
     assert "ltr" not in sys.modules  # nothing foreign was imported

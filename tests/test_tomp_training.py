@@ -8,8 +8,8 @@ import torch
 import fusion_adapter as fa
 from fusion_adapter.trackers.tomp.training import (
     ToMPObjective,
-    giou_loss,
     gaussian_labels,
+    giou_loss,
     lbhinge_loss,
     ltrb_targets,
 )

@@ -106,7 +106,7 @@ class AdapterConfig:
         return data
 
     @classmethod
-    def from_dict(cls, data: dict) -> "AdapterConfig":
+    def from_dict(cls, data: dict) -> AdapterConfig:
         """Rebuild from a saved dict; keys from a newer release are ignored with a warning."""
         version = int(data.get("version", CONFIG_VERSION))
         if version > CONFIG_VERSION:
@@ -280,7 +280,7 @@ class FeatureFusionAdapter(nn.Module):
         self.reset_parameters()
 
     @classmethod
-    def from_config(cls, config: AdapterConfig) -> "FeatureFusionAdapter":
+    def from_config(cls, config: AdapterConfig) -> FeatureFusionAdapter:
         kwargs = config.to_dict()
         kwargs.pop("version")
         return cls(**kwargs)

@@ -36,7 +36,7 @@ from .registry import TrackerBinding, resolve_binding
 from .spec import HookSpec
 
 _SAMPLED_POSITIONS = 64
-_ATTACHED: "weakref.WeakKeyDictionary[nn.Module, FusedModel]" = weakref.WeakKeyDictionary()
+_ATTACHED: weakref.WeakKeyDictionary[nn.Module, FusedModel] = weakref.WeakKeyDictionary()
 _ATTACH_LOCK = threading.Lock()
 
 
@@ -424,7 +424,7 @@ class FusedModel(nn.Module):
             )
         return output
 
-    def train(self, mode: bool = True) -> "FusedModel":
+    def train(self, mode: bool = True) -> FusedModel:
         """Train only the adapter; the network and side branches stay in eval mode (BatchNorm frozen)."""
         self.training = mode
         self.adapter.train(mode)
@@ -433,7 +433,7 @@ class FusedModel(nn.Module):
         return self
 
     @contextmanager
-    def disabled(self) -> Iterator["FusedModel"]:
+    def disabled(self) -> Iterator[FusedModel]:
         """Inside the block the network computes exactly what it did before attach (this thread only)."""
         with self.hooks.disabled():
             yield self

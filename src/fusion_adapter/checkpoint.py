@@ -172,7 +172,7 @@ def load_fused(
     net: torch.nn.Module | None = None,
     side: torch.nn.Module | list[torch.nn.Module] | None = None,
     **network_kwargs: Any,
-) -> "FusedModel":
+) -> FusedModel:
     """Rebuild a whole fused tracker from an adapter directory: network, side branch, adapter, hooks.
 
     The network comes from the recorded tracker binding (``network_kwargs``, e.g. ``checkpoint=`` or

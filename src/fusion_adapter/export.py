@@ -122,7 +122,7 @@ class FusedFeaturePath(nn.Module):
         self.sides = nn.ModuleList(branches)
 
     @classmethod
-    def from_fused(cls, fused: nn.Module, *, backbone_key: str | int | None = None) -> "FusedFeaturePath":
+    def from_fused(cls, fused: nn.Module, *, backbone_key: str | int | None = None) -> FusedFeaturePath:
         """The fused path of an attached model (``fa.attach``'s FusedModel): its net, adapter, sides, spec."""
         for name in ("net", "adapter", "side", "spec"):
             if not hasattr(fused, name):

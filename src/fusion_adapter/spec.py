@@ -31,5 +31,5 @@ class HookSpec:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "HookSpec":
+    def from_dict(cls, data: dict[str, Any]) -> HookSpec:
         return cls(data["image_module"], data["feature_module"], data.get("feature_key"))

@@ -21,7 +21,15 @@ from .dataset import (
     get_split,
     video_index,
 )
-from .processing import Augmentation, CropSettings, TripletCollate, TripletDataset, cut_region, jittered_crop_box, make_loader
+from .processing import (
+    Augmentation,
+    CropSettings,
+    TripletCollate,
+    TripletDataset,
+    cut_region,
+    jittered_crop_box,
+    make_loader,
+)
 from .readers import (
     DATASETS,
     build_sequence,

@@ -34,7 +34,7 @@ the deepest requested layer. Options on every constructor (all keyword-only):
 from __future__ import annotations
 
 from collections import OrderedDict
-from typing import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import torch
 from torch import nn
@@ -234,7 +234,7 @@ class ResNet(nn.Module):
             raise KeyError(f"layer {layer!r} has no spatial stride; choose from {tuple(self._strides)}")
         return self._strides[layer]
 
-    def forward(self, x: torch.Tensor, output_layers: Iterable[str] | None = None) -> "OrderedDict[str, torch.Tensor]":
+    def forward(self, x: torch.Tensor, output_layers: Iterable[str] | None = None) -> OrderedDict[str, torch.Tensor]:
         """Run the network up to the deepest requested layer; return ``{name: tensor}`` in request order."""
         names = self.output_layers if output_layers is None else self._check_layers(output_layers, self.num_classes)
         if x.dim() != 4 or x.shape[1] != 3:

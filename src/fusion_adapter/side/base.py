@@ -97,7 +97,7 @@ class SideBranch(nn.Module):
         """True while the branch is frozen (the default): no gradients, always in eval mode."""
         return self._frozen
 
-    def freeze(self) -> "SideBranch":
+    def freeze(self) -> SideBranch:
         """Eval mode and requires_grad=False for every parameter; ``train()`` keeps it in eval mode."""
         self._frozen = True
         for parameter in self.parameters():
@@ -105,14 +105,14 @@ class SideBranch(nn.Module):
         super().train(False)
         return self
 
-    def unfreeze(self) -> "SideBranch":
+    def unfreeze(self) -> SideBranch:
         """Make the branch trainable (for training the branch itself or end-to-end fine-tuning)."""
         self._frozen = False
         for parameter in self.parameters():
             parameter.requires_grad_(True)
         return self
 
-    def train(self, mode: bool = True) -> "SideBranch":
+    def train(self, mode: bool = True) -> SideBranch:
         """Like nn.Module.train, except that a frozen branch stays in eval mode."""
         return super().train(mode and not self._frozen)
 

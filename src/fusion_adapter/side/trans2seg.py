@@ -70,7 +70,7 @@ class Trans2SegConfig:
         return data
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "Trans2SegConfig":
+    def from_dict(cls, data: Mapping[str, Any]) -> Trans2SegConfig:
         """Build from a dict, ignoring keys this version does not know (forward compatible)."""
         known = {f.name for f in fields(cls)}
         values = {k: v for k, v in data.items() if k in known}

@@ -9,10 +9,10 @@ label never claims something the frames do not show.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
 import contextlib
+import math
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
 from typing import Any
 
 import kornia

@@ -27,7 +27,6 @@ from ...nn.normalization import InstanceL2Norm
 from ...nn.position_encoding import LinearSinePositionEncoding
 from ...nn.resnet import ResNet, resnet18, resnet50, resnet101
 
-
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -434,7 +433,7 @@ class ToMPnet(nn.Module):
             train_ltrb_target,
         )
 
-    def extract_backbone_features(self, im: torch.Tensor, layers: list[str] | None = None) -> "OrderedDict[str, torch.Tensor]":
+    def extract_backbone_features(self, im: torch.Tensor, layers: list[str] | None = None) -> OrderedDict[str, torch.Tensor]:
         """Run the backbone on normalised images (N, 3, H, W)."""
         return self.feature_extractor(im, self.output_layers if layers is None else layers)
 

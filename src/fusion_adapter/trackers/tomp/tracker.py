@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
 from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import numpy as np
 import torch
