@@ -12,6 +12,7 @@ from torch import nn
 
 from ..registry import TRACKERS, TrackerBinding
 
+
 def list(pattern: str = "*") -> builtins.list[str]:  # mirrors timm.list_models
     """Registered tracker names matching a wildcard, e.g. ``fa.trackers.list("tomp*")``."""
     return TRACKERS.list(pattern)
