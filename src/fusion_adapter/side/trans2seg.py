@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..nn.resnet import Bottleneck, ResNet
+from ..fileio import atomic_write_bytes
 from ..registry import register_side_branch
 from ..weights import bundled_weights
 from .base import IMAGENET_MEAN, IMAGENET_STD, FeatureInfo, SideBranch
@@ -236,16 +237,15 @@ class Trans2SegBranch(SideBranch):
         return self.vit(self.backbone_features(x))
 
     def save(self, path: str | Path, extra: Mapping[str, torch.Tensor] | None = None, **metadata: Any) -> Path:
-        """Write the weights (plus ``extra`` tensors, e.g. a ``seg_head.*`` head) and config as safetensors."""
-        from safetensors.torch import save_file
+        """Write the weights (plus ``extra`` tensors, e.g. a ``seg_head.*`` head) and config as safetensors, atomically."""
+        from safetensors.torch import save
 
         tensors = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
         tensors.update({k: v.detach().contiguous().cpu() for k, v in (extra or {}).items()})
         meta = {"format": WEIGHTS_FORMAT, "config": json.dumps(self.config.to_dict())}
         meta.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()})
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        save_file(tensors, str(path), metadata=meta)
+        atomic_write_bytes(path, save(tensors, metadata=meta))
         return path
 
 
