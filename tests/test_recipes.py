@@ -145,3 +145,9 @@ def test_factory_kwargs_carry_the_checkpoint_so_adapter_json_can_rebuild_the_sid
     spec = ModelSpec("trans2seg_tiny", checkpoint="side.safetensors", options={"strict": False})
     assert spec.factory_kwargs() == {"strict": False, "checkpoint": "side.safetensors"}
     assert ModelSpec("trans2seg_tiny").factory_kwargs() == {}
+
+
+def test_datasets_sharing_a_source_take_one_data_root(tmp_path):
+    recipe = recipe_from_dict(base_recipe(), {"synthetic": str(tmp_path)})
+    assert [d.root for d in recipe.data.datasets] == [str(tmp_path)] * len(recipe.data.datasets)
+    assert {d.data_key for d in recipe.data.datasets} == {"synthetic"}

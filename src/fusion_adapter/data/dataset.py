@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fnmatch
 import re
 from collections.abc import Callable, Iterator
 from collections.abc import Sequence as SequenceABC
@@ -106,19 +107,22 @@ class Dataset(SequenceABC[Sequence]):
 
 @dataclass(frozen=True)
 class Split:
-    """A named subset of a dataset: by class, or by each video's index within its class."""
+    """A named subset of a dataset: by class (names or shell patterns), by each video's index within
+    its class, or the sequences every one of ``all_of`` accepts."""
 
     name: str
     classes: frozenset[str] | None = None
     indices: frozenset[int] | None = None
+    all_of: tuple[Split, ...] = ()
 
     def accepts(self, sequence: Sequence) -> bool:
-        if self.classes is not None and sequence.class_name not in self.classes:
+        if self.classes is not None and not any(fnmatch.fnmatchcase(sequence.class_name, c) for c in self.classes):
             return False
         if self.indices is not None:
             index = video_index(sequence.name)
-            return index is not None and index in self.indices
-        return True
+            if index is None or index not in self.indices:
+                return False
+        return all(part.accepts(sequence) for part in self.all_of)
 
 
 SPLITS: dict[str, Split] = {
@@ -136,16 +140,28 @@ def video_index(name: str) -> int | None:
 
 
 def get_split(name: str) -> Split:
-    """Look a split up by name: 'totem-train', 'totem-test', or 'videos:1-10' / 'videos:1,3,11-15'.
+    """Look a split up by name: 'totem-train', 'totem-test', 'videos:1-10' / 'videos:1,3,11-15',
+    'classes:Beaker,Glass*', or several of them joined by '&' (the sequences all of them keep).
 
     'videos:...' keeps the sequences whose trailing number (the video's index within its class) is in
-    the given ranges, e.g. 'videos:1-10' for a per-video train split of TOTB and 'videos:11-15' for test.
+    the given ranges, e.g. 'videos:1-10' for a per-video train split of TOTB and 'videos:11-15' for test;
+    'classes:...' keeps the classes matching any of the comma-separated names or shell patterns.
     """
     if name in SPLITS:
         return SPLITS[name]
+    if "&" in name:
+        return Split(name, all_of=tuple(get_split(part.strip()) for part in name.split("&")))
+    if name.startswith("classes:"):
+        patterns = frozenset(p.strip() for p in name[len("classes:") :].split(",") if p.strip())
+        if not patterns:
+            raise ValueError(f"split {name!r} names no class; write e.g. 'classes:Beaker,Glass*'")
+        return Split(name, classes=patterns)
     match = _INDEX_SPLIT.match(name)
     if match is None:
-        raise ValueError(f"unknown split {name!r}; use one of {', '.join(SPLITS)} or 'videos:A-B[,C-D...]'")
+        raise ValueError(
+            f"unknown split {name!r}; use one of {', '.join(SPLITS)}, 'videos:A-B[,C-D...]', "
+            "'classes:NAME[,PATTERN...]', or several joined by '&'"
+        )
     indices: set[int] = set()
     for part in match.group(1).split(","):
         low, _, high = part.partition("-")

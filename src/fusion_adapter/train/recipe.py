@@ -48,14 +48,24 @@ class ModelSpec:
 
 @dataclass
 class DatasetSpec:
-    """One training dataset: ``kind`` names its reader, ``root`` may come from ``--data NAME=PATH``."""
+    """One training dataset: ``kind`` names its reader, ``root`` may come from ``--data SOURCE=PATH``.
+
+    ``source`` (default: ``name``) is the ``--data`` key; entries that cut different splits out of one
+    folder share it, so the folder is given once.
+    """
 
     name: str
     kind: str
     root: str | None = None
     split: str | None = None
     weight: float = 1.0
+    source: str | None = None
     options: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def data_key(self) -> str:
+        """The NAME of ``--data NAME=PATH`` that sets this dataset's root."""
+        return self.source or self.name
 
     def __post_init__(self) -> None:
         if self.kind not in DATASET_KINDS:
@@ -277,15 +287,15 @@ def recipe_from_dict(data: dict[str, Any], data_roots: dict[str, str] | None = N
     """A validated recipe from parsed TOML; ``data_roots`` (dataset name -> path) override the file's roots."""
     recipe = _build(Recipe, data, "")
     roots = dict(data_roots or {})
-    names = [d.name for d in recipe.data.datasets]
-    unknown = sorted(set(roots) - set(names))
+    keys = sorted({d.data_key for d in recipe.data.datasets})
+    unknown = sorted(set(roots) - set(keys))
     if unknown:
         raise RecipeError(
-            f"--data names {unknown} match no dataset of recipe {recipe.name!r}; its datasets are {names or 'none'}"
+            f"--data names {unknown} match no dataset of recipe {recipe.name!r}; its datasets are {keys or 'none'}"
         )
     for dataset in recipe.data.datasets:
-        if dataset.name in roots:
-            dataset.root = os.fspath(roots[dataset.name])
+        if dataset.data_key in roots:
+            dataset.root = os.fspath(roots[dataset.data_key])
     return recipe
 
 
@@ -311,11 +321,11 @@ def check_data_roots(recipe: Recipe) -> None:
             continue
         if not dataset.root:
             raise RecipeError(
-                f"dataset {dataset.name!r} ({dataset.kind}) has no root; pass --data {dataset.name}=PATH "
+                f"dataset {dataset.name!r} ({dataset.kind}) has no root; pass --data {dataset.data_key}=PATH "
                 "or set its root in the recipe"
             )
         if not Path(dataset.root).exists():
             raise FileNotFoundError(
-                f"dataset {dataset.name!r}: root {dataset.root} does not exist; pass --data {dataset.name}=PATH "
+                f"dataset {dataset.name!r}: root {dataset.root} does not exist; pass --data {dataset.data_key}=PATH "
                 "with the folder that holds it"
             )
