@@ -1,4 +1,4 @@
-"""The ``fusion-adapter`` command: demo | train | train-side | eval | track | export | synth | list.
+"""The ``fusion-adapter`` command: demo | train | train-side | pretrain-tracker | eval | track | export | synth | list.
 
 Each sub-command lives beside the code it drives, in a module with ``HELP`` (one line),
 ``add_arguments(parser)`` and ``run(args) -> int``; this file only dispatches, so a command's
@@ -16,6 +16,7 @@ COMMANDS: dict[str, str] = {
     "demo": "fusion_adapter.demo",
     "train": "fusion_adapter.train.cli",
     "train-side": "fusion_adapter.side.cli",
+    "pretrain-tracker": "fusion_adapter.trackers.tomp.pretrain_cli",
     "eval": "fusion_adapter.eval.cli",
     "track": "fusion_adapter.eval.track_cli",
     "export": "fusion_adapter.export_cli",

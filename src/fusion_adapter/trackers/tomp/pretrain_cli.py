@@ -1,0 +1,152 @@
+"""``fusion-adapter pretrain-tracker``: train a whole ToMP network (not an adapter) on tracking sequences.
+
+    fusion-adapter pretrain-tracker --data data/tomp-pretrain --render-synthetic --out runs/tomp_tiny --threads 1
+
+``--render-synthetic`` first renders the synthetic opaque training set (preset ``tomp-pretrain``) into
+the first ``--data`` folder, resuming what is there. Rerunning the command resumes from the last epoch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+HELP = "pretrain a whole ToMP tracker network (e.g. the bundled tomp_tiny) on TOTB-layout sequences"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The command's options; defaults are those of :class:`PretrainConfig` (the bundled weights' run)."""
+    from .pretrain import PretrainConfig
+
+    d = PretrainConfig()
+    parser.add_argument(
+        "--data",
+        type=Path,
+        action="append",
+        required=True,
+        metavar="DIR",
+        help="TOTB-layout benchmark folder to train on (repeat for several)",
+    )
+    parser.add_argument(
+        "--classes",
+        nargs="+",
+        default=["Opaque*"],
+        metavar="PATTERN",
+        help="class-name glob patterns to train on (default: Opaque*)",
+    )
+    parser.add_argument(
+        "--render-synthetic",
+        action="store_true",
+        help="first render the synthetic opaque training set (preset tomp-pretrain) into the first --data",
+    )
+    parser.add_argument("--render-seed", type=int, default=0, help="seed of the rendered training set (default 0)")
+    parser.add_argument("--out", type=Path, required=True, help="run folder: checkpoint, final weights and sidecar")
+    parser.add_argument(
+        "--tracker",
+        default=d.tracker,
+        help=f"tracker binding whose network trains (default {d.tracker})",
+    )
+    parser.add_argument("--epochs", type=int, default=d.epochs)
+    parser.add_argument("--samples-per-epoch", type=int, default=d.samples_per_epoch)
+    parser.add_argument("--batch-size", type=int, default=d.batch_size)
+    parser.add_argument("--lr", type=float, default=d.lr, help=f"peak AdamW learning rate (default {d.lr})")
+    parser.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    parser.add_argument("--warmup-steps", type=int, default=d.warmup_steps)
+    parser.add_argument(
+        "--final-lr-fraction",
+        type=float,
+        default=d.final_lr_fraction,
+        help="learning rate at the end of the cosine decay, as a fraction of --lr",
+    )
+    parser.add_argument("--max-gap", type=int, default=d.max_gap, help="frames a training triplet may span")
+    parser.add_argument(
+        "--giou-smooth",
+        type=float,
+        default=d.giou_smooth,
+        help="GIoU smoothing (default 0: plain GIoU; ToMP's 1.0 lets boxes collapse when training from scratch)",
+    )
+    parser.add_argument(
+        "--dropout",
+        type=float,
+        default=d.dropout,
+        help="transformer dropout while training (default 0; the weights load into the stock network either way)",
+    )
+    parser.add_argument("--seed", type=int, default=d.seed, help="initialisation, sampling and dropout seed")
+    parser.add_argument("--workers", type=int, default=d.num_workers, help="DataLoader worker processes")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
+    parser.add_argument(
+        "--stop-after",
+        type=int,
+        default=None,
+        metavar="EPOCHS",
+        help="stop after this many epochs in this call (rerun the same command to continue)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Render (optionally) and load the data, pretrain, and print where the weights went."""
+    from ...data import load_totb
+    from ...data.synthetic import render_benchmark
+    from .pretrain import PRETRAIN_PRESET, PretrainConfig, PretrainError, pretrain, select_classes
+
+    if args.render_synthetic:
+        render_benchmark(args.data[0], preset=PRETRAIN_PRESET, seed=args.render_seed, progress=not args.no_progress)
+    datasets = []
+    for root in args.data:
+        if not root.is_dir():
+            raise SystemExit(
+                f"--data {root}: no such folder; render one with --render-synthetic or give a TOTB-layout root"
+            )
+        datasets.append(select_classes(load_totb(root), args.classes, name=f"totb:{root}"))
+    try:
+        config = PretrainConfig(
+            tracker=args.tracker,
+            epochs=args.epochs,
+            samples_per_epoch=args.samples_per_epoch,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            weight_decay=args.weight_decay,
+            warmup_steps=args.warmup_steps,
+            final_lr_fraction=args.final_lr_fraction,
+            max_gap=args.max_gap,
+            giou_smooth=args.giou_smooth,
+            dropout=args.dropout,
+            seed=args.seed,
+            num_workers=args.workers,
+            threads=args.threads,
+        )
+        for dataset in datasets:
+            print(dataset.summary().splitlines()[0])
+        started = time.perf_counter()
+        result = pretrain(
+            datasets,
+            args.out,
+            config,
+            resume=not args.restart,
+            progress=not args.no_progress,
+            stop_after=args.stop_after,
+        )
+    except PretrainError as exc:
+        raise SystemExit(f"pretrain-tracker: {exc}") from None
+    if not result.complete:
+        print(f"stopped after epoch {result.info['epoch']} of {config.epochs}; rerun the same command to continue")
+        return 0
+    last = result.info["history"][-1] if result.info["history"] else {}
+    print(
+        json.dumps(
+            {
+                "weights": str(result.weights),
+                "sidecar": str(result.sidecar),
+                "epochs": result.info["epochs"],
+                "wall_seconds_total": result.info["wall_seconds"],
+                "wall_seconds_this_call": round(time.perf_counter() - started, 1),
+                "last_epoch": last,
+            },
+            indent=1,
+        )
+    )
+    return 0
