@@ -45,7 +45,7 @@ class SynthPreset:
 
 PRESETS: dict[str, SynthPreset] = {
     "tiny": SynthPreset("tiny", 96, 72, 1, 1, 6, 8, opaque_classes=("OpaqueBall", "OpaqueBox")),
-    "totb-mini": SynthPreset("totb-mini", 192, 144, 3, 1, 40, 56),
+    "totb-mini": SynthPreset("totb-mini", 192, 144, 3, 3, 40, 56),
 }
 
 

@@ -1,0 +1,29 @@
+"""The demo end to end at tiny scale: render, track, train, track fused, report, results.json."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from fusion_adapter.cli import main
+
+RECIPE = Path(__file__).parent / "data" / "demo-tiny.toml"
+
+
+def test_demo_runs_end_to_end_and_reuses_its_work(tmp_path, capsys):
+    out = tmp_path / "demo"
+    args = ["demo", "--preset", "tiny", "--recipe", str(RECIPE), "--out", str(out), "--workers", "1"]
+    assert main(args) == 0
+    numbers = json.loads((out / "results.json").read_text())
+    assert set(numbers) == {"baseline", "fused"}
+    for tracker in numbers.values():
+        assert set(tracker) == {"transparent", "opaque"}
+        for scores in tracker.values():
+            assert set(scores) == {"suc", "pre", "npre"} and all(0 <= v <= 100 for v in scores.values())
+    report = out / "report"
+    assert (report / "qualitative.png").is_file()
+    assert any((report / "transparent").glob("*.png")) and any((report / "transparent").glob("*.md"))
+    printed = capsys.readouterr().out
+    assert "transparent SUC" in printed
+    assert main(args) == 0
+    assert "reusing the adapter" in capsys.readouterr().out
