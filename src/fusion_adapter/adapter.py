@@ -330,7 +330,7 @@ class FeatureFusionAdapter(nn.Module):
         batch, _, height, width = main.shape
         num_pixels = batch * height * width
         side_tokens = [
-            proj(self._to_tokens(self._resample(side, height, width, k))) for k, (side, proj) in enumerate(zip(sides, self.side_in))
+            proj(self._to_tokens(self._resample(side, height, width))) for side, proj in zip(sides, self.side_in)
         ]
         if cfg.side_only:
             main_tokens = side_tokens[0]
@@ -359,8 +359,8 @@ class FeatureFusionAdapter(nn.Module):
         return feature_map.permute(0, 2, 3, 1).reshape(-1, feature_map.shape[1])
 
     @staticmethod
-    def _resample(side: torch.Tensor, height: int, width: int, index: int) -> torch.Tensor:
-        if side.shape[-2:] == (height, width):
+    def _resample(side: torch.Tensor, height: int, width: int) -> torch.Tensor:
+        if side.shape[-2:] == (height, width):  # export graphs resample themselves: see export.AdapterGraph
             return side
         return kornia.geometry.transform.resize(side, (height, width), interpolation="bilinear", align_corners=False)
 
