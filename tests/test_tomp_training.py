@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
 import fusion_adapter as fa
+from fusion_adapter.weights import bundled_weights
 from fusion_adapter.trackers.tomp.training import (
     ToMPObjective,
     gaussian_labels,
@@ -102,6 +105,17 @@ def test_objective_on_tomp_tiny_gives_finite_loss_and_gradients():
     assert stats["loss"] == pytest.approx(stats["loss_giou"] + 100 * stats["loss_clf"], rel=1e-5)
     loss.backward()
     assert net.head.classifier.linear.weight.grad is not None
+
+
+def test_adapter_objective_matches_how_each_trackers_weights_were_trained():
+    # pytracking trained tomp50/101 with GIoU smoothed by +1; the bundled tomp_tiny was trained with plain
+    # GIoU because +1 lets boxes collapse at crop-unit scale. The demo's adapter, trained on tomp_tiny with
+    # the smoothed loss, gained 1.6 SUC on transparent objects; with plain GIoU, 5.0 (same seed).
+    assert fa.trackers.get("tomp50").objective.giou_smooth == 1.0
+    assert fa.trackers.get("tomp101").objective.giou_smooth == 1.0
+    assert fa.trackers.get("tomp_tiny").objective.giou_smooth == 0.0
+    sidecar = json.loads(bundled_weights("tomp_tiny").with_suffix(".json").read_text())
+    assert sidecar["pretrain_config"]["giou_smooth"] == fa.trackers.get("tomp_tiny").objective.giou_smooth
 
 
 def test_objective_trains_only_the_adapter_of_a_fused_network():

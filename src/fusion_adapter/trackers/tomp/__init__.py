@@ -115,14 +115,16 @@ def tomp_tiny(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool
     return _build(TINY_CONFIG, checkpoint, overrides)
 
 
-def _binding(builder, config: ToMPConfig, description: str) -> TrackerBinding:
+def _binding(builder, config: ToMPConfig, description: str, giou_smooth: float = 1.0) -> TrackerBinding:
     return TrackerBinding(
         hook_spec=HOOK_SPEC,
         feature_dim=config.d_model,
         feature_stride=config.stride,
         build_network=builder,
         tracker_factory=create_tomp_tracker,
-        objective=ToMPObjective(crop_size=config.crop_size, feature_sz=config.feature_sz, stride=config.stride),
+        objective=ToMPObjective(
+            crop_size=config.crop_size, feature_sz=config.feature_sz, stride=config.stride, giou_smooth=giou_smooth
+        ),
         crop_size=config.crop_size,
         search_area_factor=5.0,
         description=description,
@@ -132,4 +134,8 @@ def _binding(builder, config: ToMPConfig, description: str) -> TrackerBinding:
 
 register_tracker("tomp50", _binding(tomp50, TOMP50_CONFIG, "ToMP-50 (pytracking-compatible; ResNet-50, 288 px)"))
 register_tracker("tomp101", _binding(tomp101, TOMP101_CONFIG, "ToMP-101 (pytracking-compatible; ResNet-101, 288 px)"))
-register_tracker("tomp_tiny", _binding(tomp_tiny, TINY_CONFIG, "small ToMP for tests and demos (ResNet-18/16, d 64, 160 px)"))
+# The bundled tomp_tiny weights were trained with plain GIoU (docs/results.md); an adapter on them trains the same way.
+register_tracker(
+    "tomp_tiny",
+    _binding(tomp_tiny, TINY_CONFIG, "small ToMP for tests and demos (ResNet-18/16, d 64, 160 px)", giou_smooth=0.0),
+)
