@@ -343,12 +343,14 @@ class TwoStepTrainer:
         if not resume:
             if found or (self.out_dir / "adapter").exists():
                 raise FileExistsError(
-                    f"{self.out_dir} already holds a training run; pass --resume to continue it or choose another --out"
+                    f"{self.out_dir} already holds a training run; continue it with fit(resume=True) (--resume on the "
+                    "command line) or choose another output folder"
                 )
             return None, None
         if not found:
             raise FileNotFoundError(
-                f"--resume: no checkpoint in {self.checkpoint_dir}; start without --resume (or point --out at the run)"
+                f"resume: no checkpoint in {self.checkpoint_dir}; start without resume (--resume) or point the "
+                "output folder (--out) at the run"
             )
         path = found[-1][1]
         state = load_checkpoint(path)

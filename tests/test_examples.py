@@ -1,0 +1,68 @@
+"""The examples/ scripts run as a user would run them, at tiny scale, and do what their docstrings say."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+DEMO_TINY_RECIPE = Path(__file__).parent / "data" / "demo-tiny.toml"   # sized for the "tiny" preset
+
+
+def load_example(name: str) -> ModuleType:
+    """Import examples/<name>.py by path (examples/ is not a package); registered so its dataclasses resolve."""
+    spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_attach_example_round_trips_and_leaves_the_tracker_untouched(tmp_path, capsys) -> None:
+    example = load_example("attach_pytracking_tomp")
+    report = example.main(out_dir=tmp_path)
+    assert {p.name for p in report.adapter_dir.iterdir()} == {"adapter.json", "adapter.safetensors"}
+    assert report.disabled_is_original and report.detached_is_original
+    assert report.fusion_changes_features and report.reloaded_matches_saved
+    assert "trainable params:" in capsys.readouterr().out
+
+
+def test_attach_example_cli_rejects_a_missing_checkpoint(tmp_path, capsys) -> None:
+    example = load_example("attach_pytracking_tomp")
+    with pytest.raises(SystemExit):
+        example.parse_args(["--checkpoint", str(tmp_path / "missing.pth.tar")])
+    assert "not an existing file" in capsys.readouterr().err
+
+
+def test_train_and_evaluate_example_scores_frozen_and_fused(tmp_path, synthetic_tiny, capsys) -> None:
+    example = load_example("train_and_evaluate")
+    evaluation = example.main(
+        out_dir=tmp_path, benchmark=synthetic_tiny, recipe_path=DEMO_TINY_RECIPE, eval_split="classes:GlassBall",
+        epochs=1, samples_per_epoch=2, batch_size=2, num_workers=0, progress=False,
+    )
+    assert [t.name for t in evaluation.trackers] == ["tomp_tiny", "tomp_tiny+adapter"]
+    assert all(0 <= t.overall.success_auc <= 100 for t in evaluation.trackers)
+    assert (tmp_path / "run" / "adapter" / "adapter.json").is_file()
+    assert (tmp_path / "results" / "frozen" / "GlassBall_1.txt").is_file()
+    assert (tmp_path / "results" / "fused" / "GlassBall_1.txt").is_file()
+    printed = capsys.readouterr().out
+    assert "tomp_tiny+adapter" in printed and "SUC" in printed
+
+
+def test_train_and_evaluate_example_cli_rejects_bad_sizes(capsys) -> None:
+    example = load_example("train_and_evaluate")
+    for bad in (["--epochs", "0"], ["--batch-size", "two"], ["--preset", "huge"]):
+        with pytest.raises(SystemExit):
+            example.parse_args(bad)
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_export_example_matches_pytorch_in_onnxruntime(tmp_path) -> None:
+    example = load_example("export_onnx")
+    report = example.main(out_dir=tmp_path)
+    assert report.onnx_path == tmp_path / "adapter.onnx" and report.onnx_path.stat().st_size > 0
+    assert report.max_abs_difference <= 1e-4
