@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import shutil
@@ -94,6 +95,22 @@ def test_same_seed_same_bytes_other_seed_differs(tiny: Path, tmp_path: Path) -> 
     assert reference and _hashes(again) == reference
     different = _hashes(other)
     assert set(different) != set(reference) or all(different[k] != reference[k] for k in reference if "img/" in k)
+
+
+def test_a_preset_sharing_a_stream_holds_the_first_sequences_of_the_larger_one(tmp_path: Path) -> None:
+    # tomp-pretrain-mini must be exactly the first sequences tomp_tiny was pretrained on (docs/results.md).
+    mini, full = get_preset("tomp-pretrain-mini"), get_preset("tomp-pretrain")
+    assert mini.stream == full.stream == "tomp-pretrain"
+    assert mini.opaque_sequences_per_class < full.opaque_sequences_per_class
+    small = {"width": 64, "height": 48, "min_frames": 2, "max_frames": 2}
+    two = dataclasses.replace(full, opaque_sequences_per_class=2, **small)
+    one = dataclasses.replace(mini, opaque_sequences_per_class=1, **small)
+    unrelated = dataclasses.replace(one, stream="")   # defaults to its own name: another stream
+    for preset, folder in ((two, "two"), (one, "one"), (unrelated, "unrelated")):
+        render_benchmark(tmp_path / folder, preset=preset, classes=["OpaqueBall"], workers=1, progress=False)
+    first = _hashes(tmp_path / "one")
+    assert first and first.items() <= _hashes(tmp_path / "two").items()
+    assert _hashes(tmp_path / "unrelated") != first
 
 
 def test_rerun_skips_complete_sequences_and_finishes_partial_ones(tmp_path: Path) -> None:

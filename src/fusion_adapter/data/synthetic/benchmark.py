@@ -27,7 +27,7 @@ PARTIAL = ".partial"
 
 def sequence_rng(preset: SynthPreset, seed: int, class_name: str, index: int) -> np.random.Generator:
     """The random generator of one sequence: independent of which other sequences are rendered."""
-    key = f"{preset.name}/{preset.width}x{preset.height}/{seed}/{class_name}/{index}".encode()
+    key = f"{preset.stream}/{preset.width}x{preset.height}/{seed}/{class_name}/{index}".encode()
     return np.random.default_rng(int.from_bytes(hashlib.sha256(key).digest()[:16], "little"))
 
 

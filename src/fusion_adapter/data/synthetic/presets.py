@@ -7,10 +7,19 @@ from typing import Any
 
 from .scene import OPAQUE_CLASSES, TRANSPARENT_CLASSES
 
+#: The bundled tomp_tiny's training set (docs/results.md): opaque classes only, 40 sequences each.
+TOMP_PRETRAIN = dict(width=192, height=144, sequences_per_class=0, opaque_sequences_per_class=40,
+                     min_frames=40, max_frames=56, transparent_classes=(), opaque_classes=OPAQUE_CLASSES)
+
 
 @dataclass(frozen=True)
 class SynthPreset:
-    """What a synthetic benchmark contains; the seed decides everything else."""
+    """What a synthetic benchmark contains; the seed decides everything else.
+
+    ``stream`` names the random stream that keys every sequence (default: ``name``): presets that share
+    it render the same sequence for the same class, index, frame size and seed, so a smaller preset can
+    hold exactly the first sequences of a larger one.
+    """
 
     name: str
     width: int
@@ -22,8 +31,11 @@ class SynthPreset:
     transparent_classes: tuple[str, ...] = TRANSPARENT_CLASSES
     opaque_classes: tuple[str, ...] = OPAQUE_CLASSES
     jpeg_quality: int = 90
+    stream: str = ""
 
     def __post_init__(self) -> None:
+        if not self.stream:
+            object.__setattr__(self, "stream", self.name)
         if self.width < 32 or self.height < 32:
             raise ValueError(f"preset {self.name!r}: frames must be at least 32x32, got {self.width}x{self.height}")
         if not 1 <= self.min_frames <= self.max_frames:
@@ -45,7 +57,12 @@ class SynthPreset:
 
 PRESETS: dict[str, SynthPreset] = {
     "tiny": SynthPreset("tiny", 96, 72, 1, 1, 6, 8, opaque_classes=("OpaqueBall", "OpaqueBox")),
-    "totb-mini": SynthPreset("totb-mini", 192, 144, 3, 3, 40, 56),
+    "totb-mini": SynthPreset("totb-mini", 192, 144, 3, 6, 40, 56),
+    "tomp-pretrain": SynthPreset("tomp-pretrain", **TOMP_PRETRAIN),
+    # The first 10 sequences per class of tomp-pretrain: what the demo adapter trains on as TOTEM adds LaSOT.
+    "tomp-pretrain-mini": SynthPreset(
+        "tomp-pretrain-mini", **{**TOMP_PRETRAIN, "opaque_sequences_per_class": 10}, stream="tomp-pretrain"
+    ),
 }
 
 

@@ -37,8 +37,7 @@ from tqdm import tqdm
 from ...data.dataset import Dataset
 from ...data.processing import Augmentation, CropSettings, TripletDataset, make_loader
 from ...data.sampling import TripletSampler
-from ...data.synthetic.presets import SynthPreset
-from ...data.synthetic.scene import OPAQUE_CLASSES
+from ...data.synthetic.presets import PRESETS
 from ...fileio import atomic_write_bytes, atomic_write_text
 
 CHECKPOINT = "checkpoint.safetensors"
@@ -46,17 +45,7 @@ CHECKPOINT_FORMAT = "fusion-adapter/tomp-pretrain-checkpoint/1"
 
 #: The synthetic training set of the bundled weights: opaque classes only, rendered under their own
 #: preset name so that no sequence coincides with the ``totb-mini`` sequences they are evaluated on.
-PRETRAIN_PRESET = SynthPreset(
-    "tomp-pretrain",
-    width=192,
-    height=144,
-    sequences_per_class=0,
-    opaque_sequences_per_class=40,
-    min_frames=40,
-    max_frames=56,
-    transparent_classes=(),
-    opaque_classes=OPAQUE_CLASSES,
-)
+PRETRAIN_PRESET = PRESETS["tomp-pretrain"]
 
 # Fields that may change between a run and its resumption (they do not alter the result on one thread).
 _RESUMABLE_CHANGES = frozenset({"num_workers", "threads"})
