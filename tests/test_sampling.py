@@ -95,6 +95,14 @@ def test_bad_input_is_refused_with_the_fix():
     assert sampler.epoch == 2
 
 
+def test_datasets_sharing_a_name_are_refused():
+    # Samples name their dataset; two datasets of one name once sent lookups to the wrong one.
+    first = make_dataset("totb[classes:Opaque*]", [make_sequence("OpaqueBall_1", 6)])
+    second = make_dataset("totb[classes:Opaque*]", [make_sequence("OpaqueBox_1", 6)])
+    with pytest.raises(SamplingError, match="share a name.*own name"):
+        TripletSampler([first, second])
+
+
 def test_rank_shares_of_a_batch_make_up_the_single_process_batch():
     single = list(EpochBatchIndices(10, 4, epoch=3))
     assert single == [(3, i) for i in range(8)]  # the incomplete last batch is dropped

@@ -86,6 +86,12 @@ class TripletSampler:
         self.seed = int(seed)
         self.epoch = 0
         self.names = [d.name for d in datasets]
+        repeated = sorted({n for n in self.names if self.names.count(n) > 1})
+        if repeated:
+            raise SamplingError(
+                f"datasets {repeated} share a name, so their samples could not be told apart; give each its "
+                "own name (Dataset.filter(keep, name=...); a recipe names them after its [[data.datasets]])"
+            )
         self.sequences: list[list[tuple[Sequence, np.ndarray]]] = []
         for dataset in datasets:
             kept = [(s, f) for s in dataset for f in [usable_frames(s)] if len(f)]
