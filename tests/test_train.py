@@ -226,3 +226,31 @@ def test_cli_trains_a_recipe_and_reports_bad_input(root, tmp_path, capsys):
     empty.write_text(TINY_RECIPE.replace('split = "totem-train"', 'split = "videos:9"'))
     assert main(["train", str(empty), "--data", f"synthetic={root}", "--out", str(tmp_path / "o4")]) == 1
     assert "empty after its split" in capsys.readouterr().err
+
+
+def test_anchor_weight_adds_the_cosine_distance_to_the_frozen_features(root, tmp_path):
+    step = {"name": "fused", "epochs": 1, "samples_per_epoch": 4, "batch_size": 2, "lr": 1e-3}
+    plain = tiny_recipe(root, steps=[step])
+    anchored = tiny_recipe(root, steps=[{**step, "anchor_weight": 2.0}])
+    seen: list[dict] = []
+
+    class Recorded(Scripted):
+        def __call__(self, net, batch):
+            loss, stats = super().__call__(net, batch)
+            seen.append(stats)
+            return loss, stats
+
+    fused = build_fused(anchored)
+    trainer = TwoStepTrainer(fused, anchored, out_dir=tmp_path / "anchored", progress=False,
+                             objective=Recorded(fused.binding.objective))
+    result = trainer.fit()
+    assert not fused.adapter._forward_hooks                       # the recording hook is always removed
+    assert "loss_anchor" not in seen[0]                            # the objective itself knows nothing of it
+    assert 0.0 < result.final_losses["loss_anchor"] <= 2.0         # a cosine distance
+    anchored_loss = result.final_losses
+    assert anchored_loss["loss"] == pytest.approx(
+        anchored_loss["loss_giou"] + 100 * anchored_loss["loss_clf"] + 2.0 * anchored_loss["loss_anchor"], rel=1e-4
+    )
+    assert "loss_anchor" not in train(plain, tmp_path / "plain").final_losses
+    with pytest.raises(RecipeError, match="anchor_weight must be >= 0"):
+        tiny_recipe(root, steps=[{**step, "anchor_weight": -1.0}])

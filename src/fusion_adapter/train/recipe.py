@@ -96,7 +96,9 @@ class DataSpec:
 @dataclass
 class StepSpec:
     """One training step. ``side_only`` is step 1 (side features stand in for the main ones);
-    ``finetune`` names tracker modules (dotted paths) trained end to end at ``finetune_lr``."""
+    ``finetune`` names tracker modules (dotted paths) trained end to end at ``finetune_lr``;
+    ``anchor_weight`` adds that weight times the cosine distance between the adapter's output and the
+    frozen features it replaces (0, the paper's recipe: no such term)."""
 
     name: str
     side_only: bool = False
@@ -111,6 +113,7 @@ class StepSpec:
     grad_clip: float | None = None
     finetune: list[str] = field(default_factory=list)
     finetune_lr: float = 1e-5
+    anchor_weight: float = 0.0
 
     def __post_init__(self) -> None:
         where = f"steps[{self.name!r}]"
@@ -127,6 +130,8 @@ class StepSpec:
             raise RecipeError(f"{where}.scheduler={self.scheduler!r} is unknown; choose one of {SCHEDULERS}")
         if self.grad_clip is not None and self.grad_clip <= 0:
             raise RecipeError(f"{where}.grad_clip must be > 0 (or left out), got {self.grad_clip}")
+        if not self.anchor_weight >= 0:
+            raise RecipeError(f"{where}.anchor_weight must be >= 0 (0: no anchoring), got {self.anchor_weight}")
 
 
 def paper_steps() -> list[StepSpec]:

@@ -17,18 +17,20 @@ rank 0 writes files.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
 import os
 import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from safetensors.torch import load_file as load_safetensors
 from safetensors.torch import save as save_safetensors_bytes
 from torch import nn
@@ -102,11 +104,13 @@ def build_datasets(recipe: Recipe) -> dict[str, Dataset]:
         if spec.split is not None:
             options["split"] = spec.split
         try:
-            loaded[spec.name] = load_dataset(spec.kind, spec.root, **options)
+            dataset = load_dataset(spec.kind, spec.root, **options)
         except TypeError as exc:
             raise RecipeError(
                 f"data.datasets[{spec.name!r}]: options {sorted(options)} do not fit the {spec.kind} reader ({exc})"
             ) from None
+        # Named after the recipe entry: two entries may read the same folder with the same split.
+        loaded[spec.name] = dataset.filter(lambda _: True, name=spec.name)
         if len(loaded[spec.name]) == 0:
             raise RecipeError(
                 f"dataset {spec.name!r} at {spec.root} is empty after its split {spec.split!r}; "
@@ -535,9 +539,13 @@ class TwoStepTrainer:
         inputs = {k: v.to(self.device, non_blocking=True) for k, v in batch.items() if isinstance(v, torch.Tensor)}
         problem = None
         loss, stats = None, {}
-        with torch.autocast(device_type=self.device.type, dtype=amp_dtype, enabled=amp):
+        with torch.autocast(device_type=self.device.type, dtype=amp_dtype, enabled=amp), _anchoring(
+            self.fused.adapter, step.anchor_weight
+        ) as anchor:
             try:
                 loss, stats = self.objective(self.fused, inputs)
+                if anchor.terms:
+                    loss, stats = anchor.add_to(loss, stats)
             except FloatingPointError as exc:
                 problem = str(exc)
         finite = loss is not None and bool(torch.isfinite(loss.detach()).all())
@@ -671,3 +679,32 @@ def _same(a: Any, b: Any) -> bool:
     if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
         return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
     return a == b
+
+
+class _Anchor:
+    """Cosine distances between the adapter's outputs and the frozen features they replace, per call."""
+
+    def __init__(self, weight: float) -> None:
+        self.weight = weight
+        self.terms: list[torch.Tensor] = []
+
+    def record(self, module: nn.Module, args: tuple, output: torch.Tensor) -> None:
+        main = args[0].detach().flatten(1).float()
+        self.terms.append(1.0 - F.cosine_similarity(output.flatten(1).float(), main, dim=1).mean())
+
+    def add_to(self, loss: torch.Tensor, stats: dict[str, float]) -> tuple[torch.Tensor, dict[str, float]]:
+        distance = torch.stack(self.terms).mean()
+        total = loss + self.weight * distance
+        return total, {**stats, "loss_anchor": float(distance.detach()), "loss": float(total.detach())}
+
+
+@contextlib.contextmanager
+def _anchoring(adapter: nn.Module, weight: float) -> Iterator[_Anchor]:
+    """Record the anchoring term while the objective runs (nothing at weight 0); the hook is always removed."""
+    anchor = _Anchor(weight)
+    handle = adapter.register_forward_hook(anchor.record) if weight > 0 else None
+    try:
+        yield anchor
+    finally:
+        if handle is not None:
+            handle.remove()
