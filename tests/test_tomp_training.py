@@ -8,7 +8,6 @@ import pytest
 import torch
 
 import fusion_adapter as fa
-from fusion_adapter.weights import bundled_weights
 from fusion_adapter.trackers.tomp.training import (
     ToMPObjective,
     gaussian_labels,
@@ -16,6 +15,7 @@ from fusion_adapter.trackers.tomp.training import (
     lbhinge_loss,
     ltrb_targets,
 )
+from fusion_adapter.weights import bundled_weights
 
 
 def test_gaussian_label_peaks_at_target_cell_with_tomp_sigma():
