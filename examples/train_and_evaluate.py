@@ -6,7 +6,8 @@ tracks the evaluation sequences with the frozen tracker (the fused one under ``d
 the fused tracker, and prints SUC / PRE / NPRE side by side. Run (a few minutes on a CPU):
 
     python examples/train_and_evaluate.py --out train-eval-output
-    python examples/train_and_evaluate.py --preset tiny --recipe tests/data/demo-tiny.toml   # seconds
+    python examples/train_and_evaluate.py --preset tiny --pretraining-preset tiny \
+        --recipe tests/data/demo-tiny.toml                                                   # seconds
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import fusion_adapter as fa
 from fusion_adapter.data.synthetic import PRESETS, render_benchmark
+from fusion_adapter.demo import PRETRAINING_PRESET, data_roots
 from fusion_adapter.train import Recipe, TwoStepTrainer, build_fused, load_recipe
 
 RECIPE = Path(__file__).resolve().parents[1] / "adapters" / "tomp_tiny-synthetic.toml"
@@ -41,6 +43,7 @@ def main(
     out_dir: Path = Path("train-eval-output"),
     preset: str = "totb-mini",
     recipe_path: Path = RECIPE,
+    pretraining_preset: str = PRETRAINING_PRESET,
     benchmark: Path | None = None,
     eval_split: str = "totem-test",
     epochs: int | None = None,
@@ -54,7 +57,9 @@ def main(
         benchmark = out_dir / "benchmark"
         render_benchmark(benchmark, preset=preset, progress=progress)
 
-    recipe = load_recipe(recipe_path, data_roots={"synthetic": str(benchmark)})
+    # The recipe also trains on part of tomp_tiny's own training set (as TOTEM adds LaSOT): render it too.
+    roots = data_roots(recipe_path, benchmark, out_dir / "tracker-pretraining", pretraining_preset)
+    recipe = load_recipe(recipe_path, data_roots=roots)
     recipe = shrink(recipe, epochs, samples_per_epoch, batch_size, num_workers)
     fused = build_fused(recipe)
     run_dir = out_dir / "run"
@@ -90,6 +95,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=Path("train-eval-output"), help="output folder")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="totb-mini", help="synthetic benchmark size")
     parser.add_argument("--recipe", type=Path, default=RECIPE, help="adapter recipe (default: tomp_tiny-synthetic)")
+    parser.add_argument("--pretraining-preset", choices=sorted(PRESETS), default=PRETRAINING_PRESET,
+                        help="preset of the tracker-pretraining sequences the recipe trains on")
     parser.add_argument("--eval-split", default="totem-test", help="sequences to score (docs/datasets.md splits)")
     parser.add_argument("--epochs", type=positive_int, help="epochs per step (default: the recipe's)")
     parser.add_argument("--samples-per-epoch", type=positive_int, help="triplets per epoch (default: the recipe's)")
@@ -101,7 +108,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 if __name__ == "__main__":
     arguments = parse_args()
     main(
-        arguments.out, arguments.preset, arguments.recipe, eval_split=arguments.eval_split, epochs=arguments.epochs,
+        arguments.out, arguments.preset, arguments.recipe, arguments.pretraining_preset,
+        eval_split=arguments.eval_split, epochs=arguments.epochs,
         samples_per_epoch=arguments.samples_per_epoch, batch_size=arguments.batch_size,
         num_workers=arguments.num_workers,
     )

@@ -12,7 +12,8 @@ RECIPE = Path(__file__).parent / "data" / "demo-tiny.toml"
 
 def test_demo_runs_end_to_end_and_reuses_its_work(tmp_path, capsys):
     out = tmp_path / "demo"
-    args = ["demo", "--preset", "tiny", "--recipe", str(RECIPE), "--out", str(out), "--workers", "1"]
+    args = ["demo", "--preset", "tiny", "--pretraining-preset", "tiny", "--recipe", str(RECIPE), "--out", str(out),
+            "--workers", "1"]
     assert main(args) == 0
     numbers = json.loads((out / "results.json").read_text())
     assert set(numbers) == {"baseline", "fused"}
@@ -22,8 +23,17 @@ def test_demo_runs_end_to_end_and_reuses_its_work(tmp_path, capsys):
             assert set(scores) == {"suc", "pre", "npre"} and all(0 <= v <= 100 for v in scores.values())
     report = out / "report"
     assert (report / "qualitative.png").is_file()
+    assert (out / "tracker-pretraining" / "manifest.json").is_file()   # the recipe's second data source
     assert any((report / "transparent").glob("*.png")) and any((report / "transparent").glob("*.md"))
     printed = capsys.readouterr().out
     assert "transparent SUC" in printed
     assert main(args) == 0
     assert "reusing the adapter" in capsys.readouterr().out
+
+
+def test_demo_refuses_a_recipe_whose_data_it_cannot_render(tmp_path, capsys):
+    recipe = tmp_path / "lasot.toml"
+    recipe.write_text(RECIPE.read_text().replace('name = "tracker-pretraining"', 'name = "lasot"'))
+    assert main(["demo", "--preset", "tiny", "--recipe", str(recipe), "--out", str(tmp_path / "demo")]) == 2
+    assert "trains on ['lasot'], which the demo does not render" in capsys.readouterr().out
+    assert not (tmp_path / "demo").exists()

@@ -41,7 +41,8 @@ def test_attach_example_cli_rejects_a_missing_checkpoint(tmp_path, capsys) -> No
 def test_train_and_evaluate_example_scores_frozen_and_fused(tmp_path, synthetic_tiny, capsys) -> None:
     example = load_example("train_and_evaluate")
     evaluation = example.main(
-        out_dir=tmp_path, benchmark=synthetic_tiny, recipe_path=DEMO_TINY_RECIPE, eval_split="classes:GlassBall",
+        out_dir=tmp_path, benchmark=synthetic_tiny, recipe_path=DEMO_TINY_RECIPE,
+        pretraining_preset="tiny", eval_split="classes:GlassBall",
         epochs=1, samples_per_epoch=2, batch_size=2, num_workers=0, progress=False,
     )
     assert [t.name for t in evaluation.trackers] == ["tomp_tiny", "tomp_tiny+adapter"]

@@ -31,7 +31,36 @@ def test_the_required_recipes_exist():
         "tomp50-trans2seg-no-projection",
         "tomp50-trans2seg-ffn",
         "tomp_tiny-synthetic",
+        *(f"tomp_tiny-synthetic-{a}" for a in TINY_ABLATIONS),
     } <= names
+
+
+TINY_ABLATIONS = {
+    "one-step": ({}, [False]),
+    "no-query": ({"use_query": False}, [True, False]),
+    "no-projection": ({"projection": "none", "projection_dim": None}, [True, False]),   # phi's width goes too
+    "ffn": ({"fusion": "ffn", "ffn_layers": 8}, [True, False]),
+    "side-only": ({}, [True]),
+}
+
+
+@pytest.mark.parametrize("ablation", TINY_ABLATIONS)
+def test_each_demo_ablation_changes_only_its_own_setting(ablation):
+    """The demo's ablation rows are comparable: same data, augmentation and step sizes as the demo recipe."""
+    base = load_recipe(ADAPTERS / "tomp_tiny-synthetic.toml")
+    variant = load_recipe(ADAPTERS / f"tomp_tiny-synthetic-{ablation}.toml")
+    adapter_changes, side_only_steps = TINY_ABLATIONS[ablation]
+    expected = {k: v for k, v in {**base.adapter, **adapter_changes}.items() if v is not None}
+    assert variant.adapter == expected
+    assert [s.side_only for s in variant.steps] == side_only_steps
+    fused_step = base.steps[-1]
+    for step in variant.steps:
+        same = {"epochs", "samples_per_epoch", "batch_size", "lr", "weight_decay", "anchor_weight"}
+        reference = fused_step if len(variant.steps) == 1 else base.steps[variant.steps.index(step)]
+        assert {k: getattr(step, k) for k in same} == {k: getattr(reference, k) for k in same}
+    base_data, variant_data = base.to_dict(), variant.to_dict()
+    for key in ("data", "augment", "tracker", "side", "seed"):
+        assert variant_data[key] == base_data[key]
 
 
 @pytest.mark.parametrize("path", RECIPES, ids=lambda p: p.stem)
@@ -112,12 +141,13 @@ def test_wrong_types_and_values_are_refused():
 
 
 def test_data_roots_come_from_the_command_line(tmp_path):
-    recipe = recipe_from_dict(base_recipe(), {"synthetic": str(tmp_path)})
+    roots = {"synthetic": str(tmp_path), "tracker-pretraining": str(tmp_path)}
+    recipe = recipe_from_dict(base_recipe(), roots)
     assert recipe.data.datasets[0].root == str(tmp_path)
     check_data_roots(recipe)
     with pytest.raises(RecipeError, match="match no dataset"):
         recipe_from_dict(base_recipe(), {"totb": str(tmp_path)})
-    missing = recipe_from_dict(base_recipe(), {"synthetic": str(tmp_path / "nope")})
+    missing = recipe_from_dict(base_recipe(), {**roots, "synthetic": str(tmp_path / "nope")})
     with pytest.raises(FileNotFoundError, match="does not exist; pass --data synthetic=PATH"):
         check_data_roots(missing)
 
@@ -148,6 +178,9 @@ def test_factory_kwargs_carry_the_checkpoint_so_adapter_json_can_rebuild_the_sid
 
 
 def test_datasets_sharing_a_source_take_one_data_root(tmp_path):
-    recipe = recipe_from_dict(base_recipe(), {"synthetic": str(tmp_path)})
-    assert [d.root for d in recipe.data.datasets] == [str(tmp_path)] * len(recipe.data.datasets)
-    assert {d.data_key for d in recipe.data.datasets} == {"synthetic"}
+    recipe = recipe_from_dict(base_recipe(), {"synthetic": str(tmp_path), "tracker-pretraining": "pretrain"})
+    assert [(d.name, d.data_key, d.root) for d in recipe.data.datasets] == [
+        ("synthetic", "synthetic", str(tmp_path)),
+        ("synthetic-opaque", "synthetic", str(tmp_path)),
+        ("tracker-pretraining", "tracker-pretraining", "pretrain"),
+    ]

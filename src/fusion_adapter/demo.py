@@ -1,7 +1,8 @@
 """``fusion-adapter demo`` (``make demo``): the whole method, end to end, on a CPU in minutes.
 
-1. render the synthetic TOTB-format benchmark (``totb-mini``; reused when already there),
-2. track its transparent test classes and its opaque sequences with the frozen, bundled ``tomp_tiny``,
+1. render the synthetic TOTB-format benchmark (``totb-mini``) and the first sequences of tomp_tiny's own
+   training set (``tomp-pretrain-mini``, the stand-in for LaSOT); both are reused when already there,
+2. track its transparent test classes and its opaque test sequences with the frozen, bundled ``tomp_tiny``,
 3. train an adapter with the two-step recipe ``adapters/tomp_tiny-synthetic.toml`` on the training
    classes (only adapter weights move; the bundled ``trans2seg_tiny`` is the side branch),
 4. track the same sequences with the fused tracker,
@@ -9,6 +10,7 @@
    qualitative strip and ``results.json``.
 
 Every stage resumes: a second run reuses the rendered frames, finished result files and the adapter.
+The stages are functions so that ``benchmarks/results.py`` can repeat them over seeds and ablations.
 """
 
 from __future__ import annotations
@@ -19,68 +21,148 @@ from pathlib import Path
 
 HELP = "run the bundled end-to-end demo: render, track, train the adapter, track fused, report"
 DEFAULT_RECIPE = Path(__file__).resolve().parents[2] / "adapters" / "tomp_tiny-synthetic.toml"
-# The first opaque sequence of each class is tested; the others join training, as LaSOT does in TOTEM.
-OPAQUE_TEST_SPLIT = "classes:Opaque*&videos:1"
+# Opaque sequences 1-3 of each class are tested; 4-6 join training, as LaSOT does in TOTEM.
+OPAQUE_TEST_SPLIT = "classes:Opaque*&videos:1-3"
+PRETRAINING_PRESET = "tomp-pretrain-mini"
+Numbers = dict[str, dict[str, float]]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("demo-output"), help="output folder (default: demo-output)")
     parser.add_argument("--benchmark", type=Path, help="synthetic benchmark folder (default: OUT/synthetic)")
+    parser.add_argument(
+        "--pretraining-data", type=Path, help="tracker-pretraining sequences (default: OUT/tracker-pretraining)"
+    )
+    parser.add_argument(
+        "--pretraining-preset", default=PRETRAINING_PRESET,
+        help=f"preset of the tracker-pretraining sequences (default: {PRETRAINING_PRESET})",
+    )
     parser.add_argument("--preset", default="totb-mini", help="synthetic preset to render (default: totb-mini)")
     parser.add_argument("--render-seed", type=int, default=0, help="seed of the rendered benchmark (default: 0)")
     parser.add_argument("--seed", type=int, default=0, help="training seed of the adapter (default: 0)")
-    parser.add_argument("--recipe", type=Path, default=DEFAULT_RECIPE, help="adapter recipe (default: the repository's)")
+    parser.add_argument(
+        "--recipe", type=Path, default=DEFAULT_RECIPE, help="adapter recipe (default: the repository's)"
+    )
     parser.add_argument("--workers", type=int, default=2, help="tracking worker processes (default: 2)")
+
+
+def demo_splits(benchmark: Path, preset: str = "totb-mini", render_seed: int = 0) -> dict[str, list]:
+    """Render the benchmark (or reuse it) and return its transparent and opaque test sequences."""
+    import fusion_adapter as fa
+    from fusion_adapter.data.synthetic import render_benchmark
+
+    render_benchmark(benchmark, preset=preset, seed=render_seed)
+    dataset = fa.data.load_totb(benchmark)
+    return {
+        "transparent": [s for s in dataset if s.class_name in fa.data.TOTEM_TEST_CLASSES],
+        "opaque": list(fa.data.apply_split(dataset, OPAQUE_TEST_SPLIT)),
+    }
+
+
+def track_baseline(splits: dict[str, list], results: Path, workers: int) -> None:
+    """Track every test sequence with the frozen bundled tomp_tiny (finished sequences are kept)."""
+    import fusion_adapter as fa
+
+    tracker = fa.trackers.get("tomp_tiny").tracker_factory(fa.trackers.create("tomp_tiny", pretrained=True))
+    fa.eval.run_tracker(tracker, [s for split in splits.values() for s in split], results, workers=workers)
+
+
+def data_roots(
+    recipe_path: Path, benchmark: Path, pretraining: Path, pretraining_preset: str = PRETRAINING_PRESET
+) -> dict[str, str]:
+    """The ``--data`` roots of the recipe's sources; renders the tracker-pretraining sequences if it uses them."""
+    from fusion_adapter.data.synthetic import render_benchmark
+    from fusion_adapter.train import load_recipe
+
+    sources = {d.data_key for d in load_recipe(recipe_path).data.datasets}
+    roots = {"synthetic": str(benchmark)}
+    if "tracker-pretraining" in sources:
+        render_benchmark(pretraining, preset=pretraining_preset)
+        roots["tracker-pretraining"] = str(pretraining)
+    unknown = sorted(sources - set(roots))
+    if unknown:
+        raise ValueError(
+            f"recipe {recipe_path} trains on {unknown}, which the demo does not render; "
+            f"its data sources must be among {sorted(roots)}"
+        )
+    return {key: root for key, root in roots.items() if key in sources}
+
+
+def train_adapter(recipe_path: Path, roots: dict[str, str], seed: int, run_dir: Path) -> Path:
+    """Train the recipe's adapter on ``roots`` with ``seed`` (resuming a stopped run); its folder."""
+    from fusion_adapter.train import TwoStepTrainer, build_fused, load_recipe
+
+    adapter = run_dir / "adapter"
+    if (adapter / "adapter.json").is_file():
+        print(f"      reusing the adapter in {adapter}")
+        return adapter
+    recipe = load_recipe(recipe_path, roots)
+    recipe.seed = seed
+    resume = any((run_dir / "checkpoints").glob("*"))
+    trained = TwoStepTrainer(build_fused(recipe), recipe, out_dir=run_dir).fit(resume=resume)
+    print(f"      final losses: {', '.join(f'{k} {v:.4g}' for k, v in sorted(trained.final_losses.items()))}")
+    return adapter
+
+
+def track_fused(adapter: Path, splits: dict[str, list], results: Path, workers: int) -> None:
+    """Track every test sequence with the bundled tomp_tiny fused with a trained adapter."""
+    import fusion_adapter as fa
+
+    fused = fa.load_fused(adapter, pretrained=True)
+    fused.print_trainable_parameters()
+    sequences = [s for split in splits.values() for s in split]
+    fa.eval.run_tracker(fused.online_tracker(), sequences, results, workers=workers)
+
+
+def score(splits: dict[str, list], results: dict[str, Path]) -> dict[str, Numbers]:
+    """SUC / PRE / NPRE in percent per tracker and split: ``{tracker: {split: {"suc", "pre", "npre"}}}``."""
+    import fusion_adapter as fa
+
+    numbers: dict[str, Numbers] = {name: {} for name in results}
+    for split, sequences in splits.items():
+        for tracker in fa.eval.evaluate(sequences, results).trackers:
+            overall = tracker.overall
+            numbers[tracker.name][split] = {
+                "suc": round(overall.success_auc, 2),
+                "pre": round(overall.precision, 2),
+                "npre": round(overall.norm_precision, 2),
+            }
+    return numbers
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
 
     import fusion_adapter as fa
-    from fusion_adapter.data.synthetic import render_benchmark
     from fusion_adapter.eval.qualitative import qualitative_strip
     from fusion_adapter.fileio import atomic_write_text
-    from fusion_adapter.train import TwoStepTrainer, build_fused, load_recipe
 
     if not args.recipe.is_file():
         print(f"error: recipe {args.recipe} not found; pass --recipe adapters/tomp_tiny-synthetic.toml from a checkout")
         return 2
     out: Path = args.out
     benchmark = args.benchmark or out / "synthetic"
+    pretraining = args.pretraining_data or out / "tracker-pretraining"
     torch.set_num_threads(1 if args.workers > 1 else torch.get_num_threads())
 
-    print(f"[1/5] synthetic benchmark ({args.preset}, seed {args.render_seed}) in {benchmark}")
-    render_benchmark(benchmark, preset=args.preset, seed=args.render_seed)
-    dataset = fa.data.load_totb(benchmark)
-    splits = {
-        "transparent": [s for s in dataset if s.class_name in fa.data.TOTEM_TEST_CLASSES],
-        "opaque": list(fa.data.apply_split(dataset, OPAQUE_TEST_SPLIT)),
-    }
-    everything = splits["transparent"] + splits["opaque"]
+    print(f"[1/5] synthetic benchmark ({args.preset}, seed {args.render_seed}) in {benchmark}; "
+          f"tracker-pretraining sequences ({args.pretraining_preset}) in {pretraining} if the recipe uses them")
+    try:
+        roots = data_roots(args.recipe, benchmark, pretraining, args.pretraining_preset)
+    except ValueError as exc:
+        print(f"error: {exc}")
+        return 2
+    splits = demo_splits(benchmark, args.preset, args.render_seed)
     results = {"baseline": out / "results" / "baseline", "fused": out / "results" / f"fused-seed{args.seed}"}
-
-    print(f"[2/5] frozen tomp_tiny on {len(everything)} test sequences")
-    baseline = fa.trackers.get("tomp_tiny").tracker_factory(fa.trackers.create("tomp_tiny", pretrained=True))
-    fa.eval.run_tracker(baseline, everything, results["baseline"], workers=args.workers)
-
-    adapter_dir = out / f"adapter-seed{args.seed}"
-    if (adapter_dir / "adapter" / "adapter.json").is_file():
-        print(f"[3/5] reusing the adapter in {adapter_dir / 'adapter'}")
-    else:
-        print(f"[3/5] training the adapter ({args.recipe.name}, seed {args.seed}) into {adapter_dir}")
-        recipe = load_recipe(args.recipe, {"synthetic": str(benchmark)})
-        recipe.seed = args.seed
-        resume = any((adapter_dir / "checkpoints").glob("*"))
-        trained = TwoStepTrainer(build_fused(recipe), recipe, out_dir=adapter_dir).fit(resume=resume)
-        print(f"      final losses: {', '.join(f'{k} {v:.4g}' for k, v in sorted(trained.final_losses.items()))}")
-
+    print(f"[2/5] frozen tomp_tiny on {sum(map(len, splits.values()))} test sequences")
+    track_baseline(splits, results["baseline"], args.workers)
+    run_dir = out / f"adapter-seed{args.seed}"
+    print(f"[3/5] training the adapter ({args.recipe.name}, seed {args.seed}) into {run_dir}")
+    adapter = train_adapter(args.recipe, roots, args.seed, run_dir)
     print("[4/5] fused tracker on the same sequences")
-    fused = fa.load_fused(adapter_dir / "adapter", pretrained=True)
-    fused.print_trainable_parameters()
-    fa.eval.run_tracker(fused.online_tracker(), everything, results["fused"], workers=args.workers)
+    track_fused(adapter, splits, results["fused"], args.workers)
 
     print("[5/5] report")
-    numbers: dict[str, dict[str, dict[str, float]]] = {name: {} for name in results}
     report_dir = out / "report"
     for split, sequences in splits.items():
         evaluation = fa.eval.evaluate(sequences, results, dataset_name=f"synthetic {split}")
@@ -90,12 +172,7 @@ def run(args: argparse.Namespace) -> int:
             print()
             print(fa.eval.attribute_table(evaluation).to_text())
         fa.eval.write_report(evaluation, report_dir / split)
-        for tracker in evaluation.trackers:
-            numbers[tracker.name][split] = {
-                "suc": round(tracker.overall.success_auc, 2),
-                "pre": round(tracker.overall.precision, 2),
-                "npre": round(tracker.overall.norm_precision, 2),
-            }
+    numbers = score(splits, results)
     strip = qualitative_strip(_most_improved(splits["transparent"], results), results, report_dir / "qualitative.png")
     results_file = out / "results.json"
     atomic_write_text(results_file, json.dumps(numbers, indent=2) + "\n")
@@ -107,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _most_improved(sequences, results, count: int = 4):
+def _most_improved(sequences: list, results: dict[str, Path], count: int = 4) -> list:
     """The transparent sequences where the fused tracker's success gained most (the figure-1 strip)."""
     import fusion_adapter as fa
 

@@ -1,0 +1,107 @@
+"""The demo's tables of docs/results.md: the demo recipe and its ablations, each trained with several seeds.
+
+    python benchmarks/results.py --out runs/results --seeds 0 1 2 --jobs 2
+
+Every run is the demo's own stages (``fusion_adapter.demo``) on one rendered ``totb-mini`` benchmark
+(and the ``tomp-pretrain-mini`` sequences the recipes train on besides):
+the frozen baseline is tracked once, then each recipe x seed trains an adapter and tracks the same
+test sequences fused. Runs resume: finished adapters and result files are reused, so a stopped sweep
+continues where it stopped. ``--jobs`` runs that many trainings side by side (one torch thread each).
+Writes ``summary.json`` (every run's numbers) and ``summary.md`` (mean and sample standard deviation
+over the seeds, and the change against the frozen baseline) in the output folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+ADAPTERS = Path(__file__).resolve().parents[1] / "adapters"
+DEFAULT_RECIPES = [
+    "tomp_tiny-synthetic",
+    "tomp_tiny-synthetic-one-step",
+    "tomp_tiny-synthetic-no-query",
+    "tomp_tiny-synthetic-no-projection",
+    "tomp_tiny-synthetic-ffn",
+    "tomp_tiny-synthetic-side-only",
+]
+SPLITS = ("transparent", "opaque")
+METRICS = ("suc", "pre", "npre")
+
+
+def train_and_track(recipe: str, seed: int, out: Path) -> None:
+    """One recipe x seed: train its adapter (or reuse it) and track the test sequences fused."""
+    import torch
+
+    from fusion_adapter import demo
+
+    torch.set_num_threads(1)
+    benchmark, recipe_path = out / "synthetic", ADAPTERS / f"{recipe}.toml"
+    splits = demo.demo_splits(benchmark)
+    roots = demo.data_roots(recipe_path, benchmark, out / "tracker-pretraining")
+    adapter = demo.train_adapter(recipe_path, roots, seed, out / "runs" / f"{recipe}-seed{seed}")
+    demo.track_fused(adapter, splits, out / "results" / f"{recipe}-seed{seed}", workers=1)
+
+
+def summarize(numbers: dict[str, dict], recipes: list[str], seeds: list[int]) -> str:
+    """A markdown table: per recipe, mean +- sd over seeds of each score and its change against the baseline."""
+    baseline = numbers["baseline"]
+    header = ["recipe", *(f"{split} {metric}" for split in SPLITS for metric in ("SUC", "PRE", "NPRE")),
+              "transparent dSUC", "opaque dSUC"]
+    lines = ["| " + " | ".join(header) + " |", "|---" + "|---:" * (len(header) - 1) + "|"]
+    lines.append("| frozen tomp_tiny | " + " | ".join(
+        f"{baseline[split][metric]:.1f}" for split in SPLITS for metric in METRICS) + " | | |")
+    for recipe in recipes:
+        runs = [numbers[f"{recipe}-seed{seed}"] for seed in seeds]
+        cells = [_mean_sd([run[split][metric] for run in runs]) for split in SPLITS for metric in METRICS]
+        cells += [_mean_sd([run[s]["suc"] - baseline[s]["suc"] for run in runs], signed=True) for s in SPLITS]
+        lines.append(f"| {recipe} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _mean_sd(values: list[float], signed: bool = False) -> str:
+    mean = statistics.fmean(values)
+    sd = statistics.stdev(values) if len(values) > 1 else 0.0
+    return f"{mean:+.1f} ± {sd:.1f}" if signed else f"{mean:.1f} ± {sd:.1f}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/results"), help="output folder")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="adapter training seeds")
+    parser.add_argument("--recipes", nargs="+", default=DEFAULT_RECIPES, help="recipe names in adapters/")
+    parser.add_argument("--jobs", type=int, default=2, help="trainings run side by side")
+    args = parser.parse_args()
+    missing = [r for r in args.recipes if not (ADAPTERS / f"{r}.toml").is_file()]
+    if missing:
+        known = sorted(p.stem for p in ADAPTERS.glob("*.toml"))
+        parser.error(f"no recipe adapters/{missing[0]}.toml; known recipes: {known}")
+
+    import torch
+
+    from fusion_adapter import demo
+    from fusion_adapter.fileio import atomic_write_text
+
+    torch.set_num_threads(1)
+    splits = demo.demo_splits(args.out / "synthetic")
+    for recipe in args.recipes:   # render once, before the trainings start side by side
+        demo.data_roots(ADAPTERS / f"{recipe}.toml", args.out / "synthetic", args.out / "tracker-pretraining")
+    demo.track_baseline(splits, args.out / "results" / "baseline", workers=args.jobs)
+    runs = [(recipe, seed) for recipe in args.recipes for seed in args.seeds]
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        for future in [pool.submit(train_and_track, r, s, args.out) for r, s in runs]:
+            future.result()
+    results = {"baseline": args.out / "results" / "baseline"}
+    results.update({f"{r}-seed{s}": args.out / "results" / f"{r}-seed{s}" for r, s in runs})
+    numbers = demo.score(splits, results)
+    atomic_write_text(args.out / "summary.json", json.dumps(numbers, indent=2) + "\n")
+    table = summarize(numbers, args.recipes, args.seeds)
+    atomic_write_text(args.out / "summary.md", table)
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
