@@ -58,7 +58,7 @@ def main(
     binding = fa.trackers.get(tracker_name)
 
     adapter = fa.FeatureFusionAdapter(main_dim=binding.feature_dim, side_dims=side_dims(side))
-    images = torch.randn(2, 3, binding.crop_size, binding.crop_size, generator=torch.Generator().manual_seed(0))
+    images = torch.randn(2, 3, binding.crop.crop_size, binding.crop.crop_size, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         original = head_features(net, images)
 
@@ -68,10 +68,8 @@ def main(
         with fused.disabled():
             disabled = head_features(fused, images)
 
-        adapter_dir = fa.save_adapter(
-            out_dir / f"{tracker_name}-{side_name}", adapter, tracker=tracker_name, side=side_name,
-            side_config=side_options,
-        )
+        # the side branch records how fa.side_branches.create built it, so load_fused rebuilds the same one
+        adapter_dir = fa.save_adapter(out_dir / f"{tracker_name}-{side_name}", adapter, tracker=tracker_name, side=side)
         fused.detach()
         reloaded = fa.load_fused(adapter_dir, net=net).eval()   # side branch rebuilt from adapter.json
         reloaded_features = head_features(reloaded, images)

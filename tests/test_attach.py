@@ -394,12 +394,29 @@ def test_compiled_networks_are_refused(tiny_parts):
         fa.attach(torch.compile(net), adapter, side, spec=TINY_SPEC)
 
 
-def test_side_branches_that_declare_feature_info_are_checked_at_attach(tiny_parts):
+class TimmFeatureInfo:
+    """timm's FeatureInfo object: channels() and reduction() per output."""
+
+    def channels(self) -> list[int]:
+        return [5]
+
+    def reduction(self) -> list[int]:
+        return [4]
+
+
+@pytest.mark.parametrize(
+    "declared",
+    [
+        [{"num_chs": 5, "reduction": 4, "module": "layer1"}],  # timm's list of dicts
+        TimmFeatureInfo(),  # timm's object
+        [fa.side.FeatureInfo(5, 4)],  # ours
+    ],
+    ids=["timm-dicts", "timm-object", "feature-info"],
+)
+def test_side_branches_that_declare_feature_info_are_checked_at_attach(tiny_parts, declared):
     net, adapter, side = tiny_parts
-
-    class Info:
-        channels = 5
-
-    side.feature_info = [Info()]
+    side.feature_info = declared
     with pytest.raises(ValueError, match=r"side_dims=\(5,\)"):
         fa.attach(net, adapter, side, spec=TINY_SPEC)
+    side.feature_info = [{"num_chs": 6, "reduction": 4}]  # what the adapter expects: attach goes ahead
+    fa.attach(net, adapter, side, spec=TINY_SPEC).detach()

@@ -15,10 +15,18 @@ BINDING = fa.TrackerBinding(hook_spec=TINY_SPEC, feature_dim=8, feature_stride=8
 
 
 @pytest.fixture
-def saved(tmp_path):
+def tiny_side_registered():
+    fa.register_side_branch("tiny_side", TinySide)
+    yield "tiny_side"
+    fa.side_branches.unregister("tiny_side")
+
+
+@pytest.fixture
+def saved(tmp_path, tiny_side_registered):
     torch.manual_seed(0)
     adapter = tiny_adapter(use_query=False).eval()
-    fa.save_adapter(tmp_path / "ckpt", adapter, tracker=BINDING, side="tiny_side", side_config={"channels": 6}, epochs=3)
+    side = fa.side_branches.create("tiny_side", channels=6)
+    fa.save_adapter(tmp_path / "ckpt", adapter, tracker=BINDING, side=side, epochs=3)
     return adapter, tmp_path / "ckpt"
 
 
@@ -94,9 +102,9 @@ def test_another_tracker_is_refused_at_load_and_at_attach(tmp_path):
             fa.attach(TinyTracker(), adapter, TinySide(), tracker="tiny_ckpt_other")
         fa.attach(TinyTracker(), adapter, TinySide(), tracker="tiny_ckpt_test").detach()
     finally:
-        fa.trackers.TRACKERS.unregister("tiny_ckpt_test")
-        if "tiny_ckpt_other" in fa.trackers.TRACKERS:
-            fa.trackers.TRACKERS.unregister("tiny_ckpt_other")
+        fa.trackers.unregister("tiny_ckpt_test")
+        if "tiny_ckpt_other" in fa.trackers.list():
+            fa.trackers.unregister("tiny_ckpt_other")
 
 
 def test_a_failed_write_leaves_the_previous_checkpoint_intact(saved, monkeypatch):
@@ -123,7 +131,8 @@ def test_load_fused_rebuilds_network_side_and_hooks(tmp_path):
     fa.register_side_branch("tiny_side_fused_test", TinySide)
     try:
         adapter = tiny_adapter().eval()
-        fa.save_adapter(tmp_path, adapter, tracker="tiny_fused_test", side="tiny_side_fused_test", side_config={"channels": 6})
+        side = fa.side_branches.create("tiny_side_fused_test", channels=6)
+        fa.save_adapter(tmp_path, adapter, tracker="tiny_fused_test", side=side)
         net, side = TinyTracker(), TinySide()
         fused = fa.load_fused(tmp_path, net=net, side=side)
         images = torch.rand(2, 3, 32, 32)
@@ -137,8 +146,32 @@ def test_load_fused_rebuilds_network_side_and_hooks(tmp_path):
         assert isinstance(rebuilt.net, TinyTracker) and isinstance(rebuilt.side[0], TinySide)
         rebuilt.detach()
     finally:
-        fa.trackers.TRACKERS.unregister("tiny_fused_test")
+        fa.trackers.unregister("tiny_fused_test")
         fa.side_branches.unregister("tiny_side_fused_test")
+
+
+def test_a_hand_saved_adapter_rebuilds_its_trained_side_branch(tmp_path):
+    """Regression: save_adapter(side="trans2seg_tiny") without its settings made load_fused rebuild the branch
+    untrained, silently. The branch now records how it was built."""
+    torch.manual_seed(0)
+    side = fa.side_branches.create("trans2seg_tiny", pretrained=True)
+    adapter = fa.FeatureFusionAdapter(64, (128,), d_model=32, num_layers=1, nhead=4, dim_feedforward=64)
+    fa.save_adapter(tmp_path / "a", adapter, tracker="tomp_tiny", side=side)
+    info = fa.load_adapter(tmp_path / "a")[1]
+    assert info.side == "trans2seg_tiny" and info.side_config == {"pretrained": True}
+    rebuilt = fa.load_fused(tmp_path / "a", pretrained=True)
+    for (name, a), (_, b) in zip(side.state_dict().items(), rebuilt.side[0].state_dict().items(), strict=True):
+        assert torch.equal(a, b), name
+    rebuilt.detach()
+
+    from fusion_adapter.side.trans2seg import TINY, Trans2SegBranch
+
+    by_hand = Trans2SegBranch(TINY)
+    fa.save_adapter(tmp_path / "b", adapter, tracker="tomp_tiny", side=by_hand)
+    with pytest.raises(ValueError, match="cannot rebuild.*pass side="):
+        fa.load_fused(tmp_path / "b")
+    with pytest.raises(TypeError, match="pass the side-branch module itself"):
+        fa.save_adapter(tmp_path / "c", adapter, side="trans2seg_tiny")
 
 
 def test_checkpoint_files_are_readable_by_others(saved):

@@ -23,6 +23,9 @@ def test_export_cli_writes_a_checked_onnx_file(tmp_path, capsys) -> None:
     assert torch.allclose(run_onnx(onnx_session(out), [main_map, side]), expected, atol=1e-4, rtol=0)
 
 
-def test_export_cli_names_a_missing_directory(tmp_path) -> None:
+def test_export_cli_names_a_missing_directory(tmp_path, capsys) -> None:
+    assert main(["export", str(tmp_path / "nowhere"), "--out", str(tmp_path / "a.onnx")]) == 1
+    captured = capsys.readouterr()
+    assert captured.err.startswith("error: ") and "adapter.json" in captured.err and "Traceback" not in captured.err
     with pytest.raises(FileNotFoundError, match="adapter.json"):
-        main(["export", str(tmp_path / "nowhere"), "--out", str(tmp_path / "a.onnx")])
+        main(["export", str(tmp_path / "nowhere"), "--out", str(tmp_path / "a.onnx"), "--debug"])

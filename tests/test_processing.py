@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from fusion_adapter.data.dataset import Dataset
+from fusion_adapter import IMAGENET, CropSettings, ImageNormalization
 from fusion_adapter.data.processing import (
     Augmentation,
-    CropSettings,
     TripletCollate,
     TripletDataset,
     cut_region,
@@ -20,6 +20,7 @@ from fusion_adapter.data.sequence import Sequence
 
 NO_JITTER = {"train": 0.0, "test": 0.0}
 NO_AUGMENT = Augmentation(brightness=0.0, grayscale=0.0, flip=0.0, blur=0.0)
+RAW = ImageNormalization((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))  # crops stay in [0, 1], as the pixel checks below want
 
 
 class BoxFrames:
@@ -55,8 +56,8 @@ def white_extent(image: torch.Tensor) -> tuple[int, int, int, int]:
 def test_crop_puts_the_target_where_its_box_says(search_area):
     data = box_dataset([(100, 80, 40, 30)] * 6)
     crop = CropSettings(64, search_area, NO_JITTER, NO_JITTER)
-    dataset = TripletDataset(TripletSampler([data], samples_per_epoch=2), crop, NO_AUGMENT)
-    batch = TripletCollate(64)([dataset[(0, 0)], dataset[(0, 1)]])
+    dataset = TripletDataset(TripletSampler([data], samples_per_epoch=2), crop, RAW, NO_AUGMENT)
+    batch = TripletCollate(64, RAW)([dataset[(0, 0)], dataset[(0, 1)]])
     assert batch["train_images"].shape == (2, 2, 3, 64, 64) and batch["test_images"].shape == (1, 2, 3, 64, 64)
     assert batch["train_boxes"].shape == (2, 2, 4) and batch["train_images"].dtype == torch.float32
     x, y, w, h = batch["test_boxes"][0, 0].tolist()
@@ -77,8 +78,8 @@ def test_large_regions_are_subsampled_before_the_batched_warp():
 def test_out_of_image_parts_are_zero_and_crops_near_borders_work():
     data = box_dataset([(0, 0, 30, 30)] * 4)
     crop = CropSettings(48, 4.0, NO_JITTER, NO_JITTER)
-    dataset = TripletDataset(TripletSampler([data], samples_per_epoch=1), crop, NO_AUGMENT)
-    image = TripletCollate(48)([dataset[(0, 0)]])["test_images"][0, 0]
+    dataset = TripletDataset(TripletSampler([data], samples_per_epoch=1), crop, RAW, NO_AUGMENT)
+    image = TripletCollate(48, RAW)([dataset[(0, 0)]])["test_images"][0, 0]
     assert float(image[:, :10, :10].abs().max()) == 0.0  # left of and above the frame
     assert float(image[0, 24, 24]) == pytest.approx(1.0)  # the target, at the crop centre
 
@@ -86,8 +87,8 @@ def test_out_of_image_parts_are_zero_and_crops_near_borders_work():
 def test_test_frames_get_centre_and_scale_jitter_within_bounds():
     data = box_dataset([(140, 100, 40, 40)] * 30)
     crop = CropSettings(96, 5.0, {"train": 0.0, "test": 4.5}, {"train": 0.0, "test": 0.5})
-    dataset = TripletDataset(TripletSampler([data], samples_per_epoch=64), crop, NO_AUGMENT)
-    batch = TripletCollate(96)([dataset[(0, i)] for i in range(64)])
+    dataset = TripletDataset(TripletSampler([data], samples_per_epoch=64), crop, RAW, NO_AUGMENT)
+    batch = TripletCollate(96, RAW)([dataset[(0, i)] for i in range(64)])
     train_centres = batch["train_boxes"][..., :2] + batch["train_boxes"][..., 2:] / 2
     assert torch.allclose(train_centres, torch.full_like(train_centres, 48.0), atol=1e-3)
     test = batch["test_boxes"][0]
@@ -102,10 +103,10 @@ def test_augmentation_runs_batched_and_keeps_boxes_consistent():
     data = box_dataset([(60, 50, 50, 30)] * 8)
     crop = CropSettings(64, 3.0, NO_JITTER, NO_JITTER)
     always = Augmentation(brightness=0.0, grayscale=1.0, flip=1.0, blur=1.0, blur_sigma=(1.0, 1.0))
-    plain = TripletDataset(TripletSampler([data], samples_per_epoch=2), crop, NO_AUGMENT)
-    augmented = TripletDataset(TripletSampler([data], samples_per_epoch=2), crop, always)
-    a = TripletCollate(64)([plain[(0, 0)], plain[(0, 1)]])
-    b = TripletCollate(64)([augmented[(0, 0)], augmented[(0, 1)]])
+    plain = TripletDataset(TripletSampler([data], samples_per_epoch=2), crop, RAW, NO_AUGMENT)
+    augmented = TripletDataset(TripletSampler([data], samples_per_epoch=2), crop, RAW, always)
+    a = TripletCollate(64, RAW)([plain[(0, 0)], plain[(0, 1)]])
+    b = TripletCollate(64, RAW)([augmented[(0, 0)], augmented[(0, 1)]])
     assert torch.allclose(b["train_images"][:, :, 0], b["train_images"][:, :, 1])  # gray
     flipped_x = 64 - a["train_boxes"][..., 0] - a["train_boxes"][..., 2]
     assert torch.allclose(b["train_boxes"][..., 0], flipped_x, atol=1e-4)
@@ -114,7 +115,7 @@ def test_augmentation_runs_batched_and_keeps_boxes_consistent():
     # blurred, so not equal pixel for pixel, but the same mass in the mirrored place
     assert torch.allclose(b["train_images"][:, :, 0].sum((-1, -2)), gray.flip(-1).sum((-1, -2)), rtol=0.02)
     bright = Augmentation(brightness=0.5, saturation=0.5, grayscale=0.0, flip=0.0, blur=0.0)
-    c = TripletCollate(64)([TripletDataset(TripletSampler([data], samples_per_epoch=1), crop, bright)[(0, 0)]])
+    c = TripletCollate(64, RAW)([TripletDataset(TripletSampler([data], samples_per_epoch=1), crop, RAW, bright)[(0, 0)]])
     assert float(c["train_images"].max()) <= 1.0 and not torch.allclose(
         c["train_images"][:, 0], a["train_images"][:, 0]
     )
@@ -123,7 +124,7 @@ def test_augmentation_runs_batched_and_keeps_boxes_consistent():
 def test_loader_batches_do_not_depend_on_the_number_of_workers():
     data = box_dataset([(60 + 3 * i, 50, 40, 30) for i in range(12)])
     crop = CropSettings(48, 4.0, {"train": 0.0, "test": 4.5}, {"train": 0.0, "test": 0.5})
-    dataset = TripletDataset(TripletSampler([data], samples_per_epoch=8, seed=5), crop, Augmentation(flip=0.5))
+    dataset = TripletDataset(TripletSampler([data], samples_per_epoch=8, seed=5), crop, RAW, Augmentation(flip=0.5))
     serial = list(make_loader(dataset, 4, epoch=1, num_workers=0))
     parallel = list(make_loader(dataset, 4, epoch=1, num_workers=2))
     assert len(serial) == len(parallel) == 2
@@ -133,14 +134,25 @@ def test_loader_batches_do_not_depend_on_the_number_of_workers():
         assert x["meta"] == y["meta"]
 
 
-def test_crop_settings_come_from_a_training_objective():
+def test_crop_settings_and_normalisation_come_from_the_tracker_binding():
     import fusion_adapter as fa
 
-    objective = fa.trackers.get("tomp_tiny").objective
-    settings = CropSettings.from_objective(objective)
-    assert settings.crop_size == objective.crop_size and settings.search_area_factor == 5.0
+    binding = fa.trackers.get("tomp_tiny")
+    settings = binding.crop
+    assert settings.crop_size == binding.objective.crop_size and settings.search_area_factor == 5.0
     assert settings.center_jitter == {"train": 0.0, "test": 4.5} and settings.scale_jitter["test"] == 0.5
-    with pytest.raises(TypeError, match="declares crop_size"):
-        CropSettings.from_objective(object())
+    assert binding.normalization == IMAGENET
+    with pytest.raises(ValueError, match="keys 'train' and 'test'"):
+        CropSettings(64, 5.0, {"test": 1.0})
     with pytest.raises(ValueError, match="probability"):
         Augmentation(flip=1.5)
+
+
+def test_crops_leave_the_collate_normalised_for_the_backbone():
+    data = box_dataset([(100, 80, 40, 30)] * 6)
+    crop = CropSettings(32, 4.0)
+    raw = TripletDataset(TripletSampler([data], samples_per_epoch=1), crop, RAW, NO_AUGMENT)
+    normalised = TripletDataset(TripletSampler([data], samples_per_epoch=1), crop, IMAGENET, NO_AUGMENT)
+    a = TripletCollate(32, RAW)([raw[(0, 0)]])["test_images"]
+    b = TripletCollate(32, IMAGENET)([normalised[(0, 0)]])["test_images"]
+    torch.testing.assert_close(b, IMAGENET(a))

@@ -13,7 +13,7 @@ from tests.tiny_models import TINY_SPEC, TinySide, TinyTracker
 @pytest.fixture
 def fresh_registry(monkeypatch):
     """A side-branch registry with no built-ins and a controllable plugin list."""
-    reg = registry.Registry("side branch", "fusion_adapter.side_branches", "fusion_adapter", registry._validate_side_factory, registry._create_side)
+    reg = registry.side_branch_registry(builtins_module="fusion_adapter")
     plugins: list = []
     monkeypatch.setattr(registry.metadata, "entry_points", lambda group: [p for p in plugins if p.group == group])
     return reg, plugins
@@ -96,6 +96,8 @@ def test_tracker_bindings_are_validated():
         fa.TrackerBinding(hook_spec=TINY_SPEC, feature_dim=0, feature_stride=8, build_network=TinyTracker)
     with pytest.raises(TypeError, match="expected a fa.TrackerBinding"):
         fa.register_tracker("not_a_binding", TinyTracker)
+    with pytest.raises(TypeError, match="does not implement fa.Objective"):
+        fa.TrackerBinding(hook_spec=TINY_SPEC, feature_dim=8, feature_stride=8, build_network=TinyTracker, objective=3)
 
 
 def test_a_generic_binding_registers_any_module_with_a_hookspec():
@@ -106,18 +108,30 @@ def test_a_generic_binding_registers_any_module_with_a_hookspec():
         assert fa.trackers.get("my_tiny_tracker") is binding
         assert isinstance(fa.trackers.create("my_tiny_tracker"), TinyTracker)
     finally:
-        registry.TRACKERS.unregister("my_tiny_tracker")
+        fa.trackers.unregister("my_tiny_tracker")
+    assert "my_tiny_tracker" not in fa.trackers.list()
 
 
-def test_decorated_binding_factory():
-    @fa.register_tracker("decorated_tracker")
-    def binding() -> fa.TrackerBinding:
-        return fa.TrackerBinding(hook_spec=TINY_SPEC, feature_dim=8, feature_stride=8, build_network=TinyTracker)
+def test_both_decorators_register_the_decorated_factory_and_return_it():
+    @fa.register_tracker("decorated_tracker", hook_spec=TINY_SPEC, feature_dim=8, feature_stride=8)
+    def build(checkpoint=None) -> nn.Module:
+        return TinyTracker()
+
+    @fa.register_side_branch("decorated_side")
+    def make_side() -> nn.Module:
+        return TinySide()
 
     try:
-        assert fa.trackers.get("decorated_tracker").feature_dim == 8
+        assert build().__class__ is TinyTracker and make_side().__class__ is TinySide  # returned unchanged
+        binding = fa.trackers.get("decorated_tracker")
+        assert binding.build_network is build and binding.feature_dim == 8
+        assert fa.side_branches.get("decorated_side") is make_side
+        assert isinstance(fa.trackers.create("decorated_tracker"), TinyTracker)
     finally:
-        registry.TRACKERS.unregister("decorated_tracker")
+        fa.trackers.unregister("decorated_tracker")
+        fa.side_branches.unregister("decorated_side")
+    with pytest.raises(TypeError, match="needs the binding's fields"):
+        fa.register_tracker("no_fields")
 
 
 def test_side_branch_registration_through_the_public_function():

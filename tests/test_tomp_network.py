@@ -103,8 +103,8 @@ def test_bindings_registered():
     for name, dim, crop in (("tomp50", 256, 288), ("tomp101", 256, 288), ("tomp_tiny", 64, 160)):
         binding = fa.trackers.get(name)
         assert binding.hook_spec == fa.HookSpec("feature_extractor", "head.feature_extractor")
-        assert (binding.feature_dim, binding.feature_stride, binding.crop_size) == (dim, 16, crop)
-        assert binding.search_area_factor == 5.0 and callable(binding.tracker_factory)
+        assert (binding.feature_dim, binding.feature_stride, binding.crop.crop_size) == (dim, 16, crop)
+        assert binding.crop.search_area_factor == 5.0 and callable(binding.tracker_factory)
         assert binding.objective.crop_size == crop
 
 

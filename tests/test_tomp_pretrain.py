@@ -13,7 +13,7 @@ from safetensors.torch import load_file
 import fusion_adapter as fa
 from fusion_adapter.data import load_totb
 from fusion_adapter.data.synthetic import render_benchmark
-from fusion_adapter.trackers.tomp.pretrain import (
+from fusion_adapter.train.pretrain import (
     PretrainConfig,
     PretrainError,
     learning_rate,
@@ -91,7 +91,7 @@ def test_command_trains_and_resumes(
 ) -> None:
     import argparse
 
-    from fusion_adapter.trackers.tomp import pretrain_cli
+    from fusion_adapter.train import pretrain_cli
 
     parser = argparse.ArgumentParser()
     pretrain_cli.add_arguments(parser)

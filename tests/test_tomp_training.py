@@ -22,7 +22,7 @@ def test_gaussian_label_peaks_at_target_cell_with_tomp_sigma():
     objective = ToMPObjective()
     assert objective.sigma == pytest.approx(0.25 / 5 * 18)
     box = torch.tensor([[[100.0, 60.0, 40.0, 24.0]]])  # centre (120, 72) -> cell (7, 4) of 16 px
-    label = objective.labels(box)["label"][0, 0]
+    label = objective.targets(box)["label"][0, 0]
     assert label.shape == (18, 18)
     row, col = divmod(int(label.argmax()), 18)
     assert (row, col) == (4, 7)
@@ -94,15 +94,18 @@ def _batch(objective: ToMPObjective, sequences: int = 2) -> dict[str, torch.Tens
 def test_objective_on_tomp_tiny_gives_finite_loss_and_gradients():
     torch.manual_seed(0)
     net = fa.trackers.create("tomp_tiny")
-    objective = fa.trackers.get("tomp_tiny").objective
+    binding = fa.trackers.get("tomp_tiny")
+    objective = binding.objective
+    assert isinstance(objective, fa.Objective) and objective.crop is binding.crop
     assert (objective.num_train_frames, objective.num_test_frames) == (2, 1)
-    assert objective.center_jitter_factor == {"train": 0.0, "test": 4.5}
-    assert objective.scale_jitter_factor == {"train": 0.0, "test": 0.5}
+    assert binding.crop.center_jitter == {"train": 0.0, "test": 4.5}
+    assert binding.crop.scale_jitter == {"train": 0.0, "test": 0.5}
     assert (objective.giou_weight, objective.clf_weight, objective.hinge_threshold) == (1.0, 100.0, 0.05)
     batch = _batch(objective)
-    loss, stats = objective(net, batch)
-    assert torch.isfinite(loss) and set(stats) == {"loss", "loss_giou", "loss_clf", "mean_iou"}
-    assert stats["loss"] == pytest.approx(stats["loss_giou"] + 100 * stats["loss_clf"], rel=1e-5)
+    losses = objective.loss(net, batch)
+    loss = losses["total"]
+    assert torch.isfinite(loss) and set(losses) == {"total", "loss_giou", "loss_clf", "mean_iou"}
+    assert float(loss.detach()) == pytest.approx(float(losses["loss_giou"]) + 100 * float(losses["loss_clf"]), rel=1e-5)
     loss.backward()
     assert net.head.classifier.linear.weight.grad is not None
 
@@ -126,8 +129,7 @@ def test_objective_trains_only_the_adapter_of_a_fused_network():
     fused = fa.attach(net, adapter, side, tracker="tomp_tiny")
     fused.train()
     objective = fa.trackers.get("tomp_tiny").objective
-    loss, _ = objective(fused, _batch(objective, sequences=1))
-    loss.backward()
+    objective.loss(fused, _batch(objective, sequences=1))["total"].backward()
     assert any(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in adapter.parameters())
     assert all(p.grad is None for p in net.parameters())
     fused.detach()
@@ -138,12 +140,12 @@ def test_objective_batch_errors():
     net = fa.trackers.create("tomp_tiny")
     batch = _batch(objective)
     with pytest.raises(KeyError, match="test_boxes"):
-        objective(net, {k: v for k, v in batch.items() if k != "test_boxes"})
+        objective.loss(net, {k: v for k, v in batch.items() if k != "test_boxes"})
     with pytest.raises(ValueError, match=r"train_images must be \(2, B, 3, 160, 160\)"):
-        objective(net, {**batch, "train_images": batch["train_images"][:1]})
+        objective.loss(net, {**batch, "train_images": batch["train_images"][:1]})
     with pytest.raises(ValueError, match="train_boxes"):
-        objective(net, {**batch, "train_boxes": batch["train_boxes"][:, :1]})
+        objective.loss(net, {**batch, "train_boxes": batch["train_boxes"][:, :1]})
     with pytest.raises(ValueError, match="use that network's binding objective"):
-        fa.trackers.get("tomp50").objective(net, _batch(fa.trackers.get("tomp50").objective))
+        fa.trackers.get("tomp50").objective.loss(net, _batch(fa.trackers.get("tomp50").objective))
     with pytest.raises(ValueError, match="crop_size"):
-        ToMPObjective(crop_size=100)
+        ToMPObjective(crop=fa.CropSettings(100, 5.0))

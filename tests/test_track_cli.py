@@ -24,7 +24,8 @@ def test_track_writes_results_and_resumes(synthetic_tiny, tmp_path, capsys):
 def test_track_with_an_adapter_directory_runs_the_fused_tracker(synthetic_tiny, tmp_path):
     torch.manual_seed(0)
     adapter = fa.FeatureFusionAdapter(main_dim=64, side_dims=(128,), d_model=32, num_layers=1, nhead=4, dim_feedforward=64)
-    fa.save_adapter(tmp_path / "adapter", adapter, tracker="tomp_tiny", side="trans2seg_tiny")
+    side = fa.side_branches.create("trans2seg_tiny", pretrained=True)
+    fa.save_adapter(tmp_path / "adapter", adapter, tracker="tomp_tiny", side=side)
     out = tmp_path / "fused"
     args = ["track", "--adapter", str(tmp_path / "adapter"), "--dataset-root", str(synthetic_tiny),
             "--split", "totem-train", "--out", str(out)]

@@ -5,7 +5,10 @@ Key property: a run interrupted after an epoch and resumed ends with bit-identic
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
+import signal
 from pathlib import Path
 
 import pytest
@@ -22,7 +25,7 @@ from fusion_adapter.train import (
     load_finetuned,
     recipe_from_dict,
 )
-from fusion_adapter.train.state import list_checkpoints, load_checkpoint
+from fusion_adapter.train.loop import TrainingInterrupted, list_checkpoints, load_checkpoint
 
 TINY_RECIPE = """
 name = "tiny-test"
@@ -78,30 +81,47 @@ def tiny_recipe(root: Path, **top: object):
 
 
 class Scripted:
-    """The binding's objective, with an interruption, a NaN loss or a tampered frozen tensor at call N."""
+    """The binding's objective, with an exception, a Ctrl-C, a NaN loss or a tampered frozen tensor at call N."""
 
     def __init__(
-        self, objective, *, interrupt_at: int = 0, nan_at: int = 0, tamper_at: int = 0, poison_at: int = 0
+        self,
+        objective,
+        *,
+        interrupt_at: int = 0,
+        sigint_at: int = 0,
+        nan_at: int = 0,
+        tamper_at: int = 0,
+        poison_at: int = 0,
     ) -> None:
         self.objective, self.calls = objective, 0
-        self.interrupt_at, self.nan_at, self.tamper_at, self.poison_at = interrupt_at, nan_at, tamper_at, poison_at
+        self.interrupt_at, self.sigint_at, self.nan_at = interrupt_at, sigint_at, nan_at
+        self.tamper_at, self.poison_at = tamper_at, poison_at
 
     def __getattr__(self, name: str):
         return getattr(self.__dict__["objective"], name)
 
-    def __call__(self, net, batch):
+    def loss(self, net, batch):
         self.calls += 1
         if self.calls == self.interrupt_at:
             raise KeyboardInterrupt
+        if self.calls == self.sigint_at:
+            os.kill(os.getpid(), signal.SIGINT)  # as Ctrl-C would: the loop finishes this step, then stops
         if self.calls == self.tamper_at:
             net.net.feature_extractor.bn1.running_mean.add_(1.0)
         if self.calls == self.poison_at:
             with torch.no_grad():
                 next(net.adapter.parameters()).fill_(float("nan"))
-        loss, stats = self.objective(net, batch)
+        losses = self.objective.loss(net, batch)
         if self.calls == self.nan_at:
-            loss = loss * float("nan")
-        return loss, stats
+            losses = {**losses, "total": losses["total"] * float("nan")}
+        return losses
+
+
+def with_objective(fused, objective):
+    """The same fused parts attached with the binding's objective replaced (the trainer reads the binding)."""
+    binding = dataclasses.replace(fused.binding, objective=objective)
+    fused.detach()
+    return fa.attach(fused.net, fused.adapter, list(fused.side), tracker=binding)
 
 
 @pytest.fixture(scope="module")
@@ -111,8 +131,9 @@ def root(tmp_path_factory) -> Path:
 
 def train(recipe, out: Path, resume: bool = False, **scripted):
     fused = build_fused(recipe)
-    objective = Scripted(fused.binding.objective, **scripted) if scripted else None
-    return TwoStepTrainer(fused, recipe, out_dir=out, objective=objective, progress=False).fit(resume=resume)
+    if scripted:
+        fused = with_objective(fused, Scripted(fused.binding.objective, **scripted))
+    return TwoStepTrainer(fused, recipe, out_dir=out, progress=False).fit(resume=resume)
 
 
 def steps_logged(out: Path) -> list[int]:
@@ -143,9 +164,11 @@ def test_interrupted_and_resumed_run_matches_an_uninterrupted_one(root, tmp_path
     assert adapter.side_only is False
     log = (tmp_path / "resumed" / "train.log").read_text()
     assert "frozen tensors before training" in log and "(unchanged)" in log
-    state = load_checkpoint(list_checkpoints(tmp_path / "resumed" / "checkpoints")[-1][1])
-    assert {"optimizer", "scheduler", "rng", "sampler", "step", "epoch"} <= set(state)
-    assert len([k for k in state["optimizer"]["state"]]) == len(list(adapter.parameters()))
+    tensors, state = load_checkpoint(list_checkpoints(tmp_path / "resumed" / "checkpoints")[-1][1])
+    assert (state["progress"]["epoch"], state["progress"]["step"]) == (3, 6) and "rng.0" in tensors
+    assert state["optimization"]["scheduler"] is not None and state["settings"]["recipe"] == recipe.to_dict()
+    optimized = {k.split(".")[1] for k in tensors if k.startswith("optimizer.")}
+    assert len(optimized) == len(list(adapter.parameters()))
 
     with pytest.raises(FileExistsError, match="--resume"):
         train(recipe, tmp_path / "straight")
@@ -155,11 +178,31 @@ def test_interrupted_and_resumed_run_matches_an_uninterrupted_one(root, tmp_path
         train(tiny_recipe(root, seed=8), tmp_path / "resumed", resume=True)
 
 
+def test_ctrl_c_stops_after_the_step_and_resumes_exactly_inside_the_epoch(root, tmp_path):
+    recipe = tiny_recipe(root)
+    straight = train(recipe, tmp_path / "straight")
+    with pytest.raises(TrainingInterrupted, match="rerun with --resume") as caught:
+        train(recipe, tmp_path / "run", sigint_at=4)  # the second batch of epoch 2
+    assert caught.value.checkpoint == tmp_path / "run" / "checkpoints" / "interrupted.safetensors"
+    assert caught.value.checkpoint.is_file()
+    assert [e for e, _ in list_checkpoints(tmp_path / "run" / "checkpoints")] == [1]
+    _, state = load_checkpoint(caught.value.checkpoint)
+    assert (state["progress"]["epoch"], state["progress"]["batch"], state["progress"]["step"]) == (1, 2, 4)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is removed again
+    resumed = train(recipe, tmp_path / "run", resume=True)
+    assert resumed.steps == 6 and resumed.final_losses == straight.final_losses
+    a = load_file(tmp_path / "straight" / "adapter" / "adapter.safetensors")
+    b = load_file(tmp_path / "run" / "adapter" / "adapter.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert steps_logged(tmp_path / "run") == [1, 2, 3, 4, 5, 6]
+    assert not caught.value.checkpoint.exists()  # the next end-of-epoch checkpoint replaced it
+
+
 def test_nan_loss_stops_naming_the_batch_and_keeps_the_last_good_checkpoint(root, tmp_path):
     recipe = tiny_recipe(root)
     with pytest.raises(NonFiniteLossError, match=r"epoch 2, batch 0 \(step 3\) with samples \[\w+_1 frames") as caught:
         train(recipe, tmp_path / "run", nan_at=3)
-    assert caught.value.checkpoint == tmp_path / "run" / "checkpoints" / "epoch-0001.pt"
+    assert caught.value.checkpoint == tmp_path / "run" / "checkpoints" / "epoch-0001.safetensors"
     assert [e for e, _ in list_checkpoints(tmp_path / "run" / "checkpoints")] == [1]
     assert not (tmp_path / "run" / "adapter").exists()
     last = json.loads((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()[-1])
@@ -193,7 +236,7 @@ def test_finetune_step_trains_named_tracker_parts_only(root, tmp_path):
     loaded = load_finetuned(net, result.adapter_dir)
     assert loaded and all(n.startswith("head.classifier.") for n in loaded)
     assert any(not torch.equal(dict(net.named_parameters())[n], before[n]) for n in loaded)
-    with pytest.raises(RecipeError, match="not part of the tracker network; close matches"):
+    with pytest.raises(RecipeError, match="is not a submodule of ToMPnet; close matches"):
         TwoStepTrainer(
             build_fused(tiny_recipe(root, steps=[{**steps[0], "finetune": ["head.clasifier"]}])),
             tiny_recipe(root, steps=[{**steps[0], "finetune": ["head.clasifier"]}]),
@@ -235,14 +278,14 @@ def test_anchor_weight_adds_the_cosine_distance_to_the_frozen_features(root, tmp
     seen: list[dict] = []
 
     class Recorded(Scripted):
-        def __call__(self, net, batch):
-            loss, stats = super().__call__(net, batch)
-            seen.append(stats)
-            return loss, stats
+        def loss(self, net, batch):
+            losses = super().loss(net, batch)
+            seen.append(losses)
+            return losses
 
     fused = build_fused(anchored)
-    trainer = TwoStepTrainer(fused, anchored, out_dir=tmp_path / "anchored", progress=False,
-                             objective=Recorded(fused.binding.objective))
+    fused = with_objective(fused, Recorded(fused.binding.objective))
+    trainer = TwoStepTrainer(fused, anchored, out_dir=tmp_path / "anchored", progress=False)
     result = trainer.fit()
     assert not fused.adapter._forward_hooks                       # the recording hook is always removed
     assert "loss_anchor" not in seen[0]                            # the objective itself knows nothing of it

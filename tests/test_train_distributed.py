@@ -79,7 +79,7 @@ def test_two_gloo_ranks_hold_identical_adapters_and_only_rank0_writes(root, tmp_
     assert all(r["identical"] and r["trained"] and r["steps"] == 2 for r in reports)
     assert reports[0]["adapter_dir"] and reports[1]["adapter_dir"] is None
     assert (tmp_path / "rank0" / "adapter" / "adapter.safetensors").is_file()
-    assert (tmp_path / "rank0" / "checkpoints" / "epoch-0001.pt").is_file()
+    assert (tmp_path / "rank0" / "checkpoints" / "epoch-0001.safetensors").is_file()
     assert not (tmp_path / "rank1").exists()
 
 

@@ -17,9 +17,17 @@ __version__ = "0.1.0"
 from . import trackers  # noqa: E402
 from .adapter import AdapterConfig, FeatureFusionAdapter  # noqa: E402
 from .attach import FusedModel, attach  # noqa: E402
+from .binding import (  # noqa: E402
+    IMAGENET,
+    CropSettings,
+    ImageNormalization,
+    Objective,
+    TrackerBinding,
+)
 from .checkpoint import AdapterInfo, load_adapter, load_fused, save_adapter  # noqa: E402
+from .errors import FusionAdapterError  # noqa: E402
 from .registry import SIDE_BRANCHES as side_branches  # noqa: E402
-from .registry import TrackerBinding, register_side_branch, register_tracker  # noqa: E402
+from .registry import register_side_branch, register_tracker  # noqa: E402
 from .spec import HookSpec  # noqa: E402
 
 _LAZY_ATTRIBUTES = {
@@ -29,11 +37,16 @@ _LAZY_ATTRIBUTES = {
 _LAZY_MODULES = ("data", "eval", "train", "side", "export")
 
 __all__ = [
+    "IMAGENET",
     "AdapterConfig",
     "AdapterInfo",
+    "CropSettings",
     "FeatureFusionAdapter",
     "FusedModel",
+    "FusionAdapterError",
     "HookSpec",
+    "ImageNormalization",
+    "Objective",
     "TrackerBinding",
     "__version__",
     "attach",

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .errors import FusionAdapterError
 from .nn.normalization import InstanceL2Norm
 
 CONFIG_VERSION = 1
@@ -68,32 +69,32 @@ class AdapterConfig:
         def positive(name: str) -> None:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"AdapterConfig.{name} must be a positive int, got {value!r}")
+                raise FusionAdapterError(f"AdapterConfig.{name} must be a positive int, got {value!r}")
 
         for name in ("main_dim", "d_model", "num_layers", "nhead", "dim_feedforward", "projection_dim", "ffn_layers"):
             positive(name)
         if not self.side_dims or any(c <= 0 for c in self.side_dims):
-            raise ValueError(
+            raise FusionAdapterError(
                 f"AdapterConfig.side_dims must list the channel count of each side stream (at least one), "
                 f"got {self.side_dims!r}"
             )
         if self.d_model % self.nhead:
-            raise ValueError(f"d_model={self.d_model} is not divisible by nhead={self.nhead}; pick nhead dividing d_model")
+            raise FusionAdapterError(f"d_model={self.d_model} is not divisible by nhead={self.nhead}; pick nhead dividing d_model")
         if self.fusion not in FUSIONS:
-            raise ValueError(f"unknown fusion {self.fusion!r}; choose one of {FUSIONS}")
+            raise FusionAdapterError(f"unknown fusion {self.fusion!r}; choose one of {FUSIONS}")
         if self.projection not in PROJECTIONS:
-            raise ValueError(f"unknown projection {self.projection!r}; choose one of {PROJECTIONS}")
+            raise FusionAdapterError(f"unknown projection {self.projection!r}; choose one of {PROJECTIONS}")
         if self.out_norm not in OUT_NORMS:
-            raise ValueError(f"unknown out_norm {self.out_norm!r}; choose one of {OUT_NORMS}")
+            raise FusionAdapterError(f"unknown out_norm {self.out_norm!r}; choose one of {OUT_NORMS}")
         if self.projection == "none" and self.d_model != self.main_dim:
-            raise ValueError(
+            raise FusionAdapterError(
                 f'projection="none" needs d_model == main_dim (got {self.d_model} and {self.main_dim}); '
                 'keep projection="mlp" or set d_model to the main feature dimension'
             )
         if self.fusion == "ffn" and self.ffn_layers < 2:
-            raise ValueError("fusion='ffn' needs ffn_layers >= 2 (input and output layers)")
+            raise FusionAdapterError("fusion='ffn' needs ffn_layers >= 2 (input and output layers)")
         if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+            raise FusionAdapterError(f"dropout must be in [0, 1), got {self.dropout}")
 
     @property
     def num_tokens(self) -> int:
@@ -110,7 +111,7 @@ class AdapterConfig:
         """Rebuild from a saved dict; keys from a newer release are ignored with a warning."""
         version = int(data.get("version", CONFIG_VERSION))
         if version > CONFIG_VERSION:
-            raise ValueError(
+            raise FusionAdapterError(
                 f"adapter config version {version} is newer than this fusion-adapter understands "
                 f"({CONFIG_VERSION}); upgrade fusion-adapter to load it"
             )
@@ -367,29 +368,29 @@ class FeatureFusionAdapter(nn.Module):
     def _check_inputs(self, main: torch.Tensor, sides: Sequence[torch.Tensor]) -> None:
         cfg = self.config
         if not isinstance(main, torch.Tensor) or main.dim() != 4:
-            raise ValueError(f"main features must be a (B,C,h,w) tensor, got {_describe(main)}")
+            raise FusionAdapterError(f"main features must be a (B,C,h,w) tensor, got {_describe(main)}")
         if main.shape[1] != cfg.main_dim:
-            raise ValueError(
+            raise FusionAdapterError(
                 f"main features have {main.shape[1]} channels but the adapter was built for main_dim={cfg.main_dim}; "
                 f"build it with main_dim={main.shape[1]} or hook the feature module it was made for"
             )
         if isinstance(sides, torch.Tensor) or not isinstance(sides, Sequence):
             raise TypeError(f"sides must be a list of (B,C,h,w) tensors, one per side stream; got {_describe(sides)}")
         if len(sides) != len(cfg.side_dims):
-            raise ValueError(
+            raise FusionAdapterError(
                 f"the adapter expects {len(cfg.side_dims)} side stream(s) with channels {cfg.side_dims} "
                 f"but got {len(sides)}; give one map per stream or rebuild with side_dims of the branches you use"
             )
         for k, (side, channels) in enumerate(zip(sides, cfg.side_dims)):
             if not isinstance(side, torch.Tensor) or side.dim() != 4 or min(side.shape[-2:], default=0) <= 0:
-                raise ValueError(f"side stream {k} must be a non-empty (B,C,h,w) map to resample, got {_describe(side)}")
+                raise FusionAdapterError(f"side stream {k} must be a non-empty (B,C,h,w) map to resample, got {_describe(side)}")
             if side.shape[0] != main.shape[0]:
-                raise ValueError(
+                raise FusionAdapterError(
                     f"side stream {k} has batch {side.shape[0]} but the main features have batch {main.shape[0]}: "
                     "each side map must come from the same images as the main features"
                 )
             if side.shape[1] != channels:
-                raise ValueError(
+                raise FusionAdapterError(
                     f"side stream {k} has {side.shape[1]} channels but the adapter expects {channels}; "
                     f"rebuild with side_dims={tuple(s.shape[1] for s in sides)}"
                 )

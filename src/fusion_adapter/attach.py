@@ -19,7 +19,6 @@ not recomputed, so a tracker pays the adapter once per new frame.
 
 from __future__ import annotations
 
-import difflib
 import hashlib
 import threading
 import weakref
@@ -32,8 +31,10 @@ import torch
 from torch import nn
 
 from .adapter import FeatureFusionAdapter
+from .errors import ContractError, FusionAdapterError, StateError
 from .registry import TrackerBinding, resolve_binding
-from .spec import HookSpec
+from .side.base import declared_side_dims, run_sides
+from .spec import HookSpec, replace_output, resolve_submodule, select_output
 
 _SAMPLED_POSITIONS = 64
 _ATTACHED: weakref.WeakKeyDictionary[nn.Module, FusedModel] = weakref.WeakKeyDictionary()
@@ -106,29 +107,6 @@ class _LRU:
             self._items.clear()
 
 
-def _resolve_module(net: nn.Module, path: str, role: str) -> nn.Module:
-    if path == "":
-        return net
-    try:
-        return net.get_submodule(path)
-    except AttributeError:
-        names = [name for name, _ in net.named_modules() if name]
-        close = difflib.get_close_matches(path, names, n=5, cutoff=0.5)
-        hint = f" Close matches: {', '.join(close)}." if close else ""
-        raise ValueError(
-            f"HookSpec.{role}={path!r} is not a submodule of {type(net).__name__}.{hint} "
-            "Give the dotted path as printed by net.named_modules()."
-        ) from None
-
-
-def _declared_side_channels(branches: list[nn.Module]) -> tuple[int, ...] | None:
-    """Channels of every side stream from the branches' timm-style ``feature_info``, if all declare it."""
-    infos = [getattr(branch, "feature_info", None) for branch in branches]
-    if any(info is None for info in infos):
-        return None
-    return tuple(int(item.channels) for info in infos for item in info)
-
-
 def _as_side_list(side: nn.Module | Sequence[nn.Module]) -> list[nn.Module]:
     branches = [side] if isinstance(side, nn.Module) else list(side)
     if not branches or not all(isinstance(b, nn.Module) for b in branches):
@@ -158,8 +136,8 @@ class _FusionHooks:
         self.fused_reused = 0
         self.fused_computed = 0
         self._local = threading.local()
-        image_module = _resolve_module(net, spec.image_module, "image_module")
-        self.feature_module = _resolve_module(net, spec.feature_module, "feature_module")
+        image_module = resolve_submodule(net, spec.image_module, "HookSpec.image_module")
+        self.feature_module = resolve_submodule(net, spec.feature_module, "HookSpec.feature_module")
         self._watched = [*adapter.parameters(), *self.feature_module.parameters()]
         self.handles = [
             image_module.register_forward_hook(self._on_images),
@@ -189,7 +167,7 @@ class _FusionHooks:
             return
         self._local.image_calls = getattr(self._local, "image_calls", 0) + 1
         if not args or not isinstance(args[0], torch.Tensor) or args[0].dim() != 4:
-            raise ValueError(
+            raise FusionAdapterError(
                 f"fusion hook at {self.spec.image_module!r} expects images (B,3,H,W) as the first positional "
                 f"argument, got {type(args[0]).__name__ if args else 'no positional argument'}; "
                 "point HookSpec.image_module at the module that takes the images"
@@ -207,38 +185,22 @@ class _FusionHooks:
 
     def _run_side(self, images: torch.Tensor) -> list[torch.Tensor]:
         trainable = any(p.requires_grad for branch in self.side for p in branch.parameters())
-        outputs: list[torch.Tensor] = []
         with torch.set_grad_enabled(trainable and torch.is_grad_enabled()):
-            for index, branch in enumerate(self.side):
-                result = branch(images)
-                maps = [result] if isinstance(result, torch.Tensor) else list(result) if isinstance(result, (list, tuple)) else None
-                if maps is None or not all(isinstance(m, torch.Tensor) and m.dim() == 4 for m in maps):
-                    raise TypeError(
-                        f"side branch {index} ({type(branch).__name__}) must return a (B,C,h,w) tensor or a list of "
-                        f"them, got {type(result).__name__}"
-                    )
-                for m in maps:
-                    if m.shape[0] != images.shape[0]:
-                        raise ValueError(
-                            f"side branch {index} ({type(branch).__name__}) returned batch {m.shape[0]} for "
-                            f"{images.shape[0]} images; it must return one map per image"
-                        )
-                outputs.extend(maps)
-        return outputs
+            return run_sides(self.side, images)
 
     def _on_features(self, module: nn.Module, args: tuple, output: Any) -> Any:
         if not self.enabled:
             return None
         self._local.feature_calls = getattr(self._local, "feature_calls", 0) + 1
-        main = _select(output, self.spec)
+        main = select_output(output, self.spec)
         if not args or not isinstance(args[0], torch.Tensor) or args[0].shape[0] != main.shape[0]:
-            raise ValueError(
+            raise FusionAdapterError(
                 f"fusion hook at {self.spec.feature_module!r}: its first positional argument must be the per-sample "
                 "backbone features (or images) the fused output comes from"
             )
         digests = fingerprints(args[0])
         fused = self._fuse(main, digests)
-        return _replace(output, self.spec, fused)
+        return replace_output(output, self.spec, fused)
 
     def _fuse(self, main: torch.Tensor, digests: list[bytes]) -> torch.Tensor:
         reuse = not self.adapter.training and not torch.is_grad_enabled()
@@ -259,7 +221,7 @@ class _FusionHooks:
         for i in todo:
             sample = self.side_cache.get(digests[i])
             if sample is None:
-                raise RuntimeError(
+                raise ContractError(
                     f"{self.spec.feature_module!r} received features whose image never passed "
                     f"{self.spec.image_module!r} while the adapter was attached (or whose side features were "
                     f"evicted from the cache of {self.side_cache.capacity} samples). Its first input must be "
@@ -316,44 +278,6 @@ def _count_tensors(value: Any) -> int:
     return sum(1 for _ in _iter_tensors(value))
 
 
-def _select(output: Any, spec: HookSpec) -> torch.Tensor:
-    key = spec.feature_key
-    where = f"output of {spec.feature_module!r}"
-    if key is None:
-        if not isinstance(output, torch.Tensor):
-            raise TypeError(
-                f"the {where} is a {type(output).__name__}; set HookSpec.feature_key to the entry to fuse"
-                + (f" (one of {list(output)})" if isinstance(output, dict) else "")
-            )
-        selected = output
-    elif isinstance(output, dict):
-        if key not in output:
-            raise KeyError(f"HookSpec.feature_key={key!r} is not in the {where}; its keys are {list(output)}")
-        selected = output[key]
-    elif isinstance(output, (list, tuple)):
-        if not isinstance(key, int) or not -len(output) <= key < len(output):
-            raise KeyError(f"HookSpec.feature_key={key!r} is not a valid index into the {where} (length {len(output)})")
-        selected = output[key]
-    else:
-        raise TypeError(f"HookSpec.feature_key={key!r} was given but the {where} is a {type(output).__name__}")
-    if not isinstance(selected, torch.Tensor) or selected.dim() != 4:
-        raise TypeError(f"the features to fuse ({where}, key {key!r}) must be a (B,C,h,w) tensor")
-    return selected
-
-
-def _replace(output: Any, spec: HookSpec, fused: torch.Tensor) -> Any:
-    key = spec.feature_key
-    if key is None:
-        return fused
-    if isinstance(output, dict):
-        replaced = type(output)(output) if not isinstance(output, OrderedDict) else OrderedDict(output)
-        replaced[key] = fused
-        return replaced
-    items = list(output)
-    items[key] = fused
-    return type(output)(*items) if hasattr(output, "_fields") else type(output)(items)
-
-
 class FusedModel(nn.Module):
     """A frozen tracker network with a fusion adapter in it; behaves like the network it wraps.
 
@@ -408,7 +332,7 @@ class FusedModel(nn.Module):
     @property
     def hooks(self) -> _FusionHooks:
         if self._hooks is None:
-            raise RuntimeError("this FusedModel was detached; call fa.attach() again to fuse")
+            raise StateError("this FusedModel was detached; call fa.attach() again to fuse")
         return self._hooks
 
     def forward(self, *args: Any, **kwargs: Any) -> Any:
@@ -418,7 +342,7 @@ class FusedModel(nn.Module):
         output = self.net(*args, **kwargs)
         images_after, features_after = hooks.calls()
         if hooks.enabled and images_after > images_before and features_after == features_before:
-            raise RuntimeError(
+            raise ContractError(
                 f"the network ran {self.spec.image_module!r} but never {self.spec.feature_module!r}, so nothing "
                 "was fused; check HookSpec.feature_module"
             )
@@ -457,7 +381,7 @@ class FusedModel(nn.Module):
     def online_tracker(self, **params: Any) -> Any:
         """The binding's online tracker running on this fused network, in eval mode (fused results reused)."""
         if self.binding is None or self.binding.tracker_factory is None:
-            raise RuntimeError("this network's binding has no online tracker; attach with tracker=NAME of one that has")
+            raise StateError("this network's binding has no online tracker; attach with tracker=NAME of one that has")
         return self.binding.tracker_factory(self.eval(), **params)
 
     def trainable_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
@@ -490,7 +414,7 @@ def attach(
     to the network's device. ``cache_size`` bounds the per-sample side-feature and fused-result caches.
     """
     if (tracker is None) == (spec is None):
-        raise ValueError("give exactly one of tracker=NAME (a registered binding) or spec=fa.HookSpec(...)")
+        raise FusionAdapterError("give exactly one of tracker=NAME (a registered binding) or spec=fa.HookSpec(...)")
     if not isinstance(net, nn.Module):
         raise TypeError(f"net must be an nn.Module, got {type(net).__name__}")
     if hasattr(net, "_orig_mod"):
@@ -503,27 +427,27 @@ def attach(
     if binding is not None:
         spec = binding.hook_spec
         if adapter.config.main_dim != binding.feature_dim:
-            raise ValueError(
+            raise FusionAdapterError(
                 f"the adapter has main_dim={adapter.config.main_dim} but {tracker_name or 'the binding'} fuses "
                 f"{binding.feature_dim}-channel features; build it with main_dim={binding.feature_dim}"
             )
     recorded = getattr(adapter, "checkpoint_info", None)
     if recorded is not None and recorded.tracker and tracker_name and recorded.tracker != tracker_name:
-        raise ValueError(
+        raise FusionAdapterError(
             f"this adapter was trained for tracker {recorded.tracker!r} but is being attached to {tracker_name!r}; "
             "load the adapter made for this tracker"
         )
-    declared = _declared_side_channels(branches)
+    declared = declared_side_dims(branches)
     if declared is not None and declared != adapter.config.side_dims:
-        raise ValueError(
+        raise FusionAdapterError(
             f"the side branches declare outputs with channels {declared} (their feature_info) but the adapter "
             f"expects side_dims={adapter.config.side_dims}; build the adapter with side_dims={declared}"
         )
     if cache_size < 1:
-        raise ValueError("cache_size must be at least 1")
+        raise FusionAdapterError("cache_size must be at least 1")
     with _ATTACH_LOCK:
         if net in _ATTACHED:
-            raise RuntimeError(
+            raise StateError(
                 "this network already has a fusion adapter attached; call fused.detach() on the existing FusedModel "
                 "before attaching another"
             )

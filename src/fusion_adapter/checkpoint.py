@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -20,9 +21,11 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors_bytes
 from safetensors.torch import save as save_safetensors_bytes
+from torch import nn
 
 from . import __version__
 from .adapter import AdapterConfig, FeatureFusionAdapter
+from .errors import FusionAdapterError, MissingFileError
 from .fileio import atomic_write_bytes
 from .registry import TrackerBinding, resolve_binding
 from .spec import HookSpec
@@ -45,10 +48,30 @@ class AdapterInfo:
     tracker: str | None = None
     hook_spec: HookSpec | None = None
     feature_dim: int | None = None
-    side: str | None = None
-    side_config: dict[str, Any] = field(default_factory=dict)
+    sides: list[dict[str, Any]] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
     path: Path | None = None
+
+    @property
+    def side(self) -> str | None:
+        """The registry name of the side branch (one branch; None when it was not made by the registry)."""
+        return self.sides[0].get("name") if len(self.sides) == 1 else None
+
+    @property
+    def side_config(self) -> dict[str, Any] | None:
+        """The settings the side branch was created with (one branch; None when they are not plain data)."""
+        return self.sides[0].get("config") if len(self.sides) == 1 else None
+
+
+def side_record(branch: nn.Module) -> dict[str, Any]:
+    """How to rebuild ``branch``: its registry name and settings (stamped by ``fa.side_branches.create``)
+    and its class; name and config are None for a branch made otherwise."""
+    spec = getattr(branch, "side_branch_spec", None) or {}
+    return {
+        "name": spec.get("name"),
+        "config": spec.get("config"),
+        "class": f"{type(branch).__module__}.{type(branch).__qualname__}",
+    }
 
 
 def save_adapter(
@@ -56,18 +79,24 @@ def save_adapter(
     adapter: FeatureFusionAdapter,
     *,
     tracker: str | TrackerBinding | None = None,
-    side: str | None = None,
-    side_config: dict[str, Any] | None = None,
+    side: nn.Module | Sequence[nn.Module] | None = None,
     **extra: Any,
 ) -> Path:
     """Write the adapter's weights and description to ``directory``; returns the directory.
 
     ``tracker`` is the binding name the adapter was trained for (its hook spec and feature size are
-    recorded), ``side`` the side branch's registered name, ``extra`` any JSON-serialisable training
-    information (recipe, losses, ...).
+    recorded); ``side`` the side branch module(s) it fuses: each records its registry name and the
+    settings it was created with (``fa.side_branches.create`` stamps them), so that
+    :func:`load_fused` rebuilds the same branch; ``extra`` any JSON-serialisable training information.
     """
     if not isinstance(adapter, FeatureFusionAdapter):
         raise TypeError(f"save_adapter saves a fa.FeatureFusionAdapter, got {type(adapter).__name__}")
+    if isinstance(side, str):
+        raise TypeError(
+            f"save_adapter(side={side!r}): pass the side-branch module itself (from fa.side_branches.create); "
+            "it records its name and the settings it was built with"
+        )
+    branches = [] if side is None else [side] if isinstance(side, nn.Module) else list(side)
     directory = Path(directory)
     tracker_name = tracker if isinstance(tracker, str) else None
     binding = resolve_binding(tracker) if tracker is not None else None
@@ -84,7 +113,9 @@ def save_adapter(
             "feature_dim": binding.feature_dim,
             "feature_stride": binding.feature_stride,
         },
-        "side": None if side is None else {"name": side, "config": side_config or {}},
+        "side": None if not branches else side_record(branches[0]) if len(branches) == 1 else [
+            side_record(b) for b in branches
+        ],
         "weights_sha256": hashlib.sha256(weights).hexdigest(),
         "extra": extra,
     }
@@ -113,55 +144,54 @@ def load_adapter(
     config_path, weights_path = directory / CONFIG_FILE, directory / WEIGHTS_FILE
     for path in (config_path, weights_path):
         if not path.is_file():
-            raise FileNotFoundError(f"{path} does not exist; an adapter directory holds {CONFIG_FILE} and {WEIGHTS_FILE}")
+            raise MissingFileError(f"{path} does not exist; an adapter directory holds {CONFIG_FILE} and {WEIGHTS_FILE}")
     try:
         description = json.loads(config_path.read_text())
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{config_path} is not valid JSON ({exc}); the checkpoint is damaged") from None
+        raise FusionAdapterError(f"{config_path} is not valid JSON ({exc}); the checkpoint is damaged") from None
     if description.get("format") != FORMAT_NAME:
-        raise ValueError(f"{config_path} is not a fusion-adapter description (format={description.get('format')!r})")
+        raise FusionAdapterError(f"{config_path} is not a fusion-adapter description (format={description.get('format')!r})")
     version = int(description.get("format_version", 0))
     if version > FORMAT_VERSION:
-        raise ValueError(
+        raise FusionAdapterError(
             f"{config_path} was written by fusion-adapter {description.get('library_version')} in format version "
             f"{version}; this fusion-adapter ({__version__}) reads up to {FORMAT_VERSION}: upgrade fusion-adapter"
         )
     weights = weights_path.read_bytes()
     expected = description.get("weights_sha256")
     if expected and hashlib.sha256(weights).hexdigest() != expected:
-        raise ValueError(
+        raise FusionAdapterError(
             f"{weights_path} does not match the checksum recorded in {CONFIG_FILE}: the file is truncated or "
             "corrupted; copy it again"
         )
     try:
         state = load_safetensors_bytes(weights)
     except (SafetensorError, ValueError) as exc:
-        raise ValueError(f"{weights_path} is not a readable safetensors file ({exc}); copy it again") from None
+        raise FusionAdapterError(f"{weights_path} is not a readable safetensors file ({exc}); copy it again") from None
     config = AdapterConfig.from_dict(description["adapter"])
     adapter = FeatureFusionAdapter.from_config(config)
     missing, unexpected = _compare_keys(adapter.state_dict(), state)
     if missing or unexpected:
-        raise ValueError(
+        raise FusionAdapterError(
             f"{weights_path} does not fit the adapter described in {CONFIG_FILE}: "
             f"missing {missing or 'none'}, unexpected {unexpected or 'none'}"
         )
     adapter.load_state_dict(state, strict=True)
     adapter.to(map_location)
     recorded_tracker = description.get("tracker") or {}
-    recorded_side = description.get("side") or {}
+    recorded_side = description.get("side") or []
     info = AdapterInfo(
         config=config,
         library_version=description.get("library_version", "unknown"),
         tracker=recorded_tracker.get("name"),
         hook_spec=HookSpec.from_dict(recorded_tracker["hook_spec"]) if recorded_tracker.get("hook_spec") else None,
         feature_dim=recorded_tracker.get("feature_dim"),
-        side=recorded_side.get("name"),
-        side_config=recorded_side.get("config", {}),
+        sides=[recorded_side] if isinstance(recorded_side, dict) else list(recorded_side),
         extra=description.get("extra", {}),
         path=directory,
     )
     if tracker is not None and info.tracker is not None and info.tracker != tracker:
-        raise ValueError(f"{directory} holds an adapter for tracker {info.tracker!r}, not {tracker!r}")
+        raise FusionAdapterError(f"{directory} holds an adapter for tracker {info.tracker!r}, not {tracker!r}")
     adapter.checkpoint_info = info
     return adapter, info
 
@@ -180,22 +210,35 @@ def load_fused(
     its recorded registry name and config unless ``side`` is given.
     """
     from .attach import attach
-    from .registry import SIDE_BRANCHES, TRACKERS
+    from .registry import TRACKERS
 
     adapter, info = load_adapter(directory)
     if net is None:
         if info.tracker is None:
-            raise ValueError(f"{directory} records no tracker binding; pass net= (and attach with its HookSpec)")
+            raise FusionAdapterError(f"{directory} records no tracker binding; pass net= (and attach with its HookSpec)")
         net = TRACKERS.create(info.tracker, **network_kwargs)
     if side is None:
-        if info.side is None:
-            raise ValueError(f"{directory} records no side branch; pass side= (the module the adapter was trained with)")
-        side = SIDE_BRANCHES.create(info.side, **info.side_config)
+        if not info.sides:
+            raise FusionAdapterError(f"{directory} records no side branch; pass side= (the module the adapter was trained with)")
+        side = [_rebuild_side(record, directory) for record in info.sides]
     if info.tracker is not None:
         return attach(net, adapter, side, tracker=info.tracker)
     if info.hook_spec is None:
-        raise ValueError(f"{directory} records neither a tracker nor a hook spec; attach it yourself with fa.attach")
+        raise FusionAdapterError(f"{directory} records neither a tracker nor a hook spec; attach it yourself with fa.attach")
     return attach(net, adapter, side, spec=info.hook_spec)
+
+
+def _rebuild_side(record: dict[str, Any], directory: str | os.PathLike) -> nn.Module:
+    """The side branch an adapter.json record describes, built again through the registry."""
+    from .registry import SIDE_BRANCHES
+
+    if record.get("name") is None or record.get("config") is None:
+        raise FusionAdapterError(
+            f"{directory} records a side branch ({record.get('class', 'unknown class')}) that fa.side_branches.create "
+            "cannot rebuild (it was not made by the registry, or with settings that are not plain data); pass side= "
+            "(the module the adapter was trained with)"
+        )
+    return SIDE_BRANCHES.create(record["name"], **record["config"])
 
 
 def _compare_keys(expected: dict[str, torch.Tensor], found: dict[str, torch.Tensor]) -> tuple[list[str], list[str]]:

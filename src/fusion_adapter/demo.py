@@ -19,6 +19,8 @@ import argparse
 import json
 from pathlib import Path
 
+from .errors import FusionAdapterError
+
 HELP = "run the bundled end-to-end demo: render, track, train the adapter, track fused, report"
 DEFAULT_RECIPE = Path(__file__).resolve().parents[2] / "adapters" / "tomp_tiny-synthetic.toml"
 # Opaque sequences 1-3 of each class are tested; 4-6 join training, as LaSOT does in TOTEM.
@@ -81,7 +83,7 @@ def data_roots(
         roots["tracker-pretraining"] = str(pretraining)
     unknown = sorted(sources - set(roots))
     if unknown:
-        raise ValueError(
+        raise FusionAdapterError(
             f"recipe {recipe_path} trains on {unknown}, which the demo does not render; "
             f"its data sources must be among {sorted(roots)}"
         )

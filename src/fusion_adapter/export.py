@@ -13,7 +13,7 @@ import contextlib
 import io
 import logging
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,14 +23,23 @@ import torch
 from torch import nn
 
 from .adapter import FeatureFusionAdapter
+from .errors import FusionAdapterError
 from .registry import TrackerBinding, resolve_binding
 from .side.base import run_sides, side_dims
-from .spec import HookSpec
+from .spec import HookSpec, resolve_submodule, select_entry, select_output
 
 MAIN_INPUT = "main"
 IMAGES_INPUT = "images"
 OUTPUT_NAME = "fused"
 DEFAULT_ATOL = 1e-4
+
+
+class ExportError(FusionAdapterError, RuntimeError):
+    """The ONNX exporter could not trace the module."""
+
+
+class ParityError(FusionAdapterError, AssertionError):
+    """An exported file computes something else than the PyTorch module it came from."""
 
 
 def side_input_names(count: int) -> list[str]:
@@ -58,33 +67,6 @@ class AdapterGraph(nn.Module):
         return self.adapter(main, [_resample_to(side, main) for side in sides])
 
 
-def _module(net: nn.Module, path: str, role: str) -> nn.Module:
-    try:
-        return net.get_submodule(path)
-    except AttributeError:
-        names = [name for name, _ in net.named_modules() if name][:12]
-        raise AttributeError(
-            f"{role} {path!r} is not a submodule of {type(net).__name__}; its modules include {names}"
-        ) from None
-
-
-def _entry(output: Any, key: str | int | None, what: str) -> torch.Tensor:
-    if key is None:
-        if isinstance(output, torch.Tensor):
-            return output
-        if isinstance(output, Mapping) and len(output) == 1:
-            return next(iter(output.values()))
-        choices = list(output) if isinstance(output, Mapping) else f"indices 0..{len(output) - 1}"
-        raise TypeError(f"the {what} is a {type(output).__name__}; name the entry to use (one of {choices})")
-    if isinstance(output, Mapping):
-        if key not in output:
-            raise KeyError(f"{key!r} is not in the {what}; its keys are {list(output)}")
-        return output[key]
-    if isinstance(output, (list, tuple)) and isinstance(key, int):
-        return output[key]
-    raise TypeError(f"key {key!r} was given but the {what} is a {type(output).__name__}")
-
-
 class FusedFeaturePath(nn.Module):
     """images -> backbone -> head feature module -> adapter, as one explicit module (no hooks).
 
@@ -108,14 +90,14 @@ class FusedFeaturePath(nn.Module):
         if not isinstance(spec, HookSpec):
             spec = resolve_binding(spec).hook_spec
         self.spec = spec
-        self.backbone = _module(network, spec.image_module, "HookSpec.image_module")
+        self.backbone = resolve_submodule(network, spec.image_module, "HookSpec.image_module")
         same = spec.feature_module == spec.image_module
-        self.feature_module = None if same else _module(network, spec.feature_module, "HookSpec.feature_module")
+        self.feature_module = None if same else resolve_submodule(network, spec.feature_module, "HookSpec.feature_module")
         self.backbone_key = backbone_key
         self.adapter = adapter
         branches = [] if sides is None else ([sides] if isinstance(sides, nn.Module) else list(sides))
         if branches and side_dims(branches) != adapter.config.side_dims:
-            raise ValueError(
+            raise FusionAdapterError(
                 f"the side branches give channels {side_dims(branches)} but the adapter expects "
                 f"{adapter.config.side_dims}; pass the branches the adapter was trained with"
             )
@@ -138,14 +120,14 @@ class FusedFeaturePath(nn.Module):
         """The unfused features the tracker's head would see (hooks bypassed)."""
         backbone_out = self.backbone.forward(images)
         if self.feature_module is None:
-            return _entry(backbone_out, self.spec.feature_key, f"output of {self.spec.image_module!r}")
-        head_in = _entry(backbone_out, self.backbone_key, f"output of {self.spec.image_module!r} (set backbone_key)")
-        return _entry(self.feature_module.forward(head_in), self.spec.feature_key, f"output of {self.spec.feature_module!r}")
+            return select_output(backbone_out, self.spec)
+        head_in = select_entry(backbone_out, self.backbone_key, f"output of {self.spec.image_module!r}", "backbone_key")
+        return select_output(self.feature_module.forward(head_in), self.spec)
 
     def forward(self, images: torch.Tensor, *side_features: torch.Tensor) -> torch.Tensor:
         """Tracker images (B, 3, H, W) (and side maps, when the branches are not inside) -> fused features."""
         if len(side_features) != self.num_side_inputs:
-            raise ValueError(
+            raise FusionAdapterError(
                 f"FusedFeaturePath takes images and {self.num_side_inputs} side map(s), got {len(side_features)}"
             )
         main = self.main_features(images)
@@ -207,7 +189,7 @@ def _export(
                 verbose=verbose,
             )
         except Exception as exc:
-            raise RuntimeError(
+            raise ExportError(
                 f"ONNX export of {type(module).__name__} failed: {type(exc).__name__}: {exc}\n{sink.getvalue()[-2000:]}"
             ) from exc
         finally:
@@ -274,7 +256,7 @@ def export_fused_path_onnx(
     path = Path(path)
     count = path_module.num_side_inputs
     if count and (side_shapes is None or len(side_shapes) != count):
-        raise ValueError(f"this fused path takes {count} side map(s): pass side_shapes=[(C, h, w), ...] for them")
+        raise FusionAdapterError(f"this fused path takes {count} side map(s): pass side_shapes=[(C, h, w), ...] for them")
     shapes = [(batch, 3, *image_size)] + [(batch, *shape) for shape in (side_shapes or [])]
     names = [IMAGES_INPUT, *side_input_names(count)]
     inputs = _example_inputs(path_module, shapes)
@@ -308,13 +290,13 @@ def run_onnx(session: Any, inputs: Sequence[torch.Tensor]) -> torch.Tensor:
 def check_onnx_parity(
     module: nn.Module, path: str | Path, inputs: Sequence[torch.Tensor], *, atol: float = DEFAULT_ATOL
 ) -> float:
-    """Largest |onnxruntime - PyTorch| of ``module`` on ``inputs``; raises AssertionError above ``atol``."""
+    """Largest |onnxruntime - PyTorch| of ``module`` on ``inputs``; raises :class:`ParityError` above ``atol``."""
     with _eval_mode(module), torch.no_grad():
         expected = module(*inputs).cpu()
     actual = run_onnx(onnx_session(path), inputs)
     if actual.shape != expected.shape:
-        raise AssertionError(f"ONNX output shape {tuple(actual.shape)} != PyTorch {tuple(expected.shape)} ({path})")
+        raise ParityError(f"ONNX output shape {tuple(actual.shape)} != PyTorch {tuple(expected.shape)} ({path})")
     error = float((actual - expected).abs().max())
     if not error <= atol:
-        raise AssertionError(f"ONNX output differs from PyTorch by {error:.3g} > {atol:g} ({path})")
+        raise ParityError(f"ONNX output differs from PyTorch by {error:.3g} > {atol:g} ({path})")
     return error

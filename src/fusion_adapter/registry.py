@@ -12,55 +12,23 @@ import builtins
 import difflib
 import fnmatch
 import importlib
+import json
+import os
 import re
 import threading
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any, Generic, TypeVar
 
 from torch import nn
 
-from .spec import HookSpec
+from .binding import TrackerBinding
+from .errors import FusionAdapterError, UnknownNameError
 
 T = TypeVar("T")
 
 _NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_.\-]*$")
-
-
-@dataclass(frozen=True)
-class TrackerBinding:
-    """Everything the library needs to know about one tracker network, none of it tracker code.
-
-    ``build_network(checkpoint=None, **kwargs)`` returns the frozen network (an nn.Module).
-    ``hook_spec`` says where images enter and which features the adapter replaces; ``feature_dim`` and
-    ``feature_stride`` describe those features so adapters size themselves. ``tracker_factory(net,
-    **params)`` returns an online tracker with ``initialize(image, box)`` / ``track(image)``, and
-    ``objective`` is the training objective the trainer calls; both are optional so that a user can
-    register any module with a HookSpec alone.
-    """
-
-    hook_spec: HookSpec
-    feature_dim: int
-    feature_stride: int
-    build_network: Callable[..., nn.Module]
-    tracker_factory: Callable[..., Any] | None = None
-    objective: Any | None = None
-    crop_size: int | None = None
-    search_area_factor: float | None = None
-    description: str = ""
-    defaults: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.hook_spec, HookSpec):
-            raise TypeError(f"TrackerBinding.hook_spec must be a fa.HookSpec, got {type(self.hook_spec).__name__}")
-        for name in ("feature_dim", "feature_stride"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value <= 0:
-                raise ValueError(f"TrackerBinding.{name} must be a positive int, got {value!r}")
-        if not callable(self.build_network):
-            raise TypeError("TrackerBinding.build_network must be callable (it returns the network module)")
 
 
 class Registry(Generic[T]):
@@ -72,7 +40,7 @@ class Registry(Generic[T]):
         entry_point_group: str,
         builtins_module: str,
         validate: Callable[[str, Any], None],
-        create: Callable[[T, dict[str, Any]], Any],
+        create: Callable[[str, T, dict[str, Any]], Any],
     ) -> None:
         self.kind = kind
         self.entry_point_group = entry_point_group
@@ -91,14 +59,14 @@ class Registry(Generic[T]):
                 return obj
             return decorator
         if not isinstance(name, str) or not _NAME_PATTERN.match(name):
-            raise ValueError(
+            raise FusionAdapterError(
                 f"invalid {self.kind} name {name!r}: use lower-case letters, digits, '_', '.', '-' "
                 "(starting with a letter or digit)"
             )
         self._validate(name, entry)
         with self._lock:
             if name in self._entries and not override and self._entries[name] is not entry:
-                raise ValueError(
+                raise FusionAdapterError(
                     f"{self.kind} {name!r} is already registered; pass override=True to replace it"
                 )
             self._entries[name] = entry
@@ -109,7 +77,7 @@ class Registry(Generic[T]):
         self._ensure_loaded()
         with self._lock:
             if name not in self._entries:
-                raise KeyError(self._unknown_message(name))
+                raise UnknownNameError(self._unknown_message(name))
             del self._entries[name]
 
     def list(self, pattern: str = "*") -> builtins.list[str]:
@@ -123,12 +91,12 @@ class Registry(Generic[T]):
         self._ensure_loaded()
         with self._lock:
             if name not in self._entries:
-                raise KeyError(self._unknown_message(name))
+                raise UnknownNameError(self._unknown_message(name))
             return self._entries[name]
 
     def create(self, name: str, **kwargs: Any) -> Any:
         """Build the thing registered under ``name``."""
-        return self._create(self.get(name), kwargs)
+        return self._create(name, self.get(name), kwargs)
 
     def __contains__(self, name: object) -> bool:
         self._ensure_loaded()
@@ -173,37 +141,77 @@ def _validate_side_factory(name: str, entry: Any) -> None:
         raise TypeError(f"side branch {name!r}: expected a callable that returns an nn.Module")
 
 
-def _create_network(binding: TrackerBinding, kwargs: dict[str, Any]) -> nn.Module:
+def _create_network(name: str, binding: TrackerBinding, kwargs: dict[str, Any]) -> nn.Module:
     return binding.build_network(**kwargs)
 
 
-def _create_side(factory: Callable[..., nn.Module], kwargs: dict[str, Any]) -> nn.Module:
+def _path_text(value: Any) -> str:
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    raise TypeError(f"{type(value).__name__} is not JSON data")
+
+
+def _json_ready(kwargs: dict[str, Any]) -> dict[str, Any] | None:
+    """``kwargs`` as plain JSON data (paths become strings), or None when they hold objects (a module, ...)."""
+    try:
+        return json.loads(json.dumps(kwargs, default=_path_text))
+    except (TypeError, ValueError):
+        return None
+
+
+def _create_side(name: str, factory: Callable[..., nn.Module], kwargs: dict[str, Any]) -> nn.Module:
+    """Build a side branch and stamp it with how it was built (``side_branch_spec``: name and settings), so
+    that ``fa.save_adapter(side=branch)`` records it and ``fa.load_fused`` rebuilds the same branch."""
     module = factory(**kwargs)
     if not isinstance(module, nn.Module):
         raise TypeError(f"side-branch factory {factory!r} returned {type(module).__name__}, not an nn.Module")
+    module.side_branch_spec = {"name": name, "config": _json_ready(kwargs)}
     return module
 
 
-TRACKERS: Registry[TrackerBinding] = Registry(
-    "tracker", "fusion_adapter.trackers", "fusion_adapter.trackers", _validate_binding, _create_network
-)
-SIDE_BRANCHES: Registry[Callable[..., nn.Module]] = Registry(
-    "side branch", "fusion_adapter.side_branches", "fusion_adapter.side", _validate_side_factory, _create_side
-)
+def tracker_registry(builtins_module: str = "fusion_adapter.trackers") -> Registry[TrackerBinding]:
+    """A registry of tracker bindings (``fa.trackers`` is the one with the built-in families)."""
+    return Registry("tracker", "fusion_adapter.trackers", builtins_module, _validate_binding, _create_network)
 
 
-def register_tracker(name: str, binding: TrackerBinding | None = None, *, override: bool = False):
-    """Register a tracker binding (also usable as a decorator on a function returning one)."""
-    if binding is None:
-        def decorator(make_binding):
-            TRACKERS.register(name, make_binding() if callable(make_binding) else make_binding, override=override)
-            return make_binding
-        return decorator
-    return TRACKERS.register(name, binding, override=override)
+def side_branch_registry(builtins_module: str = "fusion_adapter.side") -> Registry[Callable[..., nn.Module]]:
+    """A registry of side-branch factories (``fa.side_branches`` is the one with the built-ins)."""
+    return Registry(
+        "side branch", "fusion_adapter.side_branches", builtins_module, _validate_side_factory, _create_side
+    )
+
+
+TRACKERS = tracker_registry()
+SIDE_BRANCHES = side_branch_registry()
+
+
+def register_tracker(
+    name: str, binding: TrackerBinding | None = None, *, override: bool = False, **binding_fields: Any
+):
+    """Register a tracker binding: ``register_tracker(name, binding)``, or as a decorator on the network
+    builder, ``@register_tracker(name, hook_spec=..., feature_dim=..., feature_stride=...)``, which builds
+    the binding around the decorated function and returns the function unchanged (as
+    :func:`register_side_branch` does with a side-branch factory)."""
+    if binding is not None:
+        if binding_fields:
+            raise TypeError("give either a TrackerBinding or its fields (as a decorator), not both")
+        return TRACKERS.register(name, binding, override=override)
+    if not binding_fields:
+        raise TypeError(
+            "register_tracker(name) as a decorator needs the binding's fields: @register_tracker(name, "
+            "hook_spec=fa.HookSpec(...), feature_dim=C, feature_stride=S) on the network builder"
+        )
+
+    def decorator(build_network: Callable[..., nn.Module]) -> Callable[..., nn.Module]:
+        TRACKERS.register(name, TrackerBinding(build_network=build_network, **binding_fields), override=override)
+        return build_network
+
+    return decorator
 
 
 def register_side_branch(name: str, factory: Callable[..., nn.Module] | None = None, *, override: bool = False):
-    """Register a side-branch factory (a callable returning an nn.Module); usable as a decorator."""
+    """Register a side-branch factory (a callable returning an nn.Module); as a decorator
+    (``@register_side_branch(name)``) it registers the decorated factory and returns it unchanged."""
     return SIDE_BRANCHES.register(name, factory, override=override)
 
 

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import overload
 
+from ..errors import FusionAdapterError, UnknownNameError
 from .sequence import Sequence
 
 TOTB_CLASSES: tuple[str, ...] = (
@@ -22,7 +23,7 @@ TOTEM_TEST_CLASSES: tuple[str, ...] = tuple(c for c in TOTB_CLASSES if c not in 
 ON_ERROR = ("raise", "skip")
 
 
-class DatasetError(ValueError):
+class DatasetError(FusionAdapterError):
     """Bad data in a dataset: names the file (and line) and what is wrong with it."""
 
     def __init__(self, message: str, path: str | Path | None = None, line: int | None = None) -> None:
@@ -56,7 +57,7 @@ class Dataset(SequenceABC[Sequence]):
         self.skipped = list(skipped or [])
         self._by_name = {s.name: s for s in self.sequences}
         if len(self._by_name) != len(self.sequences):
-            raise ValueError(f"dataset {name}: two sequences share a name; names must be unique")
+            raise FusionAdapterError(f"dataset {name}: two sequences share a name; names must be unique")
 
     def __len__(self) -> int:
         return len(self.sequences)
@@ -72,7 +73,7 @@ class Dataset(SequenceABC[Sequence]):
             try:
                 return self._by_name[key]
             except KeyError:
-                raise KeyError(f"no sequence {key!r} in dataset {self.name}") from None
+                raise UnknownNameError(f"no sequence {key!r} in dataset {self.name}") from None
         return self.sequences[key]
 
     def __iter__(self) -> Iterator[Sequence]:
@@ -154,11 +155,11 @@ def get_split(name: str) -> Split:
     if name.startswith("classes:"):
         patterns = frozenset(p.strip() for p in name[len("classes:") :].split(",") if p.strip())
         if not patterns:
-            raise ValueError(f"split {name!r} names no class; write e.g. 'classes:Beaker,Glass*'")
+            raise FusionAdapterError(f"split {name!r} names no class; write e.g. 'classes:Beaker,Glass*'")
         return Split(name, classes=patterns)
     match = _INDEX_SPLIT.match(name)
     if match is None:
-        raise ValueError(
+        raise FusionAdapterError(
             f"unknown split {name!r}; use one of {', '.join(SPLITS)}, 'videos:A-B[,C-D...]', "
             "'classes:NAME[,PATTERN...]', or several joined by '&'"
         )
@@ -167,7 +168,7 @@ def get_split(name: str) -> Split:
         low, _, high = part.partition("-")
         first, last = int(low), int(high or low)
         if last < first:
-            raise ValueError(f"split {name!r}: range {part} is empty; write the smaller index first")
+            raise FusionAdapterError(f"split {name!r}: range {part} is empty; write the smaller index first")
         indices.update(range(first, last + 1))
     return Split(name, indices=frozenset(indices))
 

@@ -1,24 +1,25 @@
 """Crops and augmentation of frame triplets into the batch a tracker's training objective reads.
 
-Each frame is cut to a square search region around its (jittered) target box, ``search_area_factor``
-times the box's geometric-mean size, and resampled to ``crop_size`` pixels. Test frames get the
-objective's centre and scale jitter (pytracking's convention: box size times ``exp(N(0,1) * scale)``,
-centre moved uniformly within ``+-0.5 * center_factor * sqrt(jittered area)``).
+Each frame is cut to a square search region around its (jittered) target box as the tracker
+binding's :class:`~fusion_adapter.CropSettings` say: ``search_area_factor`` times the box's
+geometric-mean size, resampled to ``crop_size`` pixels, with the settings' centre and scale jitter
+per frame role (pytracking's convention). The crops end normalised as the binding's
+:class:`~fusion_adapter.ImageNormalization` says, ready for the objective.
 
 The work is split so that nothing is resampled one image at a time. ``TripletDataset.__getitem__``
 (a DataLoader worker) decodes the frames, draws every random parameter from the sample's own
 generator and slices out the region each crop needs as uint8 (plain array slicing; regions larger
 than twice the crop are subsampled by an integer stride). :class:`TripletCollate` then pads the
 regions of the whole batch into one tensor and does the crops (one kornia ``warp_affine``) and the
-augmentation (kornia grayscale, saturation and Gaussian blur, brightness jitter, horizontal flip) on it at once.
+augmentation (kornia grayscale, saturation and Gaussian blur, brightness jitter, horizontal flip) and the
+normalisation on it at once.
 Out-of-image parts of a crop are zero, as in pytracking.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import kornia
@@ -26,6 +27,8 @@ import numpy as np
 import torch
 import torch.utils.data
 
+from ..binding import CropSettings, ImageNormalization
+from ..errors import FusionAdapterError
 from .sampling import EpochBatchIndices, TripletSampler, sample_rng
 
 
@@ -51,55 +54,14 @@ class Augmentation:
         for name in ("grayscale", "flip", "blur"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
-                raise ValueError(f"augmentation {name} is a probability in [0, 1], got {value}")
+                raise FusionAdapterError(f"augmentation {name} is a probability in [0, 1], got {value}")
         for name in ("brightness", "saturation"):
             if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"augmentation {name} must be in [0, 1), got {getattr(self, name)}")
+                raise FusionAdapterError(f"augmentation {name} must be in [0, 1), got {getattr(self, name)}")
         low, high = (float(v) for v in self.blur_sigma)
         if not 0.0 < low <= high:
-            raise ValueError(f"augmentation blur_sigma must be (low, high) with 0 < low <= high, got {self.blur_sigma}")
+            raise FusionAdapterError(f"augmentation blur_sigma must be (low, high) with 0 < low <= high, got {self.blur_sigma}")
         object.__setattr__(self, "blur_sigma", (low, high))
-
-
-@dataclass(frozen=True)
-class CropSettings:
-    """Where and how large the crops are; :meth:`from_objective` takes them from a tracker's objective."""
-
-    crop_size: int
-    search_area_factor: float
-    center_jitter: Mapping[str, float] = field(default_factory=lambda: {"train": 0.0, "test": 4.5})
-    scale_jitter: Mapping[str, float] = field(default_factory=lambda: {"train": 0.0, "test": 0.5})
-
-    def __post_init__(self) -> None:
-        if int(self.crop_size) <= 0 or self.search_area_factor <= 0:
-            raise ValueError(
-                f"crop_size and search_area_factor must be positive, got {self.crop_size} and {self.search_area_factor}"
-            )
-        for name in ("center_jitter", "scale_jitter"):
-            value = dict(getattr(self, name))
-            if set(value) != {"train", "test"}:
-                raise ValueError(f"{name} needs exactly the keys 'train' and 'test', got {sorted(value)}")
-            object.__setattr__(self, name, {k: float(v) for k, v in value.items()})
-
-    @classmethod
-    def from_objective(cls, objective: Any) -> CropSettings:
-        """Crop size, search area and jitter as a tracker binding's training objective declares them."""
-        missing = [
-            n
-            for n in ("crop_size", "search_area_factor", "center_jitter_factor", "scale_jitter_factor")
-            if not hasattr(objective, n)
-        ]
-        if missing:
-            raise TypeError(
-                f"the training objective {type(objective).__name__} lacks {missing}; a trainable binding's objective "
-                "declares crop_size, search_area_factor, center_jitter_factor and scale_jitter_factor"
-            )
-        return cls(
-            crop_size=int(objective.crop_size),
-            search_area_factor=float(objective.search_area_factor),
-            center_jitter=dict(objective.center_jitter_factor),
-            scale_jitter=dict(objective.scale_jitter_factor),
-        )
 
 
 def jittered_crop_box(
@@ -138,11 +100,19 @@ def cut_region(frame: np.ndarray, x0: float, y0: float, side: float, crop_size: 
 
 
 class TripletDataset(torch.utils.data.Dataset):
-    """Map-style dataset over ``(epoch, index)`` keys: decodes a sample's frames and prepares its crops."""
+    """Map-style dataset over ``(epoch, index)`` keys: decodes a sample's frames and prepares its crops
+    (cut where ``crop`` says, normalised with ``normalization``: the tracker binding's settings)."""
 
-    def __init__(self, sampler: TripletSampler, crop: CropSettings, augment: Augmentation | None = None) -> None:
+    def __init__(
+        self,
+        sampler: TripletSampler,
+        crop: CropSettings,
+        normalization: ImageNormalization,
+        augment: Augmentation | None = None,
+    ) -> None:
         self.sampler = sampler
         self.crop = crop
+        self.normalization = normalization
         self.augment = augment or Augmentation()
 
     def __len__(self) -> int:
@@ -184,13 +154,15 @@ class TripletDataset(torch.utils.data.Dataset):
 class TripletCollate:
     """Batches prepared samples: one padded uint8 tensor, one kornia warp for all crops, batched augmentation.
 
-    Returns the objective's batch ``train_images``/``test_images`` (F, B, 3, S, S) floats in [0, 1],
-    ``train_boxes``/``test_boxes`` (F, B, 4) x, y, w, h in crop pixels, and ``meta`` (one dict per
-    sample: dataset, sequence, frame indices) so that a failing batch can be named.
+    Returns the objective's batch (see ``fa.binding``): ``train_images``/``test_images`` (F, B, 3, S, S)
+    normalised with ``normalization``, ``train_boxes``/``test_boxes`` (F, B, 4) x, y, w, h in crop
+    pixels, and ``meta`` (one dict per sample: dataset, sequence, frame indices) so that a failing
+    batch can be named.
     """
 
-    def __init__(self, crop_size: int) -> None:
+    def __init__(self, crop_size: int, normalization: ImageNormalization) -> None:
         self.crop_size = int(crop_size)
+        self.normalization = normalization
 
     def __call__(self, items: list[dict[str, Any]]) -> dict[str, Any]:
         num_train = items[0]["num_train"]
@@ -209,7 +181,7 @@ class TripletCollate:
         )
         boxes = torch.from_numpy(np.concatenate([item["boxes"] for item in items])).float()
         crops, boxes = self._augment(crops, boxes, items, frames)
-        crops = crops.clamp_(0.0, 1.0).view(len(items), frames, 3, size, size).transpose(0, 1)
+        crops = self.normalization(crops.clamp_(0.0, 1.0)).view(len(items), frames, 3, size, size).transpose(0, 1)
         boxes = boxes.view(len(items), frames, 4).transpose(0, 1)
         return {
             "train_images": crops[:num_train].contiguous(),
@@ -253,17 +225,19 @@ def make_loader(
     world_size: int = 1,
     num_workers: int = 0,
     pin_memory: bool = False,
+    start_batch: int = 0,
 ) -> torch.utils.data.DataLoader:
-    """The DataLoader of one epoch on one rank (its share of every global batch of ``batch_size``);
-    ``pin_memory`` for fast asynchronous copies to a GPU."""
-    indices = EpochBatchIndices(len(dataset), batch_size, epoch, rank, world_size)
+    """The DataLoader of one epoch on one rank (its share of every global batch of ``batch_size``) from
+    global batch ``start_batch`` on (a run resumed inside an epoch); ``pin_memory`` for fast
+    asynchronous copies to a GPU."""
+    indices = EpochBatchIndices(len(dataset), batch_size, epoch, rank, world_size, start_batch)
     return torch.utils.data.DataLoader(
         dataset,
         batch_size=indices.per_rank,
         sampler=indices,
         num_workers=num_workers,
         pin_memory=pin_memory,
-        collate_fn=TripletCollate(dataset.crop.crop_size),
+        collate_fn=TripletCollate(dataset.crop.crop_size, dataset.normalization),
         drop_last=False,
         persistent_workers=False,
         # samples draw from their own keyed generators; a private generator keeps the loader from

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import FusionAdapterError
 from .dataset import ON_ERROR, Dataset, DatasetError, SkippedSequence, apply_split
 from .sequence import ATTRIBUTES, FrameReadError, ImageFrames, Sequence, VideoFrames, count_video_frames, read_image
 
@@ -246,7 +247,7 @@ def build_sequence(
 
 def _check_on_error(on_error: str) -> None:
     if on_error not in ON_ERROR:
-        raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
+        raise FusionAdapterError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
 
 
 def _collect(
@@ -405,5 +406,5 @@ def load_dataset(kind: str, root: str | Path, **options: Any) -> Dataset:
         "video": load_video,
     }
     if kind not in readers:
-        raise ValueError(f"unknown dataset kind {kind!r}; choose one of {', '.join(DATASETS)}")
+        raise FusionAdapterError(f"unknown dataset kind {kind!r}; choose one of {', '.join(DATASETS)}")
     return readers[kind](root, **options)

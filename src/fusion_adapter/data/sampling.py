@@ -17,11 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch.utils.data
 
+from ..errors import FusionAdapterError, UnknownNameError
 from .dataset import Dataset
 from .sequence import Sequence
 
 
-class SamplingError(ValueError):
+class SamplingError(FusionAdapterError):
     """Training data that cannot be sampled (no usable sequences, bad weights, ...)."""
 
 
@@ -135,7 +136,7 @@ class TripletSampler:
         for sequence, _ in self.sequences[self.names.index(dataset)]:
             if sequence.name == name:
                 return sequence
-        raise KeyError(f"no usable sequence {name!r} in dataset {dataset!r}")
+        raise UnknownNameError(f"no usable sequence {name!r} in dataset {dataset!r}")
 
     def state_dict(self) -> dict[str, int]:
         """Everything the sampler's randomness depends on (the per-sample generators are derived from it)."""
@@ -153,14 +154,16 @@ class TripletSampler:
 
 
 class EpochBatchIndices(torch.utils.data.Sampler):
-    """``(epoch, index)`` pairs of one rank's share of every global batch of an epoch.
+    """``(epoch, index)`` pairs of one rank's share of every global batch of an epoch, from ``start`` on.
 
     Global batch ``k`` holds indices ``k*B .. k*B+B-1``; rank ``r`` of ``W`` takes the ``r``-th slice
     of ``B / W`` of them, so the union over ranks is the batch a single process would see.
-    Incomplete last batches are dropped.
+    Incomplete last batches are dropped; batches before ``start`` are skipped (a resumed epoch).
     """
 
-    def __init__(self, samples_per_epoch: int, batch_size: int, epoch: int, rank: int = 0, world_size: int = 1) -> None:
+    def __init__(
+        self, samples_per_epoch: int, batch_size: int, epoch: int, rank: int = 0, world_size: int = 1, start: int = 0
+    ) -> None:
         if batch_size % world_size:
             raise SamplingError(
                 f"batch_size {batch_size} is not divisible by the {world_size} processes; choose a batch size "
@@ -173,13 +176,16 @@ class EpochBatchIndices(torch.utils.data.Sampler):
         self.per_rank = batch_size // world_size
         self.batch_size = batch_size
         self.num_batches = samples_per_epoch // batch_size
+        if not 0 <= start <= self.num_batches:
+            raise SamplingError(f"start batch {start} is outside the epoch's {self.num_batches} batches")
+        self.start = int(start)
         self.epoch, self.rank = int(epoch), int(rank)
 
     def __len__(self) -> int:
-        return self.num_batches * self.per_rank
+        return (self.num_batches - self.start) * self.per_rank
 
     def __iter__(self) -> Iterator[tuple[int, int]]:
-        for batch in range(self.num_batches):
+        for batch in range(self.start, self.num_batches):
             first = batch * self.batch_size + self.rank * self.per_rank
             for index in range(first, first + self.per_rank):
                 yield (self.epoch, index)

@@ -10,6 +10,8 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
+from ..errors import FusionAdapterError
+
 ATTRIBUTES: tuple[str, ...] = ("IV", "POC", "DEF", "MB", "ROT", "BC", "SV", "FOC", "FM", "OV", "LR", "ARC")
 ATTRIBUTE_NAMES: dict[str, str] = {
     "IV": "illumination variation",
@@ -27,7 +29,7 @@ ATTRIBUTE_NAMES: dict[str, str] = {
 }
 
 
-class FrameReadError(RuntimeError):
+class FrameReadError(FusionAdapterError, RuntimeError):
     """A frame that was listed could not be decoded (missing, truncated or not an image)."""
 
 
@@ -140,10 +142,10 @@ class Sequence:
         self.gt_boxes = np.asarray(self.gt_boxes, dtype=np.float64).reshape(-1, 4)
         self.absent = np.asarray(self.absent, dtype=bool).reshape(-1)
         if len(self.absent) != len(self.gt_boxes):
-            raise ValueError(f"sequence {self.name}: {len(self.absent)} absent flags for {len(self.gt_boxes)} boxes")
+            raise FusionAdapterError(f"sequence {self.name}: {len(self.absent)} absent flags for {len(self.gt_boxes)} boxes")
         unknown = set(self.attributes) - set(ATTRIBUTES)
         if unknown:
-            raise ValueError(f"sequence {self.name}: unknown attributes {sorted(unknown)}; use {', '.join(ATTRIBUTES)}")
+            raise FusionAdapterError(f"sequence {self.name}: unknown attributes {sorted(unknown)}; use {', '.join(ATTRIBUTES)}")
         self.attributes = frozenset(self.attributes)
 
     def __len__(self) -> int:
@@ -183,7 +185,7 @@ class Sequence:
     def mask(self, index: int) -> np.ndarray:
         """Decode the transparency mask of frame ``index`` (HxW uint8)."""
         if self.mask_paths is None:
-            raise ValueError(f"sequence {self.name} has no masks (expected a mask/ folder beside its frames)")
+            raise FusionAdapterError(f"sequence {self.name} has no masks (expected a mask/ folder beside its frames)")
         mask = cv2.imread(str(self.mask_paths[index]), cv2.IMREAD_GRAYSCALE)
         if mask is None:
             raise FrameReadError(f"cannot decode mask {self.mask_paths[index]}")

@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import FusionAdapterError
+
 CONVENTIONS: tuple[str, ...] = ("pytracking", "got10k", "lasot")
 SUCCESS_THRESHOLDS: np.ndarray = np.linspace(0.0, 1.0, 21)
 PRECISION_THRESHOLDS: np.ndarray = np.arange(0, 51, dtype=np.float64)
@@ -86,19 +88,19 @@ def ope(
     """
     _check_convention(convention)
     if exclude_invalid_frames and convention != "pytracking":
-        raise ValueError(
+        raise FusionAdapterError(
             f"exclude_invalid_frames is a pytracking option; the {convention!r} convention has its own "
             "rule for absent frames. Drop the flag or use convention='pytracking'."
         )
     pred = _as_boxes(pred_boxes, "pred_boxes")
     gt = _as_boxes(gt_boxes, "gt_boxes")
     if len(gt) == 0:
-        raise ValueError("gt_boxes is empty: a sequence needs at least its first frame's box")
+        raise FusionAdapterError("gt_boxes is empty: a sequence needs at least its first frame's box")
     visible = None
     if valid is not None:
         visible = np.asarray(valid, dtype=bool).reshape(-1)
         if len(visible) != len(gt):
-            raise ValueError(
+            raise FusionAdapterError(
                 f"valid has {len(visible)} entries but gt_boxes has {len(gt)} rows; give one flag per frame"
             )
     if convention == "pytracking":
@@ -114,10 +116,10 @@ def aggregate_ope(results: Iterable[OPEResult]) -> OPEResult:
     """Combine per-sequence results the way all three toolkits do: each sequence's curve weighs the same."""
     results = list(results)
     if not results:
-        raise ValueError("aggregate_ope needs at least one per-sequence OPEResult")
+        raise FusionAdapterError("aggregate_ope needs at least one per-sequence OPEResult")
     conventions = {r.convention for r in results}
     if len(conventions) != 1:
-        raise ValueError(f"cannot aggregate results of different conventions {sorted(conventions)}; score them alike")
+        raise FusionAdapterError(f"cannot aggregate results of different conventions {sorted(conventions)}; score them alike")
     weights = np.array([r.num_sequences for r in results], dtype=np.float64)
 
     def mean(name: str) -> np.ndarray:
@@ -164,7 +166,7 @@ def center_errors(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 def _check_convention(convention: str) -> None:
     if convention not in CONVENTIONS:
-        raise ValueError(f"unknown convention {convention!r}; choose one of {', '.join(CONVENTIONS)}")
+        raise FusionAdapterError(f"unknown convention {convention!r}; choose one of {', '.join(CONVENTIONS)}")
 
 
 def _as_boxes(boxes: np.ndarray | Sequence[Sequence[float]], name: str) -> np.ndarray:
@@ -172,7 +174,7 @@ def _as_boxes(boxes: np.ndarray | Sequence[Sequence[float]], name: str) -> np.nd
     if array.size == 0:
         return array.reshape(0, 4)
     if array.ndim != 2 or array.shape[1] != 4:
-        raise ValueError(f"{name} must be an N x 4 array of x, y, w, h rows, got shape {array.shape}")
+        raise FusionAdapterError(f"{name} must be an N x 4 array of x, y, w, h rows, got shape {array.shape}")
     return array
 
 
@@ -192,14 +194,14 @@ def _hold_previous(boxes: np.ndarray, bad: np.ndarray) -> np.ndarray:
 
 def _pytracking_errors(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray | None, exclude: bool) -> FrameErrors:
     if np.isnan(gt).any():
-        raise ValueError(f"gt_boxes has NaN in rows {_rows(np.isnan(gt).any(1))}; fix the annotation file")
+        raise FusionAdapterError(f"gt_boxes has NaN in rows {_rows(np.isnan(gt).any(1))}; fix the annotation file")
     if np.isnan(pred).any():
-        raise ValueError(
+        raise FusionAdapterError(
             f"pred_boxes has NaN in rows {_rows(np.isnan(pred).any(1))}; pytracking's analysis refuses such "
             "results: write a zero-size box (it takes the previous one) for frames without a prediction"
         )
     if (pred[:, 2:] < 0).any():
-        raise ValueError(f"pred_boxes has a negative width or height in rows {_rows((pred[:, 2:] < 0).any(1))}")
+        raise FusionAdapterError(f"pred_boxes has a negative width or height in rows {_rows((pred[:, 2:] < 0).any(1))}")
     n = len(gt)
     if len(pred):
         pred = _hold_previous(pred, (pred[:, 2:] == 0).any(1))
@@ -216,17 +218,17 @@ def _pytracking_errors(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray | N
         norm[box_valid & ~visible] = np.inf
     if exclude:
         if not valid.any():
-            raise ValueError("no valid frame left with exclude_invalid_frames=True; this sequence cannot be scored")
+            raise FusionAdapterError("no valid frame left with exclude_invalid_frames=True; this sequence cannot be scored")
         return FrameErrors(iou[valid], center[valid], norm[valid], int(valid.sum()))
     return FrameErrors(iou, center, norm, n)
 
 
 def _got10k_errors(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray | None) -> FrameErrors:
     if (pred[:, 2:] < 0).any():
-        raise ValueError(f"pred_boxes has a negative width or height in rows {_rows((pred[:, 2:] < 0).any(1))}")
+        raise FusionAdapterError(f"pred_boxes has a negative width or height in rows {_rows((pred[:, 2:] < 0).any(1))}")
     n = min(len(pred), len(gt))
     if n == 0:
-        raise ValueError("pred_boxes is empty; the got10k convention scores the frames both arrays cover")
+        raise FusionAdapterError("pred_boxes is empty; the got10k convention scores the frames both arrays cover")
     pred, gt = pred[:n].copy(), gt[:n]
     pred[0] = gt[0]
     keep = ~np.isnan(gt).any(1)
@@ -241,10 +243,10 @@ def _got10k_errors(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray | None)
 
 def _lasot_errors(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray | None) -> FrameErrors:
     if np.isnan(gt).any():
-        raise ValueError(f"gt_boxes has NaN in rows {_rows(np.isnan(gt).any(1))}; fix the annotation file")
+        raise FusionAdapterError(f"gt_boxes has NaN in rows {_rows(np.isnan(gt).any(1))}; fix the annotation file")
     n = len(gt)
     if len(pred) < n:
-        raise ValueError(
+        raise FusionAdapterError(
             f"pred_boxes has {len(pred)} rows for {n} ground-truth frames; the LaSOT convention needs a "
             "prediction for every frame (rerun the tracker on the whole sequence)"
         )

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from ..data.sequence import Sequence
+from ..errors import FusionAdapterError
 from ..fileio import atomic_write_bytes
 from .runner import read_results, results_path
 
@@ -41,9 +42,9 @@ def qualitative_strip(
     The legend row names the colours; frames are RGB uint8 as the datasets decode them.
     """
     if not sequences or not results:
-        raise ValueError("qualitative_strip needs at least one sequence and one result set")
+        raise FusionAdapterError("qualitative_strip needs at least one sequence and one result set")
     if len(results) > len(TRACKER_COLOURS):
-        raise ValueError(f"qualitative_strip draws at most {len(TRACKER_COLOURS)} result sets, got {len(results)}")
+        raise FusionAdapterError(f"qualitative_strip draws at most {len(TRACKER_COLOURS)} result sets, got {len(results)}")
     boxes = {name: {s.name: read_results(results_path(folder, s.name)) for s in sequences} for name, folder in results.items()}
     rows = []
     for sequence in sequences:

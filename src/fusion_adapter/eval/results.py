@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..data.sequence import ATTRIBUTES, Sequence
+from ..errors import FusionAdapterError, MissingFileError, UnknownNameError
 from .metrics import OPEResult, aggregate_ope, ope
 from .runner import read_results, results_path
 
@@ -38,7 +39,7 @@ class Evaluation:
         for tracker in self.trackers:
             if tracker.name == name:
                 return tracker
-        raise KeyError(f"no result set {name!r}; have {', '.join(t.name for t in self.trackers)}")
+        raise UnknownNameError(f"no result set {name!r}; have {', '.join(t.name for t in self.trackers)}")
 
 
 def evaluate(
@@ -56,13 +57,13 @@ def evaluate(
     result set (so all are compared on the same sequences) and listed in ``Evaluation.missing``.
     """
     if not results:
-        raise ValueError("evaluate needs at least one result set: {'name': results_dir}")
+        raise FusionAdapterError("evaluate needs at least one result set: {'name': results_dir}")
     sequences = list(dataset)
     if not sequences:
-        raise ValueError("the dataset has no sequences to evaluate")
+        raise FusionAdapterError("the dataset has no sequences to evaluate")
     partial = [s.name for s in sequences if not s.has_full_groundtruth]
     if partial:
-        raise ValueError(
+        raise FusionAdapterError(
             f"{len(partial)} sequence(s) lack per-frame ground truth (e.g. {partial[0]}); GOT-10k test "
             "annotations are withheld, so score those results on the official server"
         )
@@ -74,14 +75,14 @@ def evaluate(
     missing = {name: names for name, names in missing.items() if names}
     if missing and not skip_missing:
         name, names = next(iter(missing.items()))
-        raise FileNotFoundError(
+        raise MissingFileError(
             f"result set {name!r} has no results for {len(names)} sequence(s), e.g. "
             f"{results_path(folders[name], names[0])}; run the tracker on them or pass skip_missing=True"
         )
     left_out = {n for names in missing.values() for n in names}
     scored = [s for s in sequences if s.name not in left_out]
     if not scored:
-        raise ValueError("no sequence has results in every result set; nothing to compare")
+        raise FusionAdapterError("no sequence has results in every result set; nothing to compare")
     counts = {a: sum(a in s.attributes for s in scored) for a in ATTRIBUTES}
     trackers = []
     for name, folder in folders.items():
@@ -97,7 +98,7 @@ def evaluate(
                     exclude_invalid_frames=exclude_invalid_frames,
                 )
             except ValueError as exc:
-                raise ValueError(f"{results_path(folder, sequence.name)}: {exc}") from None
+                raise FusionAdapterError(f"{results_path(folder, sequence.name)}: {exc}") from None
         per_attribute = {
             a: aggregate_ope(per_sequence[s.name] for s in scored if a in s.attributes) if counts[a] else None
             for a in ATTRIBUTES

@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 
 from ..data.dataset import ON_ERROR, DatasetError, SkippedSequence
 from ..data.sequence import FrameReadError, Sequence
+from ..errors import FusionAdapterError
 from ..fileio import atomic_write_text
 from .protocol import Box, Tracker
 
@@ -198,9 +199,9 @@ def distributed_shard() -> tuple[int, int]:
     try:
         rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
     except ValueError:
-        raise ValueError("RANK and WORLD_SIZE must be integers (as torchrun sets them)") from None
+        raise FusionAdapterError("RANK and WORLD_SIZE must be integers (as torchrun sets them)") from None
     if world < 1 or not 0 <= rank < world:
-        raise ValueError(f"RANK={rank} is not in range for WORLD_SIZE={world}")
+        raise FusionAdapterError(f"RANK={rank} is not in range for WORLD_SIZE={world}")
     return rank, world
 
 
@@ -222,14 +223,14 @@ def run_tracker(
     default to torchrun's environment. ``on_error='skip'`` records bad frames instead of stopping.
     """
     if on_error not in ON_ERROR:
-        raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
+        raise FusionAdapterError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
     if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+        raise FusionAdapterError(f"workers must be >= 1, got {workers}")
     env_rank, env_world = distributed_shard()
     rank = env_rank if rank is None else rank
     world_size = env_world if world_size is None else world_size
     if not 0 <= rank < world_size:
-        raise ValueError(f"rank {rank} is not in range for world_size {world_size}")
+        raise FusionAdapterError(f"rank {rank} is not in range for world_size {world_size}")
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
     summary = RunSummary(results_dir)

@@ -7,6 +7,8 @@ import math
 import torch
 from torch import nn
 
+from ..errors import FusionAdapterError
+
 
 class LinearSinePositionEncoding(nn.Module):
     """Encode each cell's normalised (x, y) centre with sines and cosines of linearly spaced frequencies.
@@ -21,11 +23,11 @@ class LinearSinePositionEncoding(nn.Module):
     def __init__(self, num_pos_feats: int, max_spatial_resolution: int | None = None) -> None:
         super().__init__()
         if num_pos_feats < 2 or num_pos_feats % 2:
-            raise ValueError(f"num_pos_feats must be an even number >= 2, got {num_pos_feats}")
+            raise FusionAdapterError(f"num_pos_feats must be an even number >= 2, got {num_pos_feats}")
         self.depth = num_pos_feats // 2
         self.num_channels = 2 * num_pos_feats
         if max_spatial_resolution is not None and max_spatial_resolution <= 0:
-            raise ValueError(f"max_spatial_resolution must be positive, got {max_spatial_resolution}")
+            raise FusionAdapterError(f"max_spatial_resolution must be positive, got {max_spatial_resolution}")
         self.factor = 1.0 if max_spatial_resolution is None else max_spatial_resolution / self.depth
         self.max_spatial_resolution = max_spatial_resolution
 

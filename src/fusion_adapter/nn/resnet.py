@@ -39,6 +39,8 @@ from collections.abc import Callable, Iterable, Sequence
 import torch
 from torch import nn
 
+from ..errors import FusionAdapterError, UnknownNameError
+
 NormLayer = Callable[[int], nn.Module]
 
 LAYER_NAMES = ("conv1", "layer1", "layer2", "layer3", "layer4", "fc")
@@ -131,11 +133,11 @@ class ResNet(nn.Module):
     ) -> None:
         super().__init__()
         if len(layers) != 4 or any(int(n) < 1 for n in layers):
-            raise ValueError(f"layers must be four positive block counts, got {tuple(layers)!r}")
+            raise FusionAdapterError(f"layers must be four positive block counts, got {tuple(layers)!r}")
         if output_stride not in (8, 16, 32):
-            raise ValueError(f"output_stride must be 8, 16 or 32, got {output_stride!r}")
+            raise FusionAdapterError(f"output_stride must be 8, 16 or 32, got {output_stride!r}")
         if base_width < 1 or stem_width < 1:
-            raise ValueError("base_width and stem_width must be positive")
+            raise FusionAdapterError("base_width and stem_width must be positive")
         self.num_classes = num_classes
         self.output_layers = self._check_layers(output_layers, num_classes)
         self.block_counts = tuple(int(n) for n in layers)
@@ -182,12 +184,12 @@ class ResNet(nn.Module):
     def _check_layers(output_layers: Iterable[str], num_classes: int | None) -> tuple[str, ...]:
         names = (output_layers,) if isinstance(output_layers, str) else tuple(output_layers)
         if not names:
-            raise ValueError(f"output_layers is empty; choose from {LAYER_NAMES}")
+            raise FusionAdapterError(f"output_layers is empty; choose from {LAYER_NAMES}")
         for name in names:
             if name not in LAYER_NAMES:
-                raise ValueError(f"unknown ResNet output layer {name!r}; choose from {LAYER_NAMES}")
+                raise FusionAdapterError(f"unknown ResNet output layer {name!r}; choose from {LAYER_NAMES}")
             if name == "fc" and num_classes is None:
-                raise ValueError("output layer 'fc' needs num_classes (this ResNet was built without fc)")
+                raise FusionAdapterError("output layer 'fc' needs num_classes (this ResNet was built without fc)")
         return names
 
     def _make_layer(
@@ -225,20 +227,20 @@ class ResNet(nn.Module):
     def out_channels(self, layer: str) -> int:
         """Channels of a named output layer (e.g. 1024 for ResNet-50 'layer3')."""
         if layer not in self._channels:
-            raise KeyError(f"unknown layer {layer!r}; this ResNet has {tuple(self._channels)}")
+            raise UnknownNameError(f"unknown layer {layer!r}; this ResNet has {tuple(self._channels)}")
         return self._channels[layer]
 
     def out_stride(self, layer: str) -> int:
         """Stride of a named output layer with respect to the input image."""
         if layer not in self._strides:
-            raise KeyError(f"layer {layer!r} has no spatial stride; choose from {tuple(self._strides)}")
+            raise UnknownNameError(f"layer {layer!r} has no spatial stride; choose from {tuple(self._strides)}")
         return self._strides[layer]
 
     def forward(self, x: torch.Tensor, output_layers: Iterable[str] | None = None) -> OrderedDict[str, torch.Tensor]:
         """Run the network up to the deepest requested layer; return ``{name: tensor}`` in request order."""
         names = self.output_layers if output_layers is None else self._check_layers(output_layers, self.num_classes)
         if x.dim() != 4 or x.shape[1] != 3:
-            raise ValueError(f"ResNet expects images of shape (B, 3, H, W), got {tuple(x.shape)}")
+            raise FusionAdapterError(f"ResNet expects images of shape (B, 3, H, W), got {tuple(x.shape)}")
         wanted = set(names)
         last = max(LAYER_NAMES.index(n) for n in names)
         found: dict[str, torch.Tensor] = {}

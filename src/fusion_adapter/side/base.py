@@ -17,8 +17,8 @@ import kornia
 import torch
 from torch import nn
 
-IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
-IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
+from ..binding import IMAGENET_MEAN, IMAGENET_STD
+from ..errors import ContractError, FusionAdapterError
 
 
 @dataclass(frozen=True)
@@ -31,9 +31,9 @@ class FeatureInfo:
 
     def __post_init__(self) -> None:
         if not isinstance(self.channels, int) or self.channels <= 0:
-            raise ValueError(f"FeatureInfo.channels must be a positive int, got {self.channels!r}")
+            raise FusionAdapterError(f"FeatureInfo.channels must be a positive int, got {self.channels!r}")
         if not isinstance(self.stride, int) or self.stride <= 0:
-            raise ValueError(f"FeatureInfo.stride must be a positive int, got {self.stride!r}")
+            raise FusionAdapterError(f"FeatureInfo.stride must be a positive int, got {self.stride!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (for adapter.json and reports)."""
@@ -43,9 +43,9 @@ class FeatureInfo:
 def _three(values: Sequence[float], what: str) -> tuple[float, float, float]:
     values = tuple(float(v) for v in values)
     if len(values) != 3:
-        raise ValueError(f"{what} needs three values (one per RGB channel), got {values!r}")
+        raise FusionAdapterError(f"{what} needs three values (one per RGB channel), got {values!r}")
     if what.endswith("std") and any(v <= 0 for v in values):
-        raise ValueError(f"{what} values must be positive, got {values!r}")
+        raise FusionAdapterError(f"{what} values must be positive, got {values!r}")
     return values  # type: ignore[return-value]
 
 
@@ -71,13 +71,13 @@ class SideBranch(nn.Module):
         super().__init__()
         infos = list(feature_info)
         if not infos or not all(isinstance(i, FeatureInfo) for i in infos):
-            raise ValueError("a side branch declares at least one FeatureInfo(channels, stride) per output")
+            raise FusionAdapterError("a side branch declares at least one FeatureInfo(channels, stride) per output")
         self._feature_info = infos
         tracker_mean, tracker_std = _three(tracker_mean, "tracker_mean"), _three(tracker_std, "tracker_std")
         mean, std = _three(mean, "mean"), _three(std, "std")
         if input_size is not None:
             if len(input_size) != 2 or any(int(s) <= 0 for s in input_size):
-                raise ValueError(f"input_size must be (height, width) with positive ints, got {input_size!r}")
+                raise FusionAdapterError(f"input_size must be (height, width) with positive ints, got {input_size!r}")
             input_size = (int(input_size[0]), int(input_size[1]))
         self.input_size = input_size
         # own = (tracker * tracker_std + tracker_mean - mean) / std, folded into one affine map.
@@ -119,7 +119,7 @@ class SideBranch(nn.Module):
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
         """Tracker-normalised (B,3,H,W) images -> this branch's normalisation and input size."""
         if images.dim() != 4 or images.shape[1] != 3:
-            raise ValueError(
+            raise FusionAdapterError(
                 f"{type(self).__name__} expects the tracker's images as (B, 3, H, W), got {tuple(images.shape)}"
             )
         x = images * self._norm_scale.to(images.dtype) + self._norm_shift.to(images.dtype)
@@ -137,26 +137,36 @@ class SideBranch(nn.Module):
 
 
 def feature_info_of(side: nn.Module) -> list[FeatureInfo]:
-    """The declared outputs of a side branch; accepts timm-style dicts with 'num_chs'/'reduction' too."""
+    """The declared outputs of a side branch as :class:`FeatureInfo` records.
+
+    Accepts this library's records, timm's forms (a list of dicts with ``num_chs``/``reduction``/
+    ``module``, or a ``FeatureInfo``-like object with ``channels()`` and ``reduction()`` methods) and
+    any objects or dicts with ``channels`` and ``stride``.
+    """
     info = getattr(side, "feature_info", None)
     if info is None:
         raise TypeError(
             f"{type(side).__name__} declares no feature_info; wrap it with "
             "fa.side_branches.create('module', module=..., channels=C, stride=S)"
         )
-    if hasattr(info, "channels") and callable(info.channels) and hasattr(info, "reduction"):
+    if callable(getattr(info, "channels", None)) and callable(getattr(info, "reduction", None)):
         return [FeatureInfo(int(c), int(r)) for c, r in zip(info.channels(), info.reduction())]
     records = [info] if isinstance(info, (FeatureInfo, dict)) else list(info)
     result = []
     for record in records:
         if isinstance(record, FeatureInfo):
             result.append(record)
-        elif isinstance(record, dict):
-            channels = record.get("channels", record.get("num_chs"))
-            stride = record.get("stride", record.get("reduction"))
-            result.append(FeatureInfo(int(channels), int(stride), str(record.get("name", record.get("module", "")))))
-        else:
-            result.append(FeatureInfo(int(record.channels), int(record.stride), str(getattr(record, "name", ""))))
+            continue
+        get = record.get if isinstance(record, dict) else lambda key, r=record: getattr(r, key, None)
+        channels = get("channels") if get("channels") is not None else get("num_chs")
+        stride = get("stride") if get("stride") is not None else get("reduction")
+        if channels is None or stride is None:
+            raise FusionAdapterError(
+                f"{type(side).__name__}.feature_info entry {record!r} needs channels and stride (timm: num_chs and "
+                "reduction)"
+            )
+        name = get("name") if get("name") is not None else get("module")
+        result.append(FeatureInfo(int(channels), int(stride), str(name or "")))
     return result
 
 
@@ -169,18 +179,37 @@ def side_dims(sides: nn.Module | Iterable[nn.Module]) -> tuple[int, ...]:
     return tuple(info.channels for side in modules for info in feature_info_of(side))
 
 
+def declared_side_dims(sides: nn.Module | Iterable[nn.Module]) -> tuple[int, ...] | None:
+    """:func:`side_dims` when every branch declares ``feature_info``, else None (plain modules declare nothing)."""
+    modules = [sides] if isinstance(sides, nn.Module) else list(sides)
+    if any(getattr(side, "feature_info", None) is None for side in modules):
+        return None
+    return side_dims(modules)
+
+
 def run_sides(sides: nn.Module | Iterable[nn.Module], images: torch.Tensor) -> list[torch.Tensor]:
-    """Every side feature map for ``images``, flattened in the order of :func:`side_dims`."""
+    """Every side feature map for ``images``, flattened in the order of :func:`side_dims`.
+
+    Each branch returns one (B,C,h,w) map or a list of them, one per image, and as many as its
+    ``feature_info`` declares (a branch without ``feature_info`` may return any number).
+    """
     modules = [sides] if isinstance(sides, nn.Module) else list(sides)
     features: list[torch.Tensor] = []
-    for side in modules:
+    for index, side in enumerate(modules):
         out = side(images)
-        maps = [out] if isinstance(out, torch.Tensor) else list(out)
-        expected = len(feature_info_of(side))
-        if len(maps) != expected:
-            raise RuntimeError(
-                f"side branch {type(side).__name__} returned {len(maps)} feature maps but declares "
-                f"{expected} in feature_info; make them agree"
+        maps = [out] if isinstance(out, torch.Tensor) else list(out) if isinstance(out, (list, tuple)) else None
+        name = f"side branch {index} ({type(side).__name__})"
+        if maps is None or not all(isinstance(m, torch.Tensor) and m.dim() == 4 for m in maps):
+            raise ContractError(f"{name} must return a (B,C,h,w) tensor or a list of them, got {type(out).__name__}")
+        for m in maps:
+            if m.shape[0] != images.shape[0]:
+                raise ContractError(
+                    f"{name} returned batch {m.shape[0]} for {images.shape[0]} images; it must return one map per image"
+                )
+        if getattr(side, "feature_info", None) is not None and len(maps) != len(feature_info_of(side)):
+            raise ContractError(
+                f"{name} returned {len(maps)} feature maps but declares {len(feature_info_of(side))} in "
+                "feature_info; make them agree"
             )
         features.extend(maps)
     return features

@@ -7,6 +7,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from ..errors import ContractError, FusionAdapterError
 from ..registry import register_side_branch
 from .base import IMAGENET_MEAN, IMAGENET_STD, FeatureInfo, SideBranch
 
@@ -39,7 +40,7 @@ class ModuleSideBranch(SideBranch):
         if len(stride_list) == 1 and len(channel_list) > 1:
             stride_list = stride_list * len(channel_list)
         if len(channel_list) != len(stride_list):
-            raise ValueError(
+            raise FusionAdapterError(
                 f"channels {channel_list} and stride {stride_list} describe different numbers of outputs"
             )
         super().__init__(
@@ -59,12 +60,12 @@ class ModuleSideBranch(SideBranch):
         maps = [out] if isinstance(out, torch.Tensor) else list(out.values() if isinstance(out, dict) else out)
         for index, (feature, info) in enumerate(zip(maps, self._feature_info)):
             if feature.dim() != 4 or feature.shape[1] != info.channels:
-                raise RuntimeError(
+                raise ContractError(
                     f"wrapped module output {index} has shape {tuple(feature.shape)}, but {info.channels} channels "
                     "were declared; fix the 'channels' argument"
                 )
         if len(maps) != len(self._feature_info):
-            raise RuntimeError(
+            raise ContractError(
                 f"wrapped module returned {len(maps)} feature maps but {len(self._feature_info)} were declared"
             )
         return maps[0] if len(maps) == 1 else maps

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..errors import FusionAdapterError, MissingFileError
 from ..registry import register_side_branch
 from .base import IMAGENET_MEAN, IMAGENET_STD, FeatureInfo, SideBranch
 
@@ -30,7 +31,7 @@ def _providers(device: str) -> list[Any]:
     if kind == "cpu":
         return ["CPUExecutionProvider"]
     if kind != "cuda":
-        raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:<index>', got {device!r}")
+        raise FusionAdapterError(f"device must be 'cpu', 'cuda' or 'cuda:<index>', got {device!r}")
     if "CUDAExecutionProvider" not in ort.get_available_providers():
         warnings.warn(
             "ONNX side branch: device='cuda' was asked for but this onnxruntime has no CUDAExecutionProvider "
@@ -72,29 +73,29 @@ class OnnxSideBranch(SideBranch):
     ) -> None:
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"ONNX side branch: model file {str(path)!r} does not exist")
+            raise MissingFileError(f"ONNX side branch: model file {str(path)!r} does not exist")
         self.path = path
         self.device_name = device
         session = self._open()
         inputs = session.get_inputs()
         if len(inputs) != 1:
-            raise ValueError(
+            raise FusionAdapterError(
                 f"ONNX side branch {path.name}: the model has {len(inputs)} inputs "
                 f"({', '.join(i.name for i in inputs)}); it must take exactly one image batch (N, 3, H, W)"
             )
         model_input = inputs[0]
         shape = list(model_input.shape)
         if len(shape) != 4:
-            raise ValueError(
+            raise FusionAdapterError(
                 f"ONNX side branch {path.name}: input {model_input.name!r} has shape {shape}; expected (N, 3, H, W)"
             )
         if _fixed(shape[1]) not in (None, 3):
-            raise ValueError(
+            raise FusionAdapterError(
                 f"ONNX side branch {path.name}: the model takes {shape[1]}-channel input but tracker images are RGB "
                 "(3 channels); export the model for 3-channel input, or wrap a conversion with the 'module' branch"
             )
         if model_input.type not in _ONNX_DTYPES:
-            raise ValueError(f"ONNX side branch {path.name}: unsupported input type {model_input.type}")
+            raise FusionAdapterError(f"ONNX side branch {path.name}: unsupported input type {model_input.type}")
         self.input_name = model_input.name
         self.input_dtype = _ONNX_DTYPES[model_input.type]
         self.fixed_batch = _fixed(shape[0])
@@ -104,9 +105,9 @@ class OnnxSideBranch(SideBranch):
         names = list(available) if outputs is None else list(outputs)
         for name in names:
             if name not in available:
-                raise ValueError(f"ONNX side branch {path.name}: no output {name!r}; the model has {list(available)}")
+                raise FusionAdapterError(f"ONNX side branch {path.name}: no output {name!r}; the model has {list(available)}")
             if len(available[name].shape) not in (3, 4):
-                raise ValueError(
+                raise FusionAdapterError(
                     f"ONNX side branch {path.name}: output {name!r} has shape {available[name].shape}; "
                     "feature outputs are (N, C, h, w) or (N, h, w)"
                 )
@@ -135,7 +136,7 @@ class OnnxSideBranch(SideBranch):
         channel_list = [channels] * count if isinstance(channels, int) or channels is None else list(channels)
         stride_list = [stride] * count if isinstance(stride, int) or stride is None else list(stride)
         if len(channel_list) != count or len(stride_list) != count:
-            raise ValueError(f"ONNX side branch {self.path.name}: give one channels/stride value per output ({count})")
+            raise FusionAdapterError(f"ONNX side branch {self.path.name}: give one channels/stride value per output ({count})")
         for index, output in enumerate(outputs):
             shape = list(output.shape)
             if channel_list[index] is None:
@@ -164,7 +165,7 @@ class OnnxSideBranch(SideBranch):
 
     def forward_features(self, x: torch.Tensor) -> torch.Tensor | list[torch.Tensor]:
         if self.model_size is not None and tuple(x.shape[-2:]) != self.model_size:
-            raise ValueError(
+            raise FusionAdapterError(
                 f"ONNX side branch {self.path.name}: the model takes {self.model_size[0]}x{self.model_size[1]} images, "
                 f"got {x.shape[-2]}x{x.shape[-1]}; create the branch with resize=True, or export the model with "
                 "dynamic height and width"
@@ -172,7 +173,7 @@ class OnnxSideBranch(SideBranch):
         array = x.detach().to("cpu", torch.float32).numpy().astype(self.input_dtype, copy=False)
         if self.fixed_batch is not None and array.shape[0] != self.fixed_batch:
             if self.fixed_batch != 1:
-                raise ValueError(
+                raise FusionAdapterError(
                     f"ONNX side branch {self.path.name}: the model's batch size is fixed to {self.fixed_batch}, "
                     f"got {array.shape[0]}; export it with a dynamic (or unit) batch dimension"
                 )

@@ -24,7 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .base import IMAGENET_MEAN, IMAGENET_STD
+from ..binding import IMAGENET
+from ..errors import FusionAdapterError, MissingFileError
 from .trans2seg import MEDIUM, TINY, Trans2SegBranch
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -43,7 +44,7 @@ def find_mask_sequences(root: str | Path) -> list[MaskedSequence]:
     """Every folder under ``root`` with ``img/`` (or ``color/``) and ``mask/`` subfolders, sorted by path."""
     root = Path(root)
     if not root.is_dir():
-        raise FileNotFoundError(f"dataset root {str(root)!r} is not a directory")
+        raise MissingFileError(f"dataset root {str(root)!r} is not a directory")
     sequences = []
     for mask_dir in sorted(root.rglob("mask")):
         if not mask_dir.is_dir():
@@ -60,7 +61,7 @@ def find_mask_sequences(root: str | Path) -> list[MaskedSequence]:
         if frames:
             sequences.append(MaskedSequence(str(mask_dir.parent.relative_to(root)), frames))
     if not sequences:
-        raise FileNotFoundError(
+        raise MissingFileError(
             f"no sequences with masks under {str(root)!r}: expected <Sequence>/img/00001.jpg with "
             "<Sequence>/mask/00001.png (render some with `fusion-adapter synth`)"
         )
@@ -72,9 +73,9 @@ def split_sequences(
 ) -> tuple[list[MaskedSequence], list[MaskedSequence]]:
     """A seeded split by sequence; at least one sequence on each side."""
     if len(sequences) < 2:
-        raise ValueError("training needs at least two sequences with masks (one is held out for mIoU)")
+        raise FusionAdapterError("training needs at least two sequences with masks (one is held out for mIoU)")
     if not 0.0 < val_fraction < 1.0:
-        raise ValueError(f"val_fraction must be between 0 and 1, got {val_fraction}")
+        raise FusionAdapterError(f"val_fraction must be between 0 and 1, got {val_fraction}")
     order = list(sequences)
     random.Random(seed).shuffle(order)
     count = min(len(order) - 1, max(1, round(len(order) * val_fraction)))
@@ -108,9 +109,7 @@ def load_frames(
 
 def tracker_normalise(images: torch.Tensor) -> torch.Tensor:
     """uint8 RGB -> float, ImageNet-normalised, as a pytracking tracker feeds its backbone."""
-    mean = torch.tensor(IMAGENET_MEAN, device=images.device).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, device=images.device).view(1, 3, 1, 1)
-    return (images.float() / 255.0 - mean) / std
+    return IMAGENET(images.float() / 255.0)
 
 
 class SegmentationHead(nn.Module):
@@ -178,11 +177,11 @@ class SideTrainConfig:
 
     def __post_init__(self) -> None:
         if self.branch not in CONFIGS:
-            raise ValueError(f"train-side trains one of {sorted(CONFIGS)}, got {self.branch!r}")
+            raise FusionAdapterError(f"train-side trains one of {sorted(CONFIGS)}, got {self.branch!r}")
         if self.size % 16 or self.size < 32:
-            raise ValueError(f"size must be a multiple of 16 (the branch's stride), at least 32; got {self.size}")
+            raise FusionAdapterError(f"size must be a multiple of 16 (the branch's stride), at least 32; got {self.size}")
         if self.epochs < 1 or self.batch_size < 1:
-            raise ValueError("epochs and batch_size must be positive")
+            raise FusionAdapterError("epochs and batch_size must be positive")
 
 
 @dataclass

@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..errors import FusionAdapterError, MissingFileError
 from ..fileio import atomic_write_bytes
 from ..nn.resnet import Bottleneck, ResNet
 from ..registry import register_side_branch
@@ -60,9 +61,9 @@ class Trans2SegConfig:
 
     def __post_init__(self) -> None:
         if self.embed_dim % self.num_heads:
-            raise ValueError(f"embed_dim {self.embed_dim} must be divisible by num_heads {self.num_heads}")
+            raise FusionAdapterError(f"embed_dim {self.embed_dim} must be divisible by num_heads {self.num_heads}")
         if self.depth < 1 or self.pos_grid < 1:
-            raise ValueError("depth and pos_grid must be positive")
+            raise FusionAdapterError("depth and pos_grid must be positive")
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (stored in the metadata of saved weights)."""
@@ -295,7 +296,7 @@ def read_state_dict(source: str | Path | Mapping[str, torch.Tensor]) -> tuple[di
     else:
         path = Path(source)
         if not path.is_file():
-            raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
+            raise MissingFileError(f"checkpoint {str(path)!r} does not exist")
         if path.suffix == ".safetensors":
             from safetensors import safe_open
 
@@ -306,20 +307,20 @@ def read_state_dict(source: str | Path | Mapping[str, torch.Tensor]) -> tuple[di
             try:
                 state = torch.load(str(path), map_location="cpu", weights_only=True)
             except Exception as exc:
-                raise ValueError(
+                raise FusionAdapterError(
                     f"{str(path)!r} is not a weights-only torch checkpoint ({exc}); save the state dict alone "
                     "(torch.save(model.state_dict(), path)) or convert it to .safetensors"
                 ) from exc
             metadata = {}
             if not isinstance(state, Mapping):
-                raise ValueError(f"{str(path)!r} holds a {type(state).__name__}, not a state dict of tensors")
+                raise FusionAdapterError(f"{str(path)!r} holds a {type(state).__name__}, not a state dict of tensors")
     for wrapper in ("state_dict", "model", "net"):
         if isinstance(state.get(wrapper), Mapping):
             state = dict(state[wrapper])
             break
     state = {k: v for k, v in state.items() if isinstance(v, torch.Tensor)}
     if not state:
-        raise ValueError("the checkpoint holds no tensors; expected a Trans2Seg state dict")
+        raise FusionAdapterError("the checkpoint holds no tensors; expected a Trans2Seg state dict")
     return state, metadata
 
 
@@ -383,7 +384,7 @@ def load_trans2seg_weights(
             " The checkpoint is probably a different Trans2Seg size: use 'trans2seg' for medium, or pass the "
             "matching config." if report.mismatched else ""
         )
-        raise ValueError(f"cannot load the Trans2Seg checkpoint: {report}.{hint} Pass strict=False to load the rest.")
+        raise FusionAdapterError(f"cannot load the Trans2Seg checkpoint: {report}.{hint} Pass strict=False to load the rest.")
     if adopt_pos and mapped[pos_key].shape != own[pos_key].shape:
         branch.vit.pos_embed = nn.Parameter(mapped[pos_key].clone(), requires_grad=branch.vit.pos_embed.requires_grad)
     branch.load_state_dict({k: v for k, v in mapped.items() if k not in report.mismatched}, strict=False)
@@ -408,7 +409,7 @@ def load_trans2seg(path: str | Path, **kwargs: Any) -> Trans2SegBranch:
     """A branch rebuilt from a safetensors file this library wrote (its metadata holds the config)."""
     _, metadata = read_state_dict(path)
     if metadata.get("format") != WEIGHTS_FORMAT:
-        raise ValueError(
+        raise FusionAdapterError(
             f"{str(path)!r} was not written by fusion-adapter (no '{WEIGHTS_FORMAT}' metadata); create the branch "
             "with fa.side_branches.create('trans2seg', checkpoint=path) and the matching config instead"
         )
@@ -438,6 +439,6 @@ def trans2seg_tiny(
     trained on the synthetic benchmark's transparency masks (see docs/results.md)."""
     if pretrained:
         if checkpoint is not None:
-            raise ValueError("pass either pretrained=True or checkpoint=..., not both")
+            raise FusionAdapterError("pass either pretrained=True or checkpoint=..., not both")
         checkpoint = bundled_weights("trans2seg_tiny")
     return _build(TINY, checkpoint, strict, config, **kwargs)

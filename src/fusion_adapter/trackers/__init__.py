@@ -1,6 +1,7 @@
 """Tracker bindings: ``fa.trackers.list() / get(name) / create(name, **kwargs)``.
 
-Each family lives in its own folder (tomp/, ...) and registers its bindings when imported here.
+Each family lives in its own folder (tomp/, ...) and registers its bindings when imported here;
+the contract a family implements is ``fusion_adapter.binding`` (``TrackerBinding``, ``Objective``).
 """
 
 from __future__ import annotations
@@ -26,6 +27,11 @@ def get(name: str) -> TrackerBinding:
 def create(name: str, **kwargs: Any) -> nn.Module:
     """Build the tracker network (``checkpoint=PATH`` loads a pytracking checkpoint)."""
     return TRACKERS.create(name, **kwargs)
+
+
+def unregister(name: str) -> None:
+    """Remove a registered binding (for tests and interactive sessions)."""
+    TRACKERS.unregister(name)
 
 
 from . import tomp  # noqa: E402,F401  (registers tomp50, tomp101, tomp_tiny)

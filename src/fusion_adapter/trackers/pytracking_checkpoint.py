@@ -18,20 +18,19 @@ from typing import Any
 import torch
 from torch import nn
 
+from ..errors import MissingFileError
+from ..state_dict import CheckpointError, load_state_dict_strict, read_safetensors
+
 __all__ = [
     "CheckpointError",
     "InertObject",
     "load_pytracking_checkpoint",
     "load_pytracking_state_dict",
     "load_state_dict_strict",
+    "load_tracker_checkpoint",
 ]
 
-_MAX_LISTED = 25
 _UNSAFE_GLOBAL = re.compile(r"GLOBAL (\S+) was not an allowed global")
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint cannot be read, or its weights do not fit the network."""
 
 
 class InertObject:
@@ -64,7 +63,7 @@ def load_pytracking_checkpoint(path: str | os.PathLike[str], map_location: str |
     """The whole unpickled checkpoint (weights-only), foreign objects replaced by ``InertObject`` stand-ins."""
     path = os.fspath(path)
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"checkpoint {path!r} does not exist")
+        raise MissingFileError(f"checkpoint {path!r} does not exist")
     names: list[str] = []
     if _is_zip_checkpoint(path):
         try:
@@ -98,33 +97,17 @@ def load_pytracking_state_dict(path: str | os.PathLike[str], map_location: str |
     return dict(weights)
 
 
-def _listing(title: str, items: list[str]) -> str:
-    shown = "\n    ".join(items[:_MAX_LISTED])
-    more = f"\n    ... and {len(items) - _MAX_LISTED} more" if len(items) > _MAX_LISTED else ""
-    return f"  {title} ({len(items)}):\n    {shown}{more}"
-
-
-def load_state_dict_strict(module: nn.Module, state_dict: Mapping[str, torch.Tensor], source: str = "state dict") -> None:
-    """``module.load_state_dict(strict=True)`` with one error listing every missing, unexpected and mis-shaped key."""
-    own = module.state_dict()
-    missing = sorted(k for k in own if k not in state_dict)
-    unexpected = sorted(k for k in state_dict if k not in own)
-    mismatched = sorted(
-        f"{k}: checkpoint {tuple(state_dict[k].shape)}, network {tuple(own[k].shape)}"
-        for k in own
-        if k in state_dict and isinstance(state_dict[k], torch.Tensor) and state_dict[k].shape != own[k].shape
+def load_tracker_checkpoint(
+    net: nn.Module, checkpoint: str | os.PathLike[str], family: str, hint: str | None = None
+) -> nn.Module:
+    """Load a tracker network's weights strictly from a ``.safetensors`` state dict or a pytracking
+    ``.pth.tar`` (weights under 'net'); errors name ``family`` and end with ``hint``. Returns ``net`` in eval mode."""
+    path = os.fspath(checkpoint)
+    state_dict = read_safetensors(path) if path.endswith(".safetensors") else load_pytracking_state_dict(path)
+    load_state_dict_strict(
+        net,
+        state_dict,
+        source=f"{family} checkpoint {path}",
+        hint=hint or f"Is it a {family} checkpoint? Build the network with the configuration it was trained with.",
     )
-    not_tensors = sorted(k for k in own if k in state_dict and not isinstance(state_dict[k], torch.Tensor))
-    if missing or unexpected or mismatched or not_tensors:
-        parts = [f"{source} does not match {type(module).__name__}:"]
-        if missing:
-            parts.append(_listing("missing keys", missing))
-        if unexpected:
-            parts.append(_listing("unexpected keys", unexpected))
-        if mismatched:
-            parts.append(_listing("shape mismatches", mismatched))
-        if not_tensors:
-            parts.append(_listing("entries that are not tensors", not_tensors))
-        parts.append("  Build the network with the configuration the checkpoint was trained with (e.g. tomp50 vs tomp101).")
-        raise CheckpointError("\n".join(parts))
-    module.load_state_dict(state_dict, strict=True)
+    return net.eval()

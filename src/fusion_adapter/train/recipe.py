@@ -20,13 +20,14 @@ import tomllib
 
 from ..adapter import AdapterConfig
 from ..data.processing import Augmentation
+from ..errors import FusionAdapterError, MissingFileError
 
 SCHEDULERS = ("constant", "step", "cosine")
 PRECISIONS = ("fp32", "bf16", "fp16")
 DATASET_KINDS = ("totb", "lasot", "got10k", "folder", "video")
 
 
-class RecipeError(ValueError):
+class RecipeError(FusionAdapterError):
     """A recipe that cannot be trained: unknown key, wrong type, missing data root, ..."""
 
 
@@ -308,7 +309,7 @@ def load_recipe(path: str | os.PathLike, data_roots: dict[str, str] | None = Non
     """Read and validate a recipe TOML file (see the module docstring)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"recipe {path} does not exist; recipes live in adapters/*.toml")
+        raise MissingFileError(f"recipe {path} does not exist; recipes live in adapters/*.toml")
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
@@ -330,7 +331,7 @@ def check_data_roots(recipe: Recipe) -> None:
                 "or set its root in the recipe"
             )
         if not Path(dataset.root).exists():
-            raise FileNotFoundError(
+            raise MissingFileError(
                 f"dataset {dataset.name!r}: root {dataset.root} does not exist; pass --data {dataset.data_key}=PATH "
                 "with the folder that holds it"
             )

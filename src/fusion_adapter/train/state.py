@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..errors import FusionAdapterError
 from ..fileio import atomic_write_bytes
 
 CHECKPOINT_FORMAT = "fusion-adapter-train"
@@ -62,7 +63,7 @@ def restore_rng(payload: torch.Tensor) -> None:
     ]
     expected = sum(sizes) + (torch.cuda.get_rng_state().numel() if torch.cuda.is_available() else 0)
     if payload.numel() != expected:
-        raise ValueError(
+        raise FusionAdapterError(
             "the checkpoint's random-generator states come from another kind of machine (CPU-only vs CUDA); "
             "resume on the same kind of device it was started on"
         )
@@ -94,13 +95,13 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # any unreadable file gets the same actionable message
-        raise ValueError(
+        raise FusionAdapterError(
             f"{path} is not a readable training checkpoint ({exc}); delete it to resume from an earlier one"
         ) from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a fusion-adapter training checkpoint")
+        raise FusionAdapterError(f"{path} is not a fusion-adapter training checkpoint")
     if int(state.get("version", 0)) > CHECKPOINT_VERSION:
-        raise ValueError(
+        raise FusionAdapterError(
             f"{path} was written by a newer fusion-adapter (format {state['version']}); upgrade to resume it"
         )
     return state

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..errors import MissingFileError
+
 WEIGHTS_DIR = Path(__file__).resolve().parent
 
 
@@ -15,7 +17,7 @@ def bundled_weights(name: str) -> Path:
     path = WEIGHTS_DIR / f"{name}.safetensors"
     if not path.is_file():
         shipped = sorted(p.stem for p in WEIGHTS_DIR.glob("*.safetensors"))
-        raise FileNotFoundError(
+        raise MissingFileError(
             f"no bundled weights for {name!r} (expected {path}); bundled: {', '.join(shipped) or 'none'}. "
             "Use pretrained=False, or pass checkpoint=PATH to weights you trained"
         )

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ...errors import FusionAdapterError
 from ...fileio import atomic_write_text
 from .presets import SynthPreset, get_preset
 from .scene import ATTRIBUTES, TRANSPARENT_CLASSES, Sequence, render_sequence
@@ -37,7 +38,7 @@ def sequence_names(preset: SynthPreset, classes: SequenceABC[str] | None = None)
     if classes is not None:
         unknown = [c for c in classes if c not in wanted]
         if unknown:
-            raise ValueError(f"classes {unknown} are not in preset {preset.name!r}; its classes: {', '.join(wanted)}")
+            raise FusionAdapterError(f"classes {unknown} are not in preset {preset.name!r}; its classes: {', '.join(wanted)}")
         wanted = [c for c in wanted if c in set(classes)]
     out = []
     for name in wanted:
@@ -110,7 +111,7 @@ def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset 
     preset = get_preset(preset)
     workers = min(2, os.cpu_count() or 1) if workers is None else workers
     if workers < 1:
-        raise ValueError(f"workers must be at least 1, got {workers}")
+        raise FusionAdapterError(f"workers must be at least 1, got {workers}")
     root = Path(out_dir)
     todo = sequence_names(preset, classes)
     root.mkdir(parents=True, exist_ok=True)
@@ -119,7 +120,7 @@ def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset 
     if manifest_path.exists():
         old = json.loads(manifest_path.read_text())
         if old.get("preset") != preset.to_dict() or old.get("seed") != seed:
-            raise ValueError(f"{root} already holds a benchmark of preset {old.get('preset', {}).get('name')!r} "
+            raise FusionAdapterError(f"{root} already holds a benchmark of preset {old.get('preset', {}).get('name')!r} "
                              f"seed {old.get('seed')}; rerun with those, or choose another --out (or delete it)")
         previous = {e["path"]: e for e in old.get("sequences", [])}
     manifest: dict[str, Any] = {"format": "totb", "preset": preset.to_dict(), "seed": seed,

@@ -10,6 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ...errors import MissingFileError
+
 
 def _flags(path: Path, n: int) -> np.ndarray:
     if not path.exists():
@@ -35,7 +37,7 @@ def contact_sheet(root: str | os.PathLike[str], out_path: str | os.PathLike[str]
     root = Path(root)
     known = _sequences(root)
     if not known:
-        raise FileNotFoundError(f"no sequences under {root}; expected <Class>/<Class>_<N>/img/*.jpg")
+        raise MissingFileError(f"no sequences under {root}; expected <Class>/<Class>_<N>/img/*.jpg")
     by_path = dict(known)
     if sequences is None:
         seen: set[str] = set()
@@ -49,7 +51,7 @@ def contact_sheet(root: str | os.PathLike[str], out_path: str | os.PathLike[str]
     else:
         missing = [s for s in sequences if s not in by_path]
         if missing:
-            raise FileNotFoundError(f"sequences {missing} not found under {root}")
+            raise MissingFileError(f"sequences {missing} not found under {root}")
         chosen = list(sequences)
     strips = []
     for path in chosen:

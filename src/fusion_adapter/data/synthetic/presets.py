@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from ...errors import FusionAdapterError
 from .scene import OPAQUE_CLASSES, TRANSPARENT_CLASSES
 
 #: The bundled tomp_tiny's training set (docs/results.md): opaque classes only, 40 sequences each.
@@ -37,14 +38,14 @@ class SynthPreset:
         if not self.stream:
             object.__setattr__(self, "stream", self.name)
         if self.width < 32 or self.height < 32:
-            raise ValueError(f"preset {self.name!r}: frames must be at least 32x32, got {self.width}x{self.height}")
+            raise FusionAdapterError(f"preset {self.name!r}: frames must be at least 32x32, got {self.width}x{self.height}")
         if not 1 <= self.min_frames <= self.max_frames:
-            raise ValueError(f"preset {self.name!r}: need 1 <= min_frames <= max_frames, got "
+            raise FusionAdapterError(f"preset {self.name!r}: need 1 <= min_frames <= max_frames, got "
                              f"{self.min_frames}..{self.max_frames}")
         unknown = set(self.transparent_classes) - set(TRANSPARENT_CLASSES) | (
             set(self.opaque_classes) - set(OPAQUE_CLASSES))
         if unknown:
-            raise ValueError(f"preset {self.name!r}: unknown classes {sorted(unknown)}; known: "
+            raise FusionAdapterError(f"preset {self.name!r}: unknown classes {sorted(unknown)}; known: "
                              f"{', '.join(TRANSPARENT_CLASSES + OPAQUE_CLASSES)}")
 
     def to_dict(self) -> dict[str, Any]:
@@ -73,5 +74,5 @@ def get_preset(preset: str | SynthPreset) -> SynthPreset:
     try:
         return PRESETS[preset]
     except KeyError:
-        raise ValueError(f"unknown synthetic preset {preset!r}; known presets: {', '.join(PRESETS)} "
+        raise FusionAdapterError(f"unknown synthetic preset {preset!r}; known presets: {', '.join(PRESETS)} "
                          "(or pass a SynthPreset object)") from None

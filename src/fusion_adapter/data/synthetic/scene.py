@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ...errors import FusionAdapterError
 from .backgrounds import make_scene, object_texture, wood
 from .shapes import OPAQUE_FAMILIES, TRANSPARENT_FAMILIES, ShapeFamily, pole
 
@@ -534,7 +535,7 @@ def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Gen
     glass = class_name in TRANSPARENT_FAMILIES
     if not glass and class_name not in OPAQUE_FAMILIES:
         known = ", ".join(TRANSPARENT_CLASSES + OPAQUE_CLASSES)
-        raise ValueError(f"unknown synthetic class {class_name!r}; known classes: {known}")
+        raise FusionAdapterError(f"unknown synthetic class {class_name!r}; known classes: {known}")
     family = TRANSPARENT_FAMILIES[class_name] if glass else OPAQUE_FAMILIES[class_name]
     draws = {k: bool(rng.random() < p) for k, p in PLAN_PROBABILITY.items()}
     if aim is None:
@@ -542,7 +543,7 @@ def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Gen
     else:
         aim = set(aim)
         if aim - set(ATTRIBUTES):
-            raise ValueError(f"unknown attributes {sorted(aim - set(ATTRIBUTES))}; known: {', '.join(ATTRIBUTES)}")
+            raise FusionAdapterError(f"unknown attributes {sorted(aim - set(ATTRIBUTES))}; known: {', '.join(ATTRIBUTES)}")
         plan = {k: k in aim for k in ATTRIBUTES}
     if plan["FOC"]:
         plan["POC"] = False

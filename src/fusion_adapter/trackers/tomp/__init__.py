@@ -2,7 +2,7 @@
 
     net = fa.trackers.create("tomp50", checkpoint="tomp50.pth.tar")   # pytracking checkpoint, strict
     tracker = fa.trackers.get("tomp50").tracker_factory(net)           # initialize(image, box) / track(image)
-    loss, stats = fa.trackers.get("tomp50").objective(net, batch)      # training objective
+    losses = fa.trackers.get("tomp50").objective.loss(net, batch)       # training objective (fa.Objective)
 
 Images enter ``feature_extractor`` (the ResNet); the adapter replaces the output of
 ``head.feature_extractor`` (d_model channels, InstanceL2Norm, stride 16).
@@ -10,19 +10,17 @@ Images enter ``feature_extractor`` (the ResNet); the adapter replaces the output
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from typing import Any
 
-from safetensors.torch import load_file
-
-from ...registry import TrackerBinding, register_tracker
+from ...binding import IMAGENET, TrackerBinding
+from ...registry import register_tracker
 from ...spec import HookSpec
-from ...weights import bundled_weights
-from ..pytracking_checkpoint import load_pytracking_state_dict, load_state_dict_strict
+from ..building import build_configured, choose_weights
+from ..pytracking_checkpoint import load_tracker_checkpoint
 from .network import ToMPConfig, ToMPnet, build_tomp
 from .tracker import ToMPTracker, ToMPTrackerParams, create_tomp_tracker
-from .training import ToMPObjective, giou_loss, lbhinge_loss
+from .training import ToMPObjective, giou_loss, lbhinge_loss, tomp_crop
 
 __all__ = [
     "TINY_CONFIG",
@@ -39,6 +37,7 @@ __all__ = [
     "load_checkpoint",
     "tomp50",
     "tomp101",
+    "tomp_crop",
     "tomp_tiny",
 ]
 
@@ -61,38 +60,15 @@ TINY_CONFIG = ToMPConfig(
 HOOK_SPEC = HookSpec(image_module="feature_extractor", feature_module="head.feature_extractor")
 
 
-_TIED = ("head.filter_predictor.query_embed_fg.weight", "head.filter_predictor.query_embed_fg_decoder.weight")
-
-
-def _with_tied_aliases(state_dict: dict) -> dict:
-    """safetensors files store a shared tensor once (e.g. via save_model); restore ToMP's second key."""
-    first, second = _TIED
-    if first in state_dict and second not in state_dict:
-        state_dict[second] = state_dict[first]
-    elif second in state_dict and first not in state_dict:
-        state_dict[first] = state_dict[second]
-    return state_dict
-
-
 def load_checkpoint(net: ToMPnet, checkpoint: str | os.PathLike[str]) -> ToMPnet:
     """Load weights strictly: a ``.safetensors`` state dict or a pytracking ``.pth.tar`` (weights under 'net')."""
-    path = os.fspath(checkpoint)
-    if path.endswith(".safetensors"):
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"checkpoint {path!r} does not exist")
-        state_dict = _with_tied_aliases(load_file(path))
-    else:
-        state_dict = load_pytracking_state_dict(path)
-    load_state_dict_strict(net, state_dict, source=f"checkpoint {path}")
-    return net.eval()
+    return load_tracker_checkpoint(
+        net, checkpoint, "ToMP", hint="Build the network the checkpoint was trained with (e.g. tomp50 vs tomp101)."
+    )
 
 
 def _build(base: ToMPConfig, checkpoint: str | os.PathLike[str] | None, overrides: dict[str, Any]) -> ToMPnet:
-    valid = {f.name for f in dataclasses.fields(ToMPConfig)}
-    unknown = sorted(set(overrides) - valid)
-    if unknown:
-        raise TypeError(f"unknown ToMP option(s) {unknown}; valid: checkpoint and {sorted(valid)}")
-    net = build_tomp(dataclasses.replace(base, **overrides))
+    net = build_configured(build_tomp, base, overrides, "ToMP")
     return load_checkpoint(net, checkpoint) if checkpoint is not None else net
 
 
@@ -108,27 +84,21 @@ def tomp101(checkpoint: str | os.PathLike[str] | None = None, **overrides: Any) 
 
 def tomp_tiny(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> ToMPnet:
     """A small ToMP (ResNet-18 at width 16 with one block per stage, d 64, 2+2 layers, 160 px crops) for tests and demos."""
-    if pretrained:
-        if checkpoint is not None:
-            raise ValueError("pass either pretrained=True or checkpoint=..., not both")
-        checkpoint = bundled_weights("tomp_tiny")
-    return _build(TINY_CONFIG, checkpoint, overrides)
+    return _build(TINY_CONFIG, choose_weights("tomp_tiny", checkpoint, pretrained), overrides)
 
 
 def _binding(builder, config: ToMPConfig, description: str, giou_smooth: float = 1.0) -> TrackerBinding:
+    crop = tomp_crop(config.crop_size)
     return TrackerBinding(
         hook_spec=HOOK_SPEC,
         feature_dim=config.d_model,
         feature_stride=config.stride,
         build_network=builder,
         tracker_factory=create_tomp_tracker,
-        objective=ToMPObjective(
-            crop_size=config.crop_size, feature_sz=config.feature_sz, stride=config.stride, giou_smooth=giou_smooth
-        ),
-        crop_size=config.crop_size,
-        search_area_factor=5.0,
+        objective=ToMPObjective(crop, feature_sz=config.feature_sz, stride=config.stride, giou_smooth=giou_smooth),
+        crop=crop,
+        normalization=IMAGENET,
         description=description,
-        defaults=dataclasses.asdict(ToMPTrackerParams()),
     )
 
 

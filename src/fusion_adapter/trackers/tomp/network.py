@@ -23,19 +23,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ...errors import FusionAdapterError
 from ...nn.normalization import InstanceL2Norm
 from ...nn.position_encoding import LinearSinePositionEncoding
 from ...nn.resnet import ResNet, resnet18, resnet50, resnet101
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-def normalize_images(images: torch.Tensor) -> torch.Tensor:
-    """RGB floats in [0, 1] (..., 3, H, W) -> the ImageNet-normalised input pytracking's backbones expect."""
-    mean = images.new_tensor(IMAGENET_MEAN).view(3, 1, 1)
-    std = images.new_tensor(IMAGENET_STD).view(3, 1, 1)
-    return (images - mean) / std
 
 
 class TransformerEncoderLayer(nn.Module):
@@ -143,7 +134,7 @@ class Transformer(nn.Module):
     ) -> None:
         super().__init__()
         if d_model % nhead:
-            raise ValueError(f"d_model ({d_model}) must be divisible by nhead ({nhead})")
+            raise FusionAdapterError(f"d_model ({d_model}) must be divisible by nhead ({nhead})")
         self.encoder = TransformerEncoder(num_encoder_layers, d_model, nhead, dim_feedforward, dropout)
         self.decoder = TransformerDecoder(num_decoder_layers, d_model, nhead, dim_feedforward, dropout)
         self.d_model = d_model
@@ -193,7 +184,7 @@ class FilterPredictor(nn.Module):
         super().__init__()
         d_model = transformer.d_model
         if d_model % 4:
-            raise ValueError(f"d_model must be divisible by 4 for the position encoding, got {d_model}")
+            raise FusionAdapterError(f"d_model must be divisible by 4 for the position encoding, got {d_model}")
         self.transformer = transformer
         self.feature_sz = feature_sz
         self.box_encoding = _box_encoding(d_model)
@@ -259,7 +250,7 @@ class FilterPredictor(nn.Module):
         if train_label.dim() == 3:
             train_label = train_label.unsqueeze(1)
         if train_feat.shape[1] != 1:
-            raise ValueError("parallel filter prediction expects a single sequence")
+            raise FusionAdapterError("parallel filter prediction expects a single sequence")
         h, w = test_feat.shape[-2:]
         n_train_tokens = train_feat.shape[0] * train_feat.shape[-2] * train_feat.shape[-1]
         n_tokens = n_train_tokens + test_feat.shape[0] * h * w
@@ -340,7 +331,7 @@ class Head(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Backbone features (frames*seqs or frames x seqs, C, H, W) -> (scores (F_te, S, H, W), ltrb (1, F_te*S, 4, H, W))."""
         if train_bb.dim() != 3:
-            raise ValueError(f"train_bb must be (frames, sequences, 4), got {tuple(train_bb.shape)}")
+            raise FusionAdapterError(f"train_bb must be (frames, sequences, 4), got {tuple(train_bb.shape)}")
         num_sequences = train_bb.shape[1]
         if train_feat.dim() == 5:
             train_feat = train_feat.reshape(-1, *train_feat.shape[-3:])
@@ -422,7 +413,7 @@ class ToMPnet(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Normalised crops (frames, seqs, 3, H, W) -> (target scores, dense ltrb predictions) of the test frames."""
         if train_imgs.dim() != 5 or test_imgs.dim() != 5:
-            raise ValueError("ToMPnet.forward expects 5-D images (frames, sequences, 3, H, W)")
+            raise FusionAdapterError("ToMPnet.forward expects 5-D images (frames, sequences, 3, H, W)")
         train_feat = self.extract_backbone_features(train_imgs.reshape(-1, *train_imgs.shape[-3:]))
         test_feat = self.extract_backbone_features(test_imgs.reshape(-1, *test_imgs.shape[-3:]))
         return self.head(
@@ -445,7 +436,7 @@ class ToMPnet(nn.Module):
 def build_tomp(config: ToMPConfig) -> ToMPnet:
     """A ToMP network of the given architecture, in eval mode, with random (initialised) weights."""
     if config.backbone not in _BACKBONES:
-        raise ValueError(f"unknown ToMP backbone {config.backbone!r}; choose from {sorted(_BACKBONES)}")
+        raise FusionAdapterError(f"unknown ToMP backbone {config.backbone!r}; choose from {sorted(_BACKBONES)}")
     backbone = _BACKBONES[config.backbone](
         layers=config.backbone_layers,
         base_width=config.backbone_base_width,
@@ -453,7 +444,7 @@ def build_tomp(config: ToMPConfig) -> ToMPnet:
         num_classes=config.backbone_num_classes,
     )
     if backbone.out_stride(config.head_layer) != config.stride:
-        raise ValueError(
+        raise FusionAdapterError(
             f"backbone {config.head_layer} has stride {backbone.out_stride(config.head_layer)}, config says {config.stride}"
         )
     d = config.d_model

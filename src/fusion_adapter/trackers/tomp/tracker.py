@@ -32,15 +32,16 @@ import torch.nn.functional as F
 from kornia.geometry.transform import crop_and_resize
 from torch import nn
 
-from .network import normalize_images
-from .training import gaussian_labels, ltrb_targets
+from ...binding import IMAGENET, label_sigma
+from ...errors import FusionAdapterError, StateError
+from .training import SEARCH_AREA_FACTOR, gaussian_labels, ltrb_targets
 
 
 @dataclass
 class ToMPTrackerParams:
     """Online-tracking settings (defaults = pytracking's ToMP-50 parameters)."""
 
-    search_area_scale: float = 5.0
+    search_area_scale: float = SEARCH_AREA_FACTOR
     sample_memory_size: int = 2
     conf_ths: float = 0.9
     target_not_found_threshold: float = 0.25
@@ -57,11 +58,11 @@ class ToMPTrackerParams:
 
     def __post_init__(self) -> None:
         if self.border_mode not in ("inside_major", "replicate"):
-            raise ValueError(f"border_mode must be 'inside_major' or 'replicate', got {self.border_mode!r}")
+            raise FusionAdapterError(f"border_mode must be 'inside_major' or 'replicate', got {self.border_mode!r}")
         if self.sample_memory_size < 1:
-            raise ValueError("sample_memory_size must be at least 1 (the first frame)")
+            raise FusionAdapterError("sample_memory_size must be at least 1 (the first frame)")
         if self.search_area_scale <= 0 or self.patch_max_scale_change < 1:
-            raise ValueError("search_area_scale must be > 0 and patch_max_scale_change >= 1")
+            raise FusionAdapterError("search_area_scale must be > 0 and patch_max_scale_change >= 1")
 
 
 def _tomp_network(net: nn.Module) -> nn.Module:
@@ -94,7 +95,7 @@ class ToMPTracker:
         self.crop_size = config.crop_size
         first = next(iter(net.parameters()), None)
         self.device = torch.device(self.params.device) if self.params.device else (first.device if first is not None else torch.device("cpu"))
-        self.sigma = self.params.output_sigma_factor / self.params.search_area_scale * self.feature_sz
+        self.sigma = label_sigma(self.params.output_sigma_factor, self.params.search_area_scale, self.feature_sz)
         self.frame_num = 0
 
     # ------------------------------------------------------------------ input checks
@@ -106,9 +107,9 @@ class ToMPTracker:
         if image.ndim == 2:
             image = image[:, :, None]
         if image.ndim != 3 or image.shape[2] not in (1, 3, 4):
-            raise ValueError(f"frames must be HxWx3 RGB (HxW or HxWx1 grayscale and HxWx4 RGBA are converted), got shape {image.shape}")
+            raise FusionAdapterError(f"frames must be HxWx3 RGB (HxW or HxWx1 grayscale and HxWx4 RGBA are converted), got shape {image.shape}")
         if image.shape[0] < 1 or image.shape[1] < 1:
-            raise ValueError(f"empty frame of shape {image.shape}")
+            raise FusionAdapterError(f"empty frame of shape {image.shape}")
         if image.shape[2] == 1:
             image = np.repeat(image, 3, axis=2)
         elif image.shape[2] == 4:
@@ -120,16 +121,16 @@ class ToMPTracker:
         try:
             values = [float(v) for v in box]
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"box must be four numbers x, y, w, h; got {box!r}") from exc
+            raise FusionAdapterError(f"box must be four numbers x, y, w, h; got {box!r}") from exc
         if len(values) != 4:
-            raise ValueError(f"box must be four numbers x, y, w, h; got {len(values)} values")
+            raise FusionAdapterError(f"box must be four numbers x, y, w, h; got {len(values)} values")
         x, y, w, h = values
         if not all(math.isfinite(v) for v in values):
-            raise ValueError(f"box contains NaN or infinity: {values}")
+            raise FusionAdapterError(f"box contains NaN or infinity: {values}")
         if w <= 0 or h <= 0:
-            raise ValueError(f"box width and height must be positive, got w={w}, h={h}")
+            raise FusionAdapterError(f"box width and height must be positive, got w={w}, h={h}")
         if x >= width or y >= height or x + w <= 0 or y + h <= 0:
-            raise ValueError(f"box {values} lies outside the {width}x{height} image")
+            raise FusionAdapterError(f"box {values} lies outside the {width}x{height} image")
         return torch.tensor(values, dtype=torch.float64)
 
     # ------------------------------------------------------------------ geometry
@@ -172,7 +173,7 @@ class ToMPTracker:
     # ------------------------------------------------------------------ network
     @torch.no_grad()
     def _backbone(self, patch: torch.Tensor) -> torch.Tensor:
-        return self.backbone(normalize_images(patch / 255.0), [self.head_layer])[self.head_layer]
+        return self.backbone(IMAGENET(patch / 255.0), [self.head_layer])[self.head_layer]
 
     @torch.no_grad()
     def _classify(self, test_x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -228,10 +229,10 @@ class ToMPTracker:
     def track(self, image: np.ndarray) -> tuple[list[float], float]:
         """Locate the target in the next frame; returns (box x, y, w, h, peak score)."""
         if self.frame_num == 0:
-            raise RuntimeError("call initialize(image, box) before track(image)")
+            raise StateError("call initialize(image, box) before track(image)")
         tensor = self._to_tensor(image)
         if tuple(tensor.shape[-2:]) != self.image_hw:
-            raise ValueError(
+            raise FusionAdapterError(
                 f"frame size {tensor.shape[-1]}x{tensor.shape[-2]} differs from the first frame's "
                 f"{self.image_hw[1]}x{self.image_hw[0]}; re-initialize the tracker for a new sequence"
             )

@@ -1,34 +1,33 @@
-"""ToMP's training objective: labels, the 2-train + 1-test training forward, GIoU + LBHinge loss.
+"""ToMP's training objective (a ``fa.Objective``): labels, the 2-train + 1-test training pass, GIoU + LBHinge.
 
-The trainer stays tracker-agnostic by talking to ``binding.objective`` only through this interface::
-
-    objective.num_train_frames, objective.num_test_frames     # 2, 1: frames per sequence in a batch
-    objective.crop_size, objective.search_area_factor          # crops the sampler must cut (288 px, 5x)
-    objective.center_jitter_factor, objective.scale_jitter_factor   # {"train": ..., "test": ...}
-    loss, stats = objective(net, batch)                        # = objective.loss(objective.forward(net, batch), batch)
-
-``batch`` is a dict of tensors on the network's device:
-
-- ``"train_images"`` (num_train_frames, B, 3, S, S) and ``"test_images"`` (num_test_frames, B, 3, S, S):
-  RGB crops as floats in [0, 1] (S = crop_size); the objective applies ToMP's ImageNet normalisation.
-- ``"train_boxes"`` (num_train_frames, B, 4) and ``"test_boxes"`` (num_test_frames, B, 4): target
-  boxes x, y, w, h in crop pixels.
-
-``forward`` returns ``{"target_scores": (F_te, B, H, W), "bbox_preds": (1, F_te*B, 4, H, W)}``;
-``loss`` returns the weighted scalar loss (differentiable) and float stats
-``{"loss", "loss_giou", "loss_clf", "mean_iou"}``. ``objective.labels(boxes)`` exposes the label
-generation alone (Gaussian centre labels, ltrb regression targets, sample-region masks).
+``objective.loss(net, batch)`` takes the batch the library's contract describes (``fa.binding``:
+normalised crops and crop-pixel boxes) and returns ``{"total", "loss_giou", "loss_clf", "mean_iou"}``;
+``objective.forward(net, batch)`` is the training pass alone,
+``{"target_scores": (F_te, B, H, W), "bbox_preds": (1, F_te*B, 4, H, W)}``, and
+``objective.targets(boxes)`` the label generation alone (Gaussian centre labels, ltrb regression
+targets, sample-region masks). ToMP's crop geometry (:func:`tomp_crop`) is the binding's.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 from torch import nn
 
-from .network import normalize_images
+from ...binding import CropSettings, check_batch
+from ...errors import FusionAdapterError
+
+SEARCH_AREA_FACTOR = 5.0
+CENTER_JITTER = {"train": 0.0, "test": 4.5}
+SCALE_JITTER = {"train": 0.0, "test": 0.5}
+
+
+def tomp_crop(crop_size: int) -> CropSettings:
+    """ToMP's training crops: search area 5, centre jitter 4.5 and scale jitter 0.5 on the test frame."""
+    return CropSettings(crop_size, SEARCH_AREA_FACTOR, CENTER_JITTER, SCALE_JITTER)
 
 
 def gaussian_labels(boxes: torch.Tensor, feature_sz: int, stride: int, sigma: float) -> torch.Tensor:
@@ -66,7 +65,7 @@ def giou_loss(
     ``smooth`` is added to intersection and union as in ToMP's training (1.0); 0 gives the plain IoU.
     """
     if pred.shape[-3] != 4 or target.shape[-3:] != pred.shape[-3:]:
-        raise ValueError(f"pred and target must be (..., 4, H, W); got {tuple(pred.shape)} and {tuple(target.shape)}")
+        raise FusionAdapterError(f"pred and target must be (..., 4, H, W); got {tuple(pred.shape)} and {tuple(target.shape)}")
     p = pred.movedim(-3, -1).reshape(-1, 4)
     t = target.movedim(-3, -1).reshape(-1, 4)
     target_area = (t[:, 0] + t[:, 2]) * (t[:, 1] + t[:, 3])
@@ -96,39 +95,38 @@ def lbhinge_loss(prediction: torch.Tensor, label: torch.Tensor, threshold: float
     return torch.mean((prediction - positive * label) ** 2)
 
 
-_REQUIRED = ("train_images", "test_images", "train_boxes", "test_boxes")
-
-
 @dataclass
 class ToMPObjective:
     """ToMP's training objective for a network of the given geometry (see the module docstring)."""
 
-    crop_size: int = 288
+    crop: CropSettings = field(default_factory=lambda: tomp_crop(288))
     feature_sz: int = 18
     stride: int = 16
-    search_area_factor: float = 5.0
     output_sigma_factor: float = 0.25
     num_train_frames: int = 2
     num_test_frames: int = 1
-    center_jitter_factor: dict[str, float] = field(default_factory=lambda: {"train": 0.0, "test": 4.5})
-    scale_jitter_factor: dict[str, float] = field(default_factory=lambda: {"train": 0.0, "test": 0.5})
     giou_weight: float = 1.0
     clf_weight: float = 100.0
     hinge_threshold: float = 0.05
     giou_smooth: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.feature_sz * self.stride != self.crop_size:
-            raise ValueError(
-                f"crop_size ({self.crop_size}) must equal feature_sz * stride ({self.feature_sz} * {self.stride})"
+        if self.feature_sz * self.stride != self.crop.crop_size:
+            raise FusionAdapterError(
+                f"crop_size ({self.crop.crop_size}) must equal feature_sz * stride ({self.feature_sz} * {self.stride})"
             )
 
     @property
-    def sigma(self) -> float:
-        """Label standard deviation in feature cells: sigma factor over the search area, times the grid size."""
-        return self.output_sigma_factor / self.search_area_factor * self.feature_sz
+    def crop_size(self) -> int:
+        """Side of the square training crops in pixels."""
+        return self.crop.crop_size
 
-    def labels(self, boxes: torch.Tensor) -> dict[str, torch.Tensor]:
+    @property
+    def sigma(self) -> float:
+        """Label standard deviation in feature cells."""
+        return self.crop.label_sigma(self.output_sigma_factor, self.feature_sz)
+
+    def targets(self, boxes: torch.Tensor) -> dict[str, torch.Tensor]:
         """Labels of boxes (frames, B, 4) in crop pixels: ``label`` (frames, B, F, F), ``ltrb_target``
         (frames, B, 4, F, F) and ``sample_region`` (frames, B, 1, F, F)."""
         ltrb, region = ltrb_targets(boxes, self.feature_sz, self.stride, self.crop_size)
@@ -138,56 +136,37 @@ class ToMPObjective:
             "sample_region": region,
         }
 
-    def _check_batch(self, net: nn.Module, batch: dict[str, Any]) -> None:
-        missing = [k for k in _REQUIRED if k not in batch]
-        if missing:
-            raise KeyError(f"ToMP objective: batch lacks {missing}; it needs {list(_REQUIRED)}")
-        for key, frames in (("train_images", self.num_train_frames), ("test_images", self.num_test_frames)):
-            shape = tuple(batch[key].shape)
-            if len(shape) != 5 or shape[0] != frames or shape[2] != 3 or shape[3:] != (self.crop_size, self.crop_size):
-                raise ValueError(
-                    f"ToMP objective: {key} must be ({frames}, B, 3, {self.crop_size}, {self.crop_size}), got {shape}"
-                )
-        for key, images in (("train_boxes", "train_images"), ("test_boxes", "test_images")):
-            if tuple(batch[key].shape) != tuple(batch[images].shape[:2]) + (4,):
-                raise ValueError(f"ToMP objective: {key} must be {tuple(batch[images].shape[:2]) + (4,)}, got {tuple(batch[key].shape)}")
+    def _check_batch(self, net: nn.Module, batch: Mapping[str, Any]) -> None:
+        check_batch(batch, self, self.crop_size, "ToMP objective")
         config = getattr(_tomp_module(net), "config", None)
         if config is not None and (config.feature_sz, config.stride) != (self.feature_sz, self.stride):
-            raise ValueError(
+            raise FusionAdapterError(
                 f"ToMP objective for {self.feature_sz}x{self.feature_sz} features at stride {self.stride} got a network "
                 f"built for {config.feature_sz} at {config.stride}; use that network's binding objective"
             )
 
-    def forward(self, net: nn.Module, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+    def forward(self, net: nn.Module, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """The training pass: labels from the train boxes, the network on 2 train + 1 test frames."""
         self._check_batch(net, batch)
-        train = self.labels(batch["train_boxes"])
+        train = self.targets(batch["train_boxes"])
         target_scores, bbox_preds = net(
-            normalize_images(batch["train_images"]),
-            normalize_images(batch["test_images"]),
-            batch["train_boxes"],
-            train["label"],
-            train["ltrb_target"],
+            batch["train_images"], batch["test_images"], batch["train_boxes"], train["label"], train["ltrb_target"]
         )
         return {"target_scores": target_scores, "bbox_preds": bbox_preds}
 
-    def loss(self, outputs: dict[str, torch.Tensor], batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss(self, net: nn.Module, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """GIoU on the test frame's in-box cells (weight 1) + LBHinge on its score map (weight 100)."""
-        test = self.labels(batch["test_boxes"])
+        outputs = self.forward(net, batch)
+        test = self.targets(batch["test_boxes"])
         bbox_preds = outputs["bbox_preds"].reshape(test["ltrb_target"].shape)
         loss_giou, ious = giou_loss(bbox_preds, test["ltrb_target"], test["sample_region"], self.giou_smooth)
         loss_clf = lbhinge_loss(outputs["target_scores"], test["label"], self.hinge_threshold)
-        loss = self.giou_weight * loss_giou + self.clf_weight * loss_clf
-        stats = {
-            "loss": float(loss.detach()),
-            "loss_giou": float(loss_giou.detach()),
-            "loss_clf": float(loss_clf.detach()),
-            "mean_iou": float(ious.detach().mean()) if ious.numel() else 0.0,
+        return {
+            "total": self.giou_weight * loss_giou + self.clf_weight * loss_clf,
+            "loss_giou": loss_giou.detach(),
+            "loss_clf": loss_clf.detach(),
+            "mean_iou": ious.detach().mean() if ious.numel() else loss_giou.new_zeros(()),
         }
-        return loss, stats
-
-    def __call__(self, net: nn.Module, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        return self.loss(self.forward(net, batch), batch)
 
 
 def _tomp_module(net: nn.Module) -> nn.Module:

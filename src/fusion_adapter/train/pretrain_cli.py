@@ -89,8 +89,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Render (optionally) and load the data, pretrain, and print where the weights went."""
-    from ...data import load_totb
-    from ...data.synthetic import render_benchmark
+    from ..data import load_totb
+    from ..data.synthetic import render_benchmark
     from .pretrain import PRETRAIN_PRESET, PretrainConfig, PretrainError, pretrain, select_classes
 
     if args.render_synthetic:

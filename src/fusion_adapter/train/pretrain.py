@@ -34,11 +34,13 @@ from safetensors.torch import load_file, save
 from torch import nn
 from tqdm import tqdm
 
-from ...data.dataset import Dataset
-from ...data.processing import Augmentation, CropSettings, TripletDataset, make_loader
-from ...data.sampling import TripletSampler
-from ...data.synthetic.presets import PRESETS
-from ...fileio import atomic_write_bytes, atomic_write_text
+from ..data.dataset import Dataset
+from ..data.processing import Augmentation, TripletDataset, make_loader
+from ..data.sampling import TripletSampler
+from ..data.synthetic.presets import PRESETS
+from ..errors import FusionAdapterError
+from ..fileio import atomic_write_bytes, atomic_write_text
+from ..state_dict import load_state_dict_strict
 
 CHECKPOINT = "checkpoint.safetensors"
 CHECKPOINT_FORMAT = "fusion-adapter/tomp-pretrain-checkpoint/1"
@@ -51,7 +53,7 @@ PRETRAIN_PRESET = PRESETS["tomp-pretrain"]
 _RESUMABLE_CHANGES = frozenset({"num_workers", "threads"})
 
 
-class PretrainError(ValueError):
+class PretrainError(FusionAdapterError):
     """A pretraining run that cannot start or resume (bad settings, mismatched checkpoint, diverged loss)."""
 
 
@@ -183,14 +185,7 @@ def _weights_state(net: nn.Module) -> dict[str, torch.Tensor]:
 
 def _load_weights(net: nn.Module, state: dict[str, torch.Tensor], source: str) -> None:
     """Load ``state`` strictly, restoring the keys of tensors the network shares."""
-    from . import _with_tied_aliases
-
-    missing, unexpected = net.load_state_dict(_with_tied_aliases(dict(state)), strict=False)
-    if missing or unexpected:
-        raise PretrainError(
-            f"{source} does not fit the {type(net).__name__}: missing {missing[:5]}, unexpected {unexpected[:5]}; "
-            "was it written for another tracker or configuration?"
-        )
+    load_state_dict_strict(net, state, source, hint="Was it written for another tracker or configuration?")
 
 
 def _atomic_save(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]) -> None:
@@ -279,8 +274,8 @@ def pretrain(
     is only re-exported. ``stop_after`` ends this call after that many epochs (``complete`` is then
     False and only the checkpoint is written; call again to go on). Datasets need distinct names.
     """
-    from ... import __version__
-    from ...registry import resolve_binding
+    from .. import __version__
+    from ..registry import resolve_binding
 
     config = config or PretrainConfig()
     names = [d.name for d in datasets]
@@ -305,7 +300,7 @@ def pretrain(
             samples_per_epoch=config.samples_per_epoch,
             seed=config.seed,
         )
-        triplets = TripletDataset(sampler, CropSettings.from_objective(objective), Augmentation(**config.augmentation))
+        triplets = TripletDataset(sampler, binding.crop, binding.normalization, Augmentation(**config.augmentation))
         torch.manual_seed(config.seed)
         net = binding.build_network() if config.dropout is None else binding.build_network(dropout=config.dropout)
         optimizer = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -336,7 +331,9 @@ def pretrain(
                 lr = learning_rate(record["step"], config)
                 for group in optimizer.param_groups:
                     group["lr"] = lr
-                loss, stats = objective(net, batch)
+                losses = objective.loss(net, batch)
+                loss = losses['total']
+                stats = {'loss': float(loss.detach()), **{k: float(v) for k, v in losses.items() if k != 'total'}}
                 if not math.isfinite(stats["loss"]):
                     raise PretrainError(
                         f"loss became {stats['loss']} at step {record['step']} (epoch {epoch}, samples "

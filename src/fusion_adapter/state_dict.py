@@ -1,0 +1,128 @@
+"""Module weights in and out: one strict loader, one loader of a subset of parameters, shared tensors once.
+
+Every weight file the library reads goes through :func:`load_state_dict_strict`, which lists every
+missing, unexpected and mis-shaped key in one error, and restores keys of tensors a module shares
+(safetensors stores a shared tensor once, under one name: :func:`unique_state_dict`). Fine-tuned
+tracker parts (an end-to-end step's output) load with :func:`load_parameters`.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file
+from torch import nn
+
+from .errors import FusionAdapterError, MissingFileError
+
+_MAX_LISTED = 25
+
+
+class CheckpointError(FusionAdapterError, RuntimeError):
+    """A weight file cannot be read, or its weights do not fit the network."""
+
+
+def _storage_key(tensor: torch.Tensor) -> tuple[int, int, tuple[int, ...], tuple[int, ...]]:
+    return (tensor.untyped_storage().data_ptr(), tensor.storage_offset(), tuple(tensor.shape), tuple(tensor.stride()))
+
+
+def unique_state_dict(module: nn.Module) -> dict[str, torch.Tensor]:
+    """The state dict as contiguous CPU copies, each shared tensor once (under its first name)."""
+    seen: set[tuple] = set()
+    state = {}
+    for key, tensor in module.state_dict().items():
+        view = _storage_key(tensor)
+        if tensor.numel() and view in seen:
+            continue
+        seen.add(view)
+        state[key] = tensor.detach().contiguous().cpu().clone()
+    return state
+
+
+def _with_shared_keys(module: nn.Module, state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``state_dict`` plus the keys of tensors ``module`` shares with a key that is present."""
+    completed = dict(state_dict)
+    groups: dict[tuple, list[str]] = {}
+    for key, tensor in module.state_dict().items():
+        if tensor.numel():
+            groups.setdefault(_storage_key(tensor), []).append(key)
+    for names in groups.values():
+        present = [n for n in names if n in completed]
+        if present:
+            for name in names:
+                completed.setdefault(name, completed[present[0]])
+    return completed
+
+
+def _listing(title: str, items: list[str]) -> str:
+    shown = "\n    ".join(items[:_MAX_LISTED])
+    more = f"\n    ... and {len(items) - _MAX_LISTED} more" if len(items) > _MAX_LISTED else ""
+    return f"  {title} ({len(items)}):\n    {shown}{more}"
+
+
+def load_state_dict_strict(
+    module: nn.Module,
+    state_dict: Mapping[str, torch.Tensor],
+    source: str = "state dict",
+    hint: str = "Build the network with the configuration the weights were trained with.",
+) -> None:
+    """``module.load_state_dict(strict=True)`` with one error listing every missing, unexpected and
+    mis-shaped key (``hint`` ends it: how to fix it for this kind of network)."""
+    state_dict = _with_shared_keys(module, state_dict)
+    own = module.state_dict()
+    missing = sorted(k for k in own if k not in state_dict)
+    unexpected = sorted(k for k in state_dict if k not in own)
+    not_tensors = sorted(k for k in own if k in state_dict and not isinstance(state_dict[k], torch.Tensor))
+    mismatched = sorted(
+        f"{k}: checkpoint {tuple(state_dict[k].shape)}, network {tuple(own[k].shape)}"
+        for k in own
+        if k in state_dict and isinstance(state_dict[k], torch.Tensor) and state_dict[k].shape != own[k].shape
+    )
+    if missing or unexpected or mismatched or not_tensors:
+        parts = [f"{source} does not match {type(module).__name__}:"]
+        for title, items in (
+            ("missing keys", missing),
+            ("unexpected keys", unexpected),
+            ("shape mismatches", mismatched),
+            ("entries that are not tensors", not_tensors),
+        ):
+            if items:
+                parts.append(_listing(title, items))
+        parts.append(f"  {hint}")
+        raise CheckpointError("\n".join(parts))
+    module.load_state_dict(state_dict, strict=True)
+
+
+def read_safetensors(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
+    """Every tensor of a safetensors file; a missing or unreadable file is an error naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingFileError(f"weights file {path} does not exist")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path} is not a readable safetensors file ({exc}); copy it again") from None
+
+
+def load_parameters(module: nn.Module, state: Mapping[str, torch.Tensor], source: str) -> list[str]:
+    """Copy ``state`` (a subset of ``module``'s named parameters, e.g. fine-tuned parts) into ``module``.
+
+    Returns the names loaded; names ``module`` does not have and mis-shaped values are an error.
+    """
+    own = dict(module.named_parameters())
+    unknown = sorted(set(state) - set(own))
+    if unknown:
+        raise CheckpointError(f"{source} holds parameters this network does not have: {unknown[:5]}")
+    mismatched = [
+        f"{n}: {tuple(v.shape)} vs {tuple(own[n].shape)}" for n, v in state.items() if v.shape != own[n].shape
+    ]
+    if mismatched:
+        raise CheckpointError(f"{source} does not fit this network: {mismatched[:5]}")
+    with torch.no_grad():
+        for name, value in state.items():
+            own[name].copy_(value)
+    return sorted(state)
