@@ -1,0 +1,1 @@
+"""DiMP tracker family."""
