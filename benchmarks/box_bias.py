@@ -24,15 +24,17 @@ def log_area_bias(fused, sequences, frozen: bool, samples: int, batch: int = 16)
     import torch
 
     import fusion_adapter as fa
-    from fusion_adapter.data.processing import Augmentation, CropSettings, TripletCollate, TripletDataset
+    from fusion_adapter.data.processing import Augmentation, TripletCollate, TripletDataset
     from fusion_adapter.data.sampling import TripletSampler
 
-    objective = fa.trackers.get("tomp_tiny").objective
+    binding = fa.trackers.get("tomp_tiny")
+    objective = binding.objective
     still = {"train": 0.0, "test": 0.0}
-    crop = dataclasses.replace(CropSettings.from_objective(objective), center_jitter=still, scale_jitter=still)
+    crop = dataclasses.replace(binding.crop, center_jitter=still, scale_jitter=still)
     sampler = TripletSampler([sequences], max_gap=50, samples_per_epoch=samples, seed=7)
-    triplets = TripletDataset(sampler, crop, Augmentation(brightness=0.0, grayscale=0.0, flip=0.0))
-    collate = TripletCollate(objective.crop_size)
+    no_augment = Augmentation(brightness=0.0, grayscale=0.0, flip=0.0)
+    triplets = TripletDataset(sampler, crop, binding.normalization, no_augment)
+    collate = TripletCollate(crop.crop_size, binding.normalization)
     biases = []
     with torch.no_grad():
         for start in range(0, samples, batch):
@@ -42,7 +44,7 @@ def log_area_bias(fused, sequences, frozen: bool, samples: int, batch: int = 16)
                     out = objective.forward(fused, data)
             else:
                 out = objective.forward(fused, data)
-            labels = objective.labels(data["test_boxes"])
+            labels = objective.targets(data["test_boxes"])
             ltrb = out["bbox_preds"].reshape(labels["ltrb_target"].shape)[0].flatten(-2)   # (B, 4, F*F)
             peak = out["target_scores"].reshape(labels["label"].shape)[0].flatten(-2).argmax(-1)
             box = ltrb[torch.arange(len(peak)), :, peak] * objective.crop_size

@@ -43,7 +43,7 @@ def train_and_track(recipe: str, seed: int, out: Path) -> None:
     splits = demo.demo_splits(benchmark)
     roots = demo.data_roots(recipe_path, benchmark, out / "tracker-pretraining")
     adapter = demo.train_adapter(recipe_path, roots, seed, out / "runs" / f"{recipe}-seed{seed}")
-    demo.track_fused(adapter, splits, out / "results" / f"{recipe}-seed{seed}", workers=1)
+    demo.track_fused(recipe_path, adapter, splits, out / "results" / f"{recipe}-seed{seed}", workers=1)
 
 
 def summarize(numbers: dict[str, dict], recipes: list[str], seeds: list[int]) -> str:
@@ -89,7 +89,7 @@ def main() -> None:
     splits = demo.demo_splits(args.out / "synthetic")
     for recipe in args.recipes:   # render once, before the trainings start side by side
         demo.data_roots(ADAPTERS / f"{recipe}.toml", args.out / "synthetic", args.out / "tracker-pretraining")
-    demo.track_baseline(splits, args.out / "results" / "baseline", workers=args.jobs)
+    demo.track_baseline(ADAPTERS / f"{args.recipes[0]}.toml", splits, args.out / "results" / "baseline", workers=args.jobs)
     runs = [(recipe, seed) for recipe in args.recipes for seed in args.seeds]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         for future in [pool.submit(train_and_track, r, s, args.out) for r, s in runs]:

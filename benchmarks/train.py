@@ -61,7 +61,7 @@ def measure(setup: str, batch: int, steps: int, device: str) -> dict:
     fused.train()
 
     def step() -> None:
-        loss, _ = objective(fused, data)
+        loss = objective.loss(fused, data)["total"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from fusion_adapter.cli import main
 
 RECIPE = Path(__file__).parent / "data" / "demo-tiny.toml"
@@ -34,6 +36,8 @@ def test_demo_runs_end_to_end_and_reuses_its_work(tmp_path, capsys):
 def test_demo_refuses_a_recipe_whose_data_it_cannot_render(tmp_path, capsys):
     recipe = tmp_path / "lasot.toml"
     recipe.write_text(RECIPE.read_text().replace('name = "tracker-pretraining"', 'name = "lasot"'))
-    assert main(["demo", "--preset", "tiny", "--recipe", str(recipe), "--out", str(tmp_path / "demo")]) == 2
-    assert "trains on ['lasot'], which the demo does not render" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as stopped:
+        main(["demo", "--preset", "tiny", "--recipe", str(recipe), "--out", str(tmp_path / "demo")])
+    assert stopped.value.code == 2
+    assert "trains on ['lasot'], which the demo does not render" in capsys.readouterr().err
     assert not (tmp_path / "demo").exists()

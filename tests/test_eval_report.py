@@ -89,7 +89,9 @@ def test_write_report_files(setup):
 
 def test_cli(setup, capsys):
     _, oracle, half, tmp_path = setup
-    assert isinstance(eval_cli.HELP, str) and "\n" not in eval_cli.HELP
+    from fusion_adapter.cli import COMMANDS
+
+    assert "\n" not in COMMANDS["eval"][1]
     parser = argparse.ArgumentParser()
     eval_cli.add_arguments(parser)
     args = parser.parse_args(
@@ -102,7 +104,9 @@ def test_cli(setup, capsys):
     assert f"{PERFECT:.1f}" in output and (tmp_path / "out" / "attributes.png").is_file()
     assert "| Tracker | SUC | PRE | NPRE | Sequences |" in (tmp_path / "out" / "summary.md").read_text()
     clash = parser.parse_args(["--dataset-root", str(tmp_path / "totb"), "--results", f"a={oracle}", f"a={half}"])
-    assert eval_cli.run(clash) == 2
+    with pytest.raises(SystemExit) as stopped:
+        eval_cli.run(clash)
+    assert stopped.value.code == 2 and "result set names must differ" in capsys.readouterr().err
 
 
 def test_eval_package_imports_without_matplotlib():

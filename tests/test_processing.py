@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from fusion_adapter.data.dataset import Dataset
 from fusion_adapter import IMAGENET, CropSettings, ImageNormalization
+from fusion_adapter.data.dataset import Dataset
 from fusion_adapter.data.processing import (
     Augmentation,
     TripletCollate,

@@ -67,3 +67,42 @@ def test_train_side_cli_saves_a_loadable_branch(tmp_path, capsys) -> None:
     assert any(k.startswith("seg_head.") for k in keys) and json.loads(metadata["result"])["miou"] == result["miou"]
     side = fa.side_branches.create("trans2seg_tiny", checkpoint=out)
     assert side.frozen and side.feature_info[0].channels == 128
+
+
+def test_train_side_resumes_a_stopped_run_exactly(tmp_path, monkeypatch) -> None:
+    import os
+    import signal
+
+    import torch
+
+    from fusion_adapter.side import training
+    from fusion_adapter.side.training import SideTrainConfig, side_run_dir, train_side
+    from fusion_adapter.train.loop import TrainingInterrupted
+
+    data = tmp_path / "data"
+    _write_dataset(data)
+    config = SideTrainConfig(size=48, epochs=2, batch_size=4, val_fraction=0.25)
+    straight = train_side(data, tmp_path / "straight.safetensors", config, progress=False)
+
+    calls = {"n": 0}
+    loss = training.segmentation_loss
+
+    def interrupted_at_third_step(logits, masks):
+        calls["n"] += 1
+        if calls["n"] == 3:  # the first batch of epoch 2
+            os.kill(os.getpid(), signal.SIGINT)
+        return loss(logits, masks)
+
+    monkeypatch.setattr(training, "segmentation_loss", interrupted_at_third_step)
+    out = tmp_path / "resumed.safetensors"
+    with pytest.raises(TrainingInterrupted):
+        train_side(data, out, config, progress=False)
+    assert (side_run_dir(out) / "checkpoints" / "interrupted.safetensors").is_file() and not out.exists()
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_side(data, out, config, progress=False)
+    resumed = train_side(data, out, config, resume=True, progress=False)
+    assert resumed.epoch_losses == straight.epoch_losses and resumed.miou == straight.miou
+    from safetensors.torch import load_file
+
+    a, b = load_file(str(tmp_path / "straight.safetensors")), load_file(str(out))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -39,7 +39,7 @@ def _config(**overrides: object) -> PretrainConfig:
 
 def test_loss_decreases(opaque_data: fa.data.Dataset, tmp_path: Path) -> None:
     result = pretrain([opaque_data], tmp_path, _config(epochs=3), progress=False)
-    losses = [epoch["loss"] for epoch in result.info["history"]]
+    losses = [epoch["losses"]["loss"] for epoch in result.info["history"]]
     assert result.complete and len(losses) == 3
     assert losses[-1] < losses[0], losses
     info = json.loads(result.sidecar.read_text())

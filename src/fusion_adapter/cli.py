@@ -49,7 +49,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "fusion_adapter.export_cli",
         "export a saved adapter (directory from save_adapter / train) to ONNX, checked against onnxruntime",
     ),
-    "synth": ("fusion_adapter.data.synthetic.cli", "render a synthetic TOTB-format benchmark (transparent and opaque)"),
+    "synth": ("fusion_adapter.data.synthetic.cli", "render a synthetic TOTB-layout benchmark of transparent and opaque objects"),
     "list": ("fusion_adapter.list_cli", "list registered trackers and side branches (wildcards allowed)"),
 }
 

@@ -2,9 +2,10 @@
 
 1. render the synthetic TOTB-format benchmark (``totb-mini``) and the first sequences of tomp_tiny's own
    training set (``tomp-pretrain-mini``, the stand-in for LaSOT); both are reused when already there,
-2. track its transparent test classes and its opaque test sequences with the frozen, bundled ``tomp_tiny``,
-3. train an adapter with the two-step recipe ``adapters/tomp_tiny-synthetic.toml`` on the training
-   classes (only adapter weights move; the bundled ``trans2seg_tiny`` is the side branch),
+2. track its transparent test classes and its opaque test sequences with the recipe's frozen tracker
+   (the bundled ``tomp_tiny`` for the default recipe),
+3. train an adapter with the two-step recipe (default ``adapters/tomp_tiny-synthetic.toml``) on the
+   training classes (only adapter weights move; the bundled ``trans2seg_tiny`` is the side branch),
 4. track the same sequences with the fused tracker,
 5. print SUC / PRE / NPRE side by side and the per-attribute table, write the report, plots, a
    qualitative strip and ``results.json``.
@@ -21,7 +22,6 @@ from pathlib import Path
 
 from .errors import FusionAdapterError
 
-HELP = "run the bundled end-to-end demo: render, track, train the adapter, track fused, report"
 DEFAULT_RECIPE = Path(__file__).resolve().parents[2] / "adapters" / "tomp_tiny-synthetic.toml"
 # Opaque sequences 1-3 of each class are tested; 4-6 join training, as LaSOT does in TOTEM.
 OPAQUE_TEST_SPLIT = "classes:Opaque*&videos:1-3"
@@ -61,11 +61,13 @@ def demo_splits(benchmark: Path, preset: str = "totb-mini", render_seed: int = 0
     }
 
 
-def track_baseline(splits: dict[str, list], results: Path, workers: int) -> None:
-    """Track every test sequence with the frozen bundled tomp_tiny (finished sequences are kept)."""
+def track_baseline(recipe_path: Path, splits: dict[str, list], results: Path, workers: int) -> None:
+    """Track every test sequence with the recipe's frozen tracker (finished sequences are kept)."""
     import fusion_adapter as fa
+    from fusion_adapter.train import load_recipe
 
-    tracker = fa.trackers.get("tomp_tiny").tracker_factory(fa.trackers.create("tomp_tiny", pretrained=True))
+    spec = load_recipe(recipe_path).tracker
+    tracker = fa.trackers.create_tracker(spec.name, **spec.factory_kwargs())
     fa.eval.run_tracker(tracker, [s for split in splits.values() for s in split], results, workers=workers)
 
 
@@ -106,11 +108,12 @@ def train_adapter(recipe_path: Path, roots: dict[str, str], seed: int, run_dir: 
     return adapter
 
 
-def track_fused(adapter: Path, splits: dict[str, list], results: Path, workers: int) -> None:
-    """Track every test sequence with the bundled tomp_tiny fused with a trained adapter."""
+def track_fused(recipe_path: Path, adapter: Path, splits: dict[str, list], results: Path, workers: int) -> None:
+    """Track every test sequence with the recipe's tracker fused with a trained adapter."""
     import fusion_adapter as fa
+    from fusion_adapter.train import load_recipe
 
-    fused = fa.load_fused(adapter, pretrained=True)
+    fused = fa.load_fused(adapter, **load_recipe(recipe_path).tracker.factory_kwargs())
     fused.print_trainable_parameters()
     sequences = [s for split in splits.values() for s in split]
     fa.eval.run_tracker(fused.online_tracker(), sequences, results, workers=workers)
@@ -138,10 +141,12 @@ def run(args: argparse.Namespace) -> int:
     import fusion_adapter as fa
     from fusion_adapter.eval.qualitative import qualitative_strip
     from fusion_adapter.fileio import atomic_write_text
+    from fusion_adapter.train import load_recipe
+
+    from .cli import usage_error
 
     if not args.recipe.is_file():
-        print(f"error: recipe {args.recipe} not found; pass --recipe adapters/tomp_tiny-synthetic.toml from a checkout")
-        return 2
+        usage_error(f"recipe {args.recipe} not found; pass --recipe adapters/tomp_tiny-synthetic.toml from a checkout")
     out: Path = args.out
     benchmark = args.benchmark or out / "synthetic"
     pretraining = args.pretraining_data or out / "tracker-pretraining"
@@ -151,18 +156,18 @@ def run(args: argparse.Namespace) -> int:
           f"tracker-pretraining sequences ({args.pretraining_preset}) in {pretraining} if the recipe uses them")
     try:
         roots = data_roots(args.recipe, benchmark, pretraining, args.pretraining_preset)
-    except ValueError as exc:
-        print(f"error: {exc}")
-        return 2
+    except FusionAdapterError as exc:
+        usage_error(str(exc))
     splits = demo_splits(benchmark, args.preset, args.render_seed)
     results = {"baseline": out / "results" / "baseline", "fused": out / "results" / f"fused-seed{args.seed}"}
-    print(f"[2/5] frozen tomp_tiny on {sum(map(len, splits.values()))} test sequences")
-    track_baseline(splits, results["baseline"], args.workers)
+    tracker_name = load_recipe(args.recipe).tracker.name
+    print(f"[2/5] frozen {tracker_name} on {sum(map(len, splits.values()))} test sequences")
+    track_baseline(args.recipe, splits, results["baseline"], args.workers)
     run_dir = out / f"adapter-seed{args.seed}"
     print(f"[3/5] training the adapter ({args.recipe.name}, seed {args.seed}) into {run_dir}")
     adapter = train_adapter(args.recipe, roots, args.seed, run_dir)
     print("[4/5] fused tracker on the same sequences")
-    track_fused(adapter, splits, results["fused"], args.workers)
+    track_fused(args.recipe, adapter, splits, results["fused"], args.workers)
 
     print("[5/5] report")
     report_dir = out / "report"

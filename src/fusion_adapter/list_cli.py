@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-HELP = "list registered trackers and side branches (wildcards allowed)"
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("pattern", nargs="?", default="*", help="shell-style wildcard, e.g. 'tomp*'")

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-HELP = "score result folders on a benchmark: SUC/PRE/NPRE table, attribute table, plots"
+from ..cli import usage_error
 
 
 def _result_set(text: str) -> tuple[str, Path]:
@@ -29,11 +28,6 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--on-error", default="raise", choices=("raise", "skip"), help="bad sequences: stop or skip")
 
 
-def _usage_error(message: str) -> None:
-    print(f"error: {message}", file=sys.stderr)
-    raise SystemExit(2)
-
-
 def load_dataset_from_args(args: argparse.Namespace):  # -> Dataset
     """The dataset the options of :func:`add_dataset_arguments` name; SystemExit(2) with a message on misuse."""
     from ..data.readers import load_dataset
@@ -42,10 +36,10 @@ def load_dataset_from_args(args: argparse.Namespace):  # -> Dataset
     if args.dataset in ("totb", "lasot", "got10k"):
         options["split"] = args.split
     elif args.split:
-        _usage_error(f"--split applies to totb, lasot and got10k, not {args.dataset}")
+        usage_error(f"--split applies to totb, lasot and got10k, not {args.dataset}")
     if args.subset:
         if args.dataset != "got10k":
-            _usage_error("--subset is for GOT-10k (train, val or test)")
+            usage_error("--subset is for GOT-10k (train, val or test)")
         options["subset"] = args.subset
     dataset = load_dataset(args.dataset, args.dataset_root, **options)
     print(dataset.summary())
@@ -73,8 +67,7 @@ def run(args: argparse.Namespace) -> int:
 
     names = [name for name, _ in args.results]
     if len(set(names)) != len(names):
-        print(f"error: result set names must differ, got {names}; write NAME=DIR to name them")
-        return 2
+        usage_error(f"result set names must differ, got {names}; write NAME=DIR to name them")
     dataset = load_dataset_from_args(args)
     evaluation = evaluate(
         dataset,

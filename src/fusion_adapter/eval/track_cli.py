@@ -7,8 +7,6 @@ from pathlib import Path
 
 from .cli import add_dataset_arguments, load_dataset_from_args
 
-HELP = "run a registered tracker, plain or with a trained adapter, over a benchmark (resumable)"
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_dataset_arguments(parser)
@@ -38,11 +36,7 @@ def run(args: argparse.Namespace) -> int:
         tracker = fused.online_tracker()
         name = f"{fused.tracker_name} + {args.adapter}"
     else:
-        binding = fa.trackers.get(args.tracker)
-        if binding.tracker_factory is None:
-            print(f"error: tracker {args.tracker!r} has no online tracker to run")
-            return 2
-        tracker = binding.tracker_factory(fa.trackers.create(args.tracker, **network_kwargs))
+        tracker = fa.trackers.create_tracker(args.tracker, **network_kwargs)
         name = args.tracker
     summary = run_tracker(tracker, dataset, args.out, workers=args.workers, on_error=args.on_error)
     print(f"{name}: {summary}")

@@ -1,12 +1,14 @@
-"""``fusion-adapter train-side ROOT --out side.safetensors``: train a Trans2Seg branch on masks."""
+"""``fusion-adapter train-side ROOT --out side.safetensors``: train a Trans2Seg branch on masks.
+
+Checkpoints, ``train.log`` and ``metrics.jsonl`` go to ``<out stem>-run/`` beside the weights file;
+``--resume`` continues a stopped run (Ctrl-C leaves a checkpoint) exactly.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 from pathlib import Path
-
-HELP = "train trans2seg_tiny (or trans2seg) for transparent-object segmentation on a dataset's masks"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,6 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--device", default=defaults.device, help="'auto' (CUDA when available), 'cpu', 'cuda', ...")
+    parser.add_argument("--resume", action="store_true", help="continue the stopped run that writes --out exactly")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars or console log")
     parser.add_argument("--json", action="store_true", help="print the result as JSON on the last line")
 
 
@@ -48,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         device=args.device,
     )
-    result = train_side(args.root, args.out, config)
+    result = train_side(args.root, args.out, config, resume=args.resume, progress=not args.no_progress)
     print(f"saved {result.path} (held-out mIoU {result.miou:.4f}, {result.seconds:.1f} s)")
     if args.json:
         print(json.dumps(result.to_dict()))

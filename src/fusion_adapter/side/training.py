@@ -10,11 +10,13 @@ features exists only for training; it is saved under ``seg_head.*`` and ignored 
 
 from __future__ import annotations
 
+import logging
 import random
 import time
-from collections.abc import Callable
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import kornia
@@ -26,7 +28,10 @@ from torch import nn
 
 from ..binding import IMAGENET
 from ..errors import FusionAdapterError, MissingFileError
+from ..train.loop import Job, Optimization, TrainingLoop
 from .trans2seg import MEDIUM, TINY, Trans2SegBranch
+
+logger = logging.getLogger("fusion_adapter.train")
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 CONFIGS = {"trans2seg_tiny": TINY, "trans2seg": MEDIUM}
@@ -91,20 +96,23 @@ def _pick(frames: tuple[tuple[Path, Path], ...], limit: int | None) -> list[tupl
 
 def load_frames(
     sequences: list[MaskedSequence], size: int, frames_per_sequence: int | None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """uint8 images (N,3,S,S) RGB and masks (N,1,S,S) in {0,1}, resized to ``size`` (kornia)."""
-    images, masks = [], []
+) -> tuple[torch.Tensor, torch.Tensor, list[dict[str, Any]]]:
+    """uint8 images (N,3,S,S) RGB and masks (N,1,S,S) in {0,1}, resized to ``size`` (kornia), and which
+    sequence and frame each one is."""
+    images, masks, names = [], [], []
     for sequence in sequences:
         for image_path, mask_path in _pick(sequence.frames, frames_per_sequence):
+            names.append({"sequence": sequence.name, "frames": [image_path.stem]})
             bgr = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
             mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
             if bgr is None or mask is None:
                 raise OSError(f"cannot decode {image_path if bgr is None else mask_path}")
             image = kornia.color.bgr_to_rgb(kornia.image.image_to_tensor(bgr, keepdim=False).float())
             target = torch.from_numpy((mask > 127).astype(np.float32))[None, None]
-            images.append(kornia.geometry.transform.resize(image, (size, size), antialias=True).round().clamp(0, 255).byte())
+            resized = kornia.geometry.transform.resize(image, (size, size), antialias=True)
+            images.append(resized.round().clamp(0, 255).byte())
             masks.append(kornia.geometry.transform.resize(target, (size, size), interpolation="nearest").byte())
-    return torch.cat(images), torch.cat(masks)
+    return torch.cat(images), torch.cat(masks), names
 
 
 def tracker_normalise(images: torch.Tensor) -> torch.Tensor:
@@ -205,73 +213,146 @@ class SideTrainResult:
         return data
 
 
+class SideTrainingJob(Job):
+    """A side branch and its training-only segmentation head on in-memory frames (a :class:`Job` of the loop)."""
+
+    nan_hint = "lower --lr, then rerun with --resume"
+
+    def __init__(
+        self,
+        config: SideTrainConfig,
+        frames: tuple[torch.Tensor, torch.Tensor, list[dict[str, Any]]],
+        sequences: dict[str, list[str]],
+        device: torch.device,
+    ) -> None:
+        self.name = f"train-side {config.branch}"
+        self.config = config
+        self.images, self.masks, self.meta = frames
+        self.sequences = sequences
+        self.device = device
+        torch.manual_seed(config.seed)
+        self.branch = Trans2SegBranch(CONFIGS[config.branch], frozen=False).to(device)
+        self.head = SegmentationHead(self.branch.feature_info[0].channels).to(device)
+        parameters = [*self.branch.parameters(), *self.head.parameters()]
+        optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
+        self.steps_per_epoch = max(1, len(self.images) // config.batch_size)
+        scheduler = torch.optim.lr_scheduler.OneCycleLR(
+            optimizer, max_lr=config.lr, total_steps=config.epochs * self.steps_per_epoch, pct_start=0.1
+        )
+        self._optimization = Optimization("adamw", optimizer, parameters, scheduler, "step")
+        self.augment = K.AugmentationSequential(
+            K.RandomHorizontalFlip(),
+            K.RandomResizedCrop((config.size, config.size), scale=(0.5, 1.0)),
+            K.ColorJitter(0.2, 0.2, 0.2, 0.02, p=0.5),
+            data_keys=["input", "mask"],
+        )
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self._epoch_start = self.generator.get_state()
+        self._in_epoch = False
+        self._order = torch.arange(len(self.images))
+
+    @property
+    def num_epochs(self) -> int:
+        return self.config.epochs
+
+    def settings(self) -> dict[str, Any]:
+        config = {k: v for k, v in asdict(self.config).items() if k != "device"}
+        return {"config": config, "sequences": self.sequences}
+
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        state = {f"branch.{k}": v for k, v in self.branch.state_dict().items()}
+        state.update({f"seg_head.{k}": v for k, v in self.head.state_dict().items()})
+        # the order generator as the next begin_epoch needs it: before this epoch's draw while inside one
+        state["order_generator"] = self._epoch_start if self._in_epoch else self.generator.get_state()
+        return state
+
+    def load_state_tensors(self, tensors: Mapping[str, torch.Tensor]) -> None:
+        self.branch.load_state_dict({k[7:]: v for k, v in tensors.items() if k.startswith("branch.")})
+        self.head.load_state_dict({k[9:]: v for k, v in tensors.items() if k.startswith("seg_head.")})
+        self.generator.set_state(tensors["order_generator"])
+
+    def optimization(self, epoch: int) -> Optimization:
+        return self._optimization
+
+    def begin_epoch(self, epoch: int) -> None:
+        self.branch.train()
+        self.head.train()
+        self._epoch_start = self.generator.get_state()
+        self._order = torch.randperm(len(self.images), generator=self.generator)
+        self._in_epoch = True
+
+    def num_batches(self, epoch: int) -> int:
+        return self.steps_per_epoch
+
+    def batch_size(self, epoch: int) -> int:
+        return self.config.batch_size
+
+    def batches(self, epoch: int, start: int) -> Iterable[torch.Tensor]:
+        size = self.config.batch_size
+        for step in range(start, self.steps_per_epoch):
+            yield self._order[step * size : (step + 1) * size]
+        self._in_epoch = False
+
+    def batch_meta(self, batch: torch.Tensor) -> list[dict[str, Any]]:
+        return [self.meta[int(i)] for i in batch]
+
+    def losses(self, batch: torch.Tensor) -> dict[str, torch.Tensor]:
+        rgb = self.images[batch].to(self.device).float() / 255.0
+        mask = self.masks[batch].to(self.device).float()
+        rgb, mask = self.augment(rgb, mask)
+        x = tracker_normalise((rgb * 255.0).clamp(0, 255))
+        return {"total": segmentation_loss(self.head(self.branch(x), x.shape[-2:]), (mask > 0.5).float())}
+
+
+def side_run_dir(out: str | Path) -> Path:
+    """The run folder (checkpoints, log, metrics) of a train-side run writing ``out``: ``<out stem>-run/`` beside it."""
+    out = Path(out)
+    return out.parent / f"{out.stem}-run"
+
+
 def train_side(
     root: str | Path,
     out: str | Path,
     config: SideTrainConfig | None = None,
-    log: Callable[[str], None] = print,
+    *,
+    resume: bool = False,
+    progress: bool = True,
 ) -> SideTrainResult:
-    """Train the branch with a segmentation head on ``root``'s masks; save safetensors to ``out``."""
+    """Train the branch with a segmentation head on ``root``'s masks; save safetensors to ``out``.
+
+    Checkpoints, log and metrics go to :func:`side_run_dir`; ``resume`` continues a stopped run exactly.
+    """
     config = config or SideTrainConfig()
     started = time.perf_counter()
-    torch.manual_seed(config.seed)
     device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if config.device == "auto" else config.device)
     train_seqs, val_seqs = split_sequences(find_mask_sequences(root), config.val_fraction, config.seed)
-    train_images, train_masks = load_frames(train_seqs, config.size, config.frames_per_sequence)
-    val_images, val_masks = load_frames(val_seqs, config.size, config.frames_per_sequence)
-    log(f"train-side: {len(train_images)} frames of {len(train_seqs)} sequences; held out {len(val_images)} of {len(val_seqs)}")
-
-    branch = Trans2SegBranch(CONFIGS[config.branch], frozen=False).to(device)
-    head = SegmentationHead(branch.feature_info[0].channels).to(device)
-    parameters = [*branch.parameters(), *head.parameters()]
-    optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
-    steps_per_epoch = max(1, len(train_images) // config.batch_size)
-    scheduler = torch.optim.lr_scheduler.OneCycleLR(
-        optimizer, max_lr=config.lr, total_steps=config.epochs * steps_per_epoch, pct_start=0.1
+    train_frames = load_frames(train_seqs, config.size, config.frames_per_sequence)
+    val_images, val_masks, _ = load_frames(val_seqs, config.size, config.frames_per_sequence)
+    logger.info(
+        "train-side: %d frames of %d sequences; held out %d of %d",
+        len(train_frames[0]),
+        len(train_seqs),
+        len(val_images),
+        len(val_seqs),
     )
-    augment = K.AugmentationSequential(
-        K.RandomHorizontalFlip(),
-        K.RandomResizedCrop((config.size, config.size), scale=(0.5, 1.0)),
-        K.ColorJitter(0.2, 0.2, 0.2, 0.02, p=0.5),
-        data_keys=["input", "mask"],
-    )
-    generator = torch.Generator().manual_seed(config.seed)
-    losses = []
-    for epoch in range(config.epochs):
-        branch.train()
-        head.train()
-        order = torch.randperm(len(train_images), generator=generator)
-        total = 0.0
-        for step in range(steps_per_epoch):
-            index = order[step * config.batch_size : (step + 1) * config.batch_size]
-            rgb = train_images[index].to(device).float() / 255.0
-            mask = train_masks[index].to(device).float()
-            rgb, mask = augment(rgb, mask)
-            x = tracker_normalise((rgb * 255.0).clamp(0, 255))
-            loss = segmentation_loss(head(branch(x), x.shape[-2:]), (mask > 0.5).float())
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            scheduler.step()
-            total += float(loss.detach())
-        losses.append(total / steps_per_epoch)
-        log(f"epoch {epoch + 1}/{config.epochs}: loss {losses[-1]:.4f}")
-
-    miou, ious = evaluate(branch, head, val_images, val_masks, config.batch_size)
-    log(f"held-out mIoU {miou:.4f} (background {ious[0]:.4f}, transparent object {ious[1]:.4f})")
+    sequences = {"train": [s.name for s in train_seqs], "val": [s.name for s in val_seqs]}
+    job = SideTrainingJob(config, train_frames, sequences, device)
+    run = TrainingLoop(job, side_run_dir(out), device=device, progress=progress).run(resume=resume)
+    miou, ious = evaluate(job.branch, job.head, val_images, val_masks, config.batch_size)
+    logger.info("held-out mIoU %.4f (background %.4f, transparent object %.4f)", miou, ious[0], ious[1])
     result = SideTrainResult(
         miou=miou,
         iou=ious,
-        train_frames=len(train_images),
+        train_frames=len(train_frames[0]),
         val_frames=len(val_images),
-        train_sequences=[s.name for s in train_seqs],
-        val_sequences=[s.name for s in val_seqs],
-        epoch_losses=losses,
+        train_sequences=sequences["train"],
+        val_sequences=sequences["val"],
+        epoch_losses=[entry["losses"]["loss"] for entry in run.history],
     )
-    branch.freeze()
-    head_state = {f"seg_head.{k}": v for k, v in head.state_dict().items()}
+    job.branch.freeze()
+    head_state = {f"seg_head.{k}": v for k, v in job.head.state_dict().items()}
     result.seconds = time.perf_counter() - started
-    result.path = branch.to("cpu").save(
+    result.path = job.branch.to("cpu").save(
         out, extra=head_state, branch=config.branch, train_config=asdict(config), result=result.to_dict()
     )
     return result

@@ -11,6 +11,7 @@ from typing import Any
 
 from torch import nn
 
+from ..errors import FusionAdapterError
 from ..registry import TRACKERS, TrackerBinding
 
 
@@ -27,6 +28,14 @@ def get(name: str) -> TrackerBinding:
 def create(name: str, **kwargs: Any) -> nn.Module:
     """Build the tracker network (``checkpoint=PATH`` loads a pytracking checkpoint)."""
     return TRACKERS.create(name, **kwargs)
+
+
+def create_tracker(name: str, **network_kwargs: Any) -> Any:
+    """The online tracker (``initialize`` / ``track``) of binding ``name`` on its network built with ``network_kwargs``."""
+    binding = TRACKERS.get(name)
+    if binding.tracker_factory is None:
+        raise FusionAdapterError(f"tracker {name!r} has no online tracker to run; register one with tracker_factory=")
+    return binding.tracker_factory(TRACKERS.create(name, **network_kwargs))
 
 
 def unregister(name: str) -> None:

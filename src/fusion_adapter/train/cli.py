@@ -6,8 +6,6 @@ import argparse
 import sys
 from pathlib import Path
 
-HELP = "train a fusion adapter from a recipe (adapters/*.toml); --resume continues a stopped run"
-
 
 def _data_root(text: str) -> tuple[str, str]:
     name, sep, path = text.partition("=")

@@ -149,19 +149,19 @@ class Job(ABC):
         """JSON-ready state besides tensors (e.g. a sampler's)."""
         return {}
 
-    def load_extra_state(self, state: Mapping[str, Any]) -> None:
+    def load_extra_state(self, state: Mapping[str, Any]) -> None:  # noqa: B027 (a hook; doing nothing is the default)
         """Restore :meth:`extra_state`."""
 
-    def on_start(self) -> None:
+    def on_start(self) -> None:  # noqa: B027 (a hook; doing nothing is the default)
         """Called once the log is open and any checkpoint is restored, before the first epoch."""
 
-    def on_finish(self, progress: Progress) -> None:
+    def on_finish(self, progress: Progress) -> None:  # noqa: B027 (a hook; doing nothing is the default)
         """Called once the last epoch is done (the log still open), e.g. to write the final weights."""
 
-    def begin_epoch(self, epoch: int) -> None:
+    def begin_epoch(self, epoch: int) -> None:  # noqa: B027 (a hook; doing nothing is the default)
         """Set modes, seeds and samplers for ``epoch``."""
 
-    def before_step(self, step: int, optimization: Optimization) -> None:
+    def before_step(self, step: int, optimization: Optimization) -> None:  # noqa: B027 (a hook; doing nothing is the default)
         """Called before optimizer step ``step`` (0-based over the run), e.g. to set a per-step learning rate."""
 
     def epoch_label(self, epoch: int) -> str:
@@ -408,9 +408,7 @@ class TrainingLoop:
             try:
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError:
-                logger.warning(
-                    "the run (recipe) asks for TensorBoard but it is not installed (pip install tensorboard); skipping it"
-                )
+                logger.warning("the run asks for TensorBoard but it is not installed (pip install tensorboard); skipping it")
             else:
                 self._writer = SummaryWriter(self.run_dir / "tensorboard")
 

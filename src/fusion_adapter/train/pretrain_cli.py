@@ -1,9 +1,11 @@
-"""``fusion-adapter pretrain-tracker``: train a whole ToMP network (not an adapter) on tracking sequences.
+"""``fusion-adapter pretrain-tracker``: train a whole tracker network (not an adapter) on tracking sequences.
 
-    fusion-adapter pretrain-tracker --data data/tomp-pretrain --render-synthetic --out runs/tomp_tiny --threads 1
+    fusion-adapter pretrain-tracker --tracker tomp_tiny --data data/tomp-pretrain --render-synthetic \\
+        --out runs/tomp_tiny --threads 1
 
-``--render-synthetic`` first renders the synthetic opaque training set (preset ``tomp-pretrain``) into
-the first ``--data`` folder, resuming what is there. Rerunning the command resumes from the last epoch.
+Works for every registered binding with a training objective. ``--render-synthetic`` first renders
+the synthetic opaque training set (preset ``tomp-pretrain``) into the first ``--data`` folder,
+resuming what is there. Rerunning the command resumes the run exactly; ``--restart`` starts over.
 """
 
 from __future__ import annotations
@@ -12,12 +14,24 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Any
 
-HELP = "pretrain a whole ToMP tracker network (e.g. the bundled tomp_tiny) on TOTB-layout sequences"
+import tomllib
+
+
+def _option(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` with VALUE a TOML literal (0.0, true, "text", [1, 2]); a bare word stays a string."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key, tomllib.loads(f"value = {value}")["value"]
+    except tomllib.TOMLDecodeError:
+        return key, value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The command's options; defaults are those of :class:`PretrainConfig` (the bundled weights' run)."""
+    """The command's options; defaults are those of :class:`PretrainConfig`."""
     from .pretrain import PretrainConfig
 
     d = PretrainConfig()
@@ -42,11 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="first render the synthetic opaque training set (preset tomp-pretrain) into the first --data",
     )
     parser.add_argument("--render-seed", type=int, default=0, help="seed of the rendered training set (default 0)")
-    parser.add_argument("--out", type=Path, required=True, help="run folder: checkpoint, final weights and sidecar")
+    parser.add_argument("--out", type=Path, required=True, help="run folder: checkpoints, final weights and sidecar")
     parser.add_argument(
-        "--tracker",
-        default=d.tracker,
-        help=f"tracker binding whose network trains (default {d.tracker})",
+        "--tracker", default=d.tracker, help=f"tracker binding whose network trains (default {d.tracker})"
     )
     parser.add_argument("--epochs", type=int, default=d.epochs)
     parser.add_argument("--samples-per-epoch", type=int, default=d.samples_per_epoch)
@@ -62,21 +74,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--max-gap", type=int, default=d.max_gap, help="frames a training triplet may span")
     parser.add_argument(
-        "--giou-smooth",
-        type=float,
-        default=d.giou_smooth,
-        help="GIoU smoothing (default 0: plain GIoU; ToMP's 1.0 lets boxes collapse when training from scratch)",
+        "--objective-option",
+        type=_option,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="replace a field of the binding's objective (repeatable), e.g. giou_smooth=0.0",
     )
     parser.add_argument(
-        "--dropout",
-        type=float,
-        default=d.dropout,
-        help="transformer dropout while training (default 0; the weights load into the stock network either way)",
+        "--network-option",
+        type=_option,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="keyword for the binding's network builder (repeatable), e.g. dropout=0.0",
     )
     parser.add_argument("--seed", type=int, default=d.seed, help="initialisation, sampling and dropout seed")
     parser.add_argument("--workers", type=int, default=d.num_workers, help="DataLoader worker processes")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
-    parser.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
+    parser.add_argument("--restart", action="store_true", help="ignore the checkpoints in --out and start over")
     parser.add_argument(
         "--stop-after",
         type=int,
@@ -91,47 +107,40 @@ def run(args: argparse.Namespace) -> int:
     """Render (optionally) and load the data, pretrain, and print where the weights went."""
     from ..data import load_totb
     from ..data.synthetic import render_benchmark
-    from .pretrain import PRETRAIN_PRESET, PretrainConfig, PretrainError, pretrain, select_classes
+    from ..errors import MissingFileError
+    from .pretrain import PRETRAIN_PRESET, PretrainConfig, pretrain, select_classes
 
     if args.render_synthetic:
         render_benchmark(args.data[0], preset=PRETRAIN_PRESET, seed=args.render_seed, progress=not args.no_progress)
     datasets = []
     for root in args.data:
         if not root.is_dir():
-            raise SystemExit(
+            raise MissingFileError(
                 f"--data {root}: no such folder; render one with --render-synthetic or give a TOTB-layout root"
             )
         datasets.append(select_classes(load_totb(root), args.classes, name=f"totb:{root}"))
-    try:
-        config = PretrainConfig(
-            tracker=args.tracker,
-            epochs=args.epochs,
-            samples_per_epoch=args.samples_per_epoch,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            weight_decay=args.weight_decay,
-            warmup_steps=args.warmup_steps,
-            final_lr_fraction=args.final_lr_fraction,
-            max_gap=args.max_gap,
-            giou_smooth=args.giou_smooth,
-            dropout=args.dropout,
-            seed=args.seed,
-            num_workers=args.workers,
-            threads=args.threads,
-        )
-        for dataset in datasets:
-            print(dataset.summary().splitlines()[0])
-        started = time.perf_counter()
-        result = pretrain(
-            datasets,
-            args.out,
-            config,
-            resume=not args.restart,
-            progress=not args.no_progress,
-            stop_after=args.stop_after,
-        )
-    except PretrainError as exc:
-        raise SystemExit(f"pretrain-tracker: {exc}") from None
+    config = PretrainConfig(
+        tracker=args.tracker,
+        epochs=args.epochs,
+        samples_per_epoch=args.samples_per_epoch,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        weight_decay=args.weight_decay,
+        warmup_steps=args.warmup_steps,
+        final_lr_fraction=args.final_lr_fraction,
+        max_gap=args.max_gap,
+        objective_options=dict(args.objective_option),
+        network_options=dict(args.network_option),
+        seed=args.seed,
+        num_workers=args.workers,
+        threads=args.threads,
+    )
+    for dataset in datasets:
+        print(dataset.summary().splitlines()[0])
+    started = time.perf_counter()
+    result = pretrain(
+        datasets, args.out, config, resume=not args.restart, progress=not args.no_progress, stop_after=args.stop_after
+    )
     if not result.complete:
         print(f"stopped after epoch {result.info['epoch']} of {config.epochs}; rerun the same command to continue")
         return 0

@@ -1,29 +1,19 @@
-"""Training state on disk: epoch checkpoints, random-generator states and frozen-tensor checksums.
+"""Training state that is not weights: random-generator states (exact resume) and frozen-tensor checksums.
 
-A checkpoint is one ``torch.save`` file of tensors and plain Python data (no classes), written
-atomically and read back with ``torch.load(weights_only=True)``, so loading one never runs code.
+The training loop (``loop.py``) stores these in its safetensors checkpoints.
 """
 
 from __future__ import annotations
 
 import hashlib
-import io
 import random
-import re
 from collections.abc import Iterable
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
 from ..errors import FusionAdapterError
-from ..fileio import atomic_write_bytes
-
-CHECKPOINT_FORMAT = "fusion-adapter-train"
-CHECKPOINT_VERSION = 1
-_CHECKPOINT_NAME = re.compile(r"^epoch-(\d+)\.pt$")
 
 
 def capture_rng() -> torch.Tensor:
@@ -81,53 +71,6 @@ def restore_rng(payload: torch.Tensor) -> None:
     )
     if torch.cuda.is_available():
         torch.cuda.set_rng_state(payload[offset:].clone())
-
-
-def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    """Write ``state`` (tensors and plain data) to ``path`` atomically."""
-    buffer = io.BytesIO()
-    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **state}, buffer)
-    atomic_write_bytes(path, buffer.getvalue())
-
-
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Read a checkpoint written by :func:`save_checkpoint` (weights-only unpickling: no code runs)."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # any unreadable file gets the same actionable message
-        raise FusionAdapterError(
-            f"{path} is not a readable training checkpoint ({exc}); delete it to resume from an earlier one"
-        ) from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise FusionAdapterError(f"{path} is not a fusion-adapter training checkpoint")
-    if int(state.get("version", 0)) > CHECKPOINT_VERSION:
-        raise FusionAdapterError(
-            f"{path} was written by a newer fusion-adapter (format {state['version']}); upgrade to resume it"
-        )
-    return state
-
-
-def checkpoint_path(directory: Path, epoch: int) -> Path:
-    """Where the checkpoint taken after ``epoch`` completed epochs lives."""
-    return directory / f"epoch-{epoch:04d}.pt"
-
-
-def list_checkpoints(directory: Path) -> list[tuple[int, Path]]:
-    """(epoch, path) of every checkpoint in ``directory``, oldest first."""
-    if not directory.is_dir():
-        return []
-    found = []
-    for path in directory.iterdir():
-        match = _CHECKPOINT_NAME.match(path.name)
-        if match:
-            found.append((int(match.group(1)), path))
-    return sorted(found)
-
-
-def prune_checkpoints(directory: Path, keep: int) -> None:
-    """Delete all but the newest ``keep`` checkpoints."""
-    for _, path in list_checkpoints(directory)[:-keep]:
-        path.unlink(missing_ok=True)
 
 
 def tensor_digest(tensor: torch.Tensor) -> str:

@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-HELP = "render a synthetic TOTB-layout benchmark of transparent and opaque objects"
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``fusion-adapter synth``."""

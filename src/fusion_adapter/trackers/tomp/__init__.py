@@ -54,6 +54,7 @@ TINY_CONFIG = ToMPConfig(
     num_decoder_layers=2,
     dim_feedforward=128,
     feature_sz=10,
+    dropout=0.0,  # trained without it: at 0.1 the small head's training scores drowned in dropout noise
 )
 
 
@@ -72,14 +73,15 @@ def _build(base: ToMPConfig, checkpoint: str | os.PathLike[str] | None, override
     return load_checkpoint(net, checkpoint) if checkpoint is not None else net
 
 
-def tomp50(checkpoint: str | os.PathLike[str] | None = None, **overrides: Any) -> ToMPnet:
-    """ToMP-50 (ResNet-50, d 256, 6+6 layers, 288 px crops); ``checkpoint`` loads pytracking's tomp50.pth.tar."""
-    return _build(TOMP50_CONFIG, checkpoint, overrides)
+def tomp50(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> ToMPnet:
+    """ToMP-50 (ResNet-50, d 256, 6+6 layers, 288 px crops); ``checkpoint`` loads pytracking's tomp50.pth.tar
+    (``pretrained`` is refused: no weights of it are shipped)."""
+    return _build(TOMP50_CONFIG, choose_weights("tomp50", checkpoint, pretrained), overrides)
 
 
-def tomp101(checkpoint: str | os.PathLike[str] | None = None, **overrides: Any) -> ToMPnet:
+def tomp101(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> ToMPnet:
     """ToMP-101 (ResNet-101 backbone, otherwise as ToMP-50)."""
-    return _build(TOMP101_CONFIG, checkpoint, overrides)
+    return _build(TOMP101_CONFIG, choose_weights("tomp101", checkpoint, pretrained), overrides)
 
 
 def tomp_tiny(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> ToMPnet:
