@@ -16,7 +16,7 @@ from fusion_adapter.data.processing import (
     make_loader,
 )
 from fusion_adapter.data.sampling import TripletSampler
-from fusion_adapter.data.sequence import Sequence
+from fusion_adapter.data.sequence import TrackingSequence
 
 NO_JITTER = {"train": 0.0, "test": 0.0}
 NO_AUGMENT = Augmentation(brightness=0.0, grayscale=0.0, flip=0.0, blur=0.0)
@@ -44,7 +44,7 @@ class BoxFrames:
 
 def box_dataset(boxes: list[tuple[float, float, float, float]], name: str = "box_1") -> Dataset:
     array = np.array(boxes, dtype=np.float64)
-    return Dataset("boxes", [Sequence(name, BoxFrames(array), array, np.zeros(len(array), bool))])
+    return Dataset("boxes", [TrackingSequence(name, BoxFrames(array), array, np.zeros(len(array), bool))])
 
 
 def white_extent(image: torch.Tensor) -> tuple[int, int, int, int]:

@@ -7,7 +7,7 @@ import pytest
 
 from fusion_adapter.data.dataset import Dataset
 from fusion_adapter.data.sampling import EpochBatchIndices, SamplingError, TripletSampler, usable_frames
-from fusion_adapter.data.sequence import Sequence
+from fusion_adapter.data.sequence import TrackingSequence
 
 
 class ArrayFrames:
@@ -26,13 +26,13 @@ class ArrayFrames:
         return (self.read(i) for i in range(self.count))
 
 
-def make_sequence(name: str, count: int, absent: list[int] = (), box=(10.0, 12.0, 16.0, 12.0)) -> Sequence:
+def make_sequence(name: str, count: int, absent: list[int] = (), box=(10.0, 12.0, 16.0, 12.0)) -> TrackingSequence:
     flags = np.zeros(count, bool)
     flags[list(absent)] = True
-    return Sequence(name, ArrayFrames(count), np.tile(np.array(box), (count, 1)), flags)
+    return TrackingSequence(name, ArrayFrames(count), np.tile(np.array(box), (count, 1)), flags)
 
 
-def make_dataset(name: str, sequences: list[Sequence]) -> Dataset:
+def make_dataset(name: str, sequences: list[TrackingSequence]) -> Dataset:
     return Dataset(name, sequences)
 
 

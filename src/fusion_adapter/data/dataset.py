@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import fnmatch
 import re
-from collections.abc import Callable, Iterator
-from collections.abc import Sequence as SequenceABC
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import overload
 
 from ..errors import FusionAdapterError, UnknownNameError
-from .sequence import Sequence
+from .sequence import TrackingSequence
 
 TOTB_CLASSES: tuple[str, ...] = (
     "Beaker", "BubbleBalloon", "Bulb", "Flask", "GlassBall", "GlassBottle", "GlassCup", "GlassJar",
@@ -41,13 +40,13 @@ class SkippedSequence:
     reason: str
 
 
-class Dataset(SequenceABC[Sequence]):
+class Dataset(Sequence[TrackingSequence]):
     """An ordered collection of sequences with a record of what was skipped; index by int or name."""
 
     def __init__(
         self,
         name: str,
-        sequences: list[Sequence],
+        sequences: list[TrackingSequence],
         skipped: list[SkippedSequence] | None = None,
         root: Path | None = None,
     ) -> None:
@@ -63,12 +62,12 @@ class Dataset(SequenceABC[Sequence]):
         return len(self.sequences)
 
     @overload
-    def __getitem__(self, key: int | str) -> Sequence: ...
+    def __getitem__(self, key: int | str) -> TrackingSequence: ...
 
     @overload
-    def __getitem__(self, key: slice) -> list[Sequence]: ...
+    def __getitem__(self, key: slice) -> list[TrackingSequence]: ...
 
-    def __getitem__(self, key: int | str | slice) -> Sequence | list[Sequence]:
+    def __getitem__(self, key: int | str | slice) -> TrackingSequence | list[TrackingSequence]:
         if isinstance(key, str):
             try:
                 return self._by_name[key]
@@ -76,7 +75,7 @@ class Dataset(SequenceABC[Sequence]):
                 raise UnknownNameError(f"no sequence {key!r} in dataset {self.name}") from None
         return self.sequences[key]
 
-    def __iter__(self) -> Iterator[Sequence]:
+    def __iter__(self) -> Iterator[TrackingSequence]:
         return iter(self.sequences)
 
     def __contains__(self, item: object) -> bool:
@@ -101,7 +100,7 @@ class Dataset(SequenceABC[Sequence]):
             lines.extend(f"  {s.name}: {s.reason}" for s in self.skipped)
         return "\n".join(lines)
 
-    def filter(self, keep: Callable[[Sequence], bool], name: str | None = None) -> Dataset:
+    def filter(self, keep: Callable[[TrackingSequence], bool], name: str | None = None) -> Dataset:
         """A new dataset of the sequences ``keep`` accepts (the skip record is carried over)."""
         return Dataset(name or self.name, [s for s in self if keep(s)], self.skipped, self.root)
 
@@ -116,7 +115,7 @@ class Split:
     indices: frozenset[int] | None = None
     all_of: tuple[Split, ...] = ()
 
-    def accepts(self, sequence: Sequence) -> bool:
+    def accepts(self, sequence: TrackingSequence) -> bool:
         if self.classes is not None and not any(fnmatch.fnmatchcase(sequence.class_name, c) for c in self.classes):
             return False
         if self.indices is not None:

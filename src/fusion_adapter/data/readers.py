@@ -20,7 +20,15 @@ import numpy as np
 
 from ..errors import FusionAdapterError
 from .dataset import ON_ERROR, Dataset, DatasetError, SkippedSequence, apply_split
-from .sequence import ATTRIBUTES, FrameReadError, ImageFrames, Sequence, VideoFrames, count_video_frames, read_image
+from .sequence import (
+    ATTRIBUTES,
+    FrameReadError,
+    ImageFrames,
+    TrackingSequence,
+    VideoFrames,
+    count_video_frames,
+    read_image,
+)
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"})
 FRAME_FOLDERS = ("img", "color")
@@ -192,7 +200,7 @@ def build_sequence(
     attributes: frozenset[str] | None = None,
     groundtruth: Path | None = None,
     check_frames: bool = False,
-) -> Sequence:
+) -> TrackingSequence:
     """Read one sequence folder of any supported layout (TOTB, LaSOT, GOT-10k, plain image folder)."""
     sequence_dir = Path(sequence_dir)
     if groundtruth is None:
@@ -231,7 +239,7 @@ def build_sequence(
                 f"expected one line of {len(ATTRIBUTES)} values, found {len(lines)}", sequence_dir / "attributes.txt"
             )
         attributes = parse_attribute_line(lines[0][1], sequence_dir / "attributes.txt", lines[0][0])
-    return Sequence(
+    return TrackingSequence(
         name=name or sequence_dir.name,
         frames=ImageFrames(frames),
         gt_boxes=boxes,
@@ -251,7 +259,7 @@ def _check_on_error(on_error: str) -> None:
 
 
 def _collect(
-    dataset: str, root: Path | None, candidates: Iterable[tuple[str, Callable[[], Sequence]]], on_error: str
+    dataset: str, root: Path | None, candidates: Iterable[tuple[str, Callable[[], TrackingSequence]]], on_error: str
 ) -> Dataset:
     sequences, skipped = [], []
     for name, build in candidates:
@@ -366,7 +374,7 @@ def load_image_folder(
     gt = None if groundtruth is None else Path(groundtruth)
     seq_name = name or folder.name
 
-    def build() -> Sequence:
+    def build() -> TrackingSequence:
         return build_sequence(folder, name=seq_name, dataset="folder", groundtruth=gt, check_frames=check_frames)
 
     return _collect("folder", folder, [(seq_name, build)], on_error)
@@ -381,7 +389,7 @@ def load_video(
     gt = path.with_suffix(".txt") if groundtruth is None else Path(groundtruth)
     seq_name = name or path.stem
 
-    def build() -> Sequence:
+    def build() -> TrackingSequence:
         if not path.is_file():
             raise DatasetError("video file not found", path)
         boxes = parse_boxes(gt)
@@ -389,7 +397,7 @@ def load_video(
         if len(boxes) > count:
             raise DatasetError(f"{len(boxes)} boxes but the video has only {count} readable frames", gt)
         used = len(boxes) if len(boxes) > 1 else count
-        return Sequence(
+        return TrackingSequence(
             seq_name, VideoFrames(path, used), boxes, np.zeros(len(boxes), bool), dataset="video", path=path
         )
 

@@ -10,8 +10,7 @@ and the train frames come first (train frames never follow the test frame).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
-from collections.abc import Sequence as SequenceABC
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,7 +18,7 @@ import torch.utils.data
 
 from ..errors import FusionAdapterError, UnknownNameError
 from .dataset import Dataset
-from .sequence import Sequence
+from .sequence import TrackingSequence
 
 
 class SamplingError(FusionAdapterError):
@@ -41,7 +40,7 @@ def sample_rng(seed: int, epoch: int, index: int, stream: int = 0) -> np.random.
     return np.random.default_rng([int(seed) & 0xFFFFFFFF, int(epoch), int(index), int(stream)])
 
 
-def usable_frames(sequence: Sequence) -> np.ndarray:
+def usable_frames(sequence: TrackingSequence) -> np.ndarray:
     """Indices of the frames a sample may use: the target is visible and its box has an area."""
     count = min(len(sequence), len(sequence.gt_boxes))
     ok = sequence.visible[:count] & ~sequence.invalid[:count]
@@ -58,8 +57,8 @@ class TripletSampler:
 
     def __init__(
         self,
-        datasets: SequenceABC[Dataset],
-        weights: SequenceABC[float] | None = None,
+        datasets: Sequence[Dataset],
+        weights: Sequence[float] | None = None,
         *,
         num_train_frames: int = 2,
         num_test_frames: int = 1,
@@ -93,7 +92,7 @@ class TripletSampler:
                 f"datasets {repeated} share a name, so their samples could not be told apart; give each its "
                 "own name (Dataset.filter(keep, name=...); a recipe names them after its [[data.datasets]])"
             )
-        self.sequences: list[list[tuple[Sequence, np.ndarray]]] = []
+        self.sequences: list[list[tuple[TrackingSequence, np.ndarray]]] = []
         for dataset in datasets:
             kept = [(s, f) for s in dataset for f in [usable_frames(s)] if len(f)]
             self.sequences.append(kept)
@@ -131,7 +130,7 @@ class TripletSampler:
             test_frames=tuple(int(f) for f in chosen[self.num_train_frames :]),
         )
 
-    def sequence(self, dataset: str, name: str) -> Sequence:
+    def sequence(self, dataset: str, name: str) -> TrackingSequence:
         """The sequence a :class:`Triplet` refers to."""
         for sequence, _ in self.sequences[self.names.index(dataset)]:
             if sequence.name == name:

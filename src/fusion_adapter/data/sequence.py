@@ -117,7 +117,7 @@ def count_video_frames(path: str | Path) -> int:
 
 
 @dataclass(eq=False)
-class Sequence:
+class TrackingSequence:
     """One annotated video.
 
     ``gt_boxes`` is N x 4 (x, y, w, h, float pixels), one row per frame, or a single row when only the
@@ -152,7 +152,7 @@ class Sequence:
         return len(self.frames)
 
     def __repr__(self) -> str:
-        return f"Sequence({self.name!r}, class={self.class_name!r}, frames={len(self)})"
+        return f"TrackingSequence({self.name!r}, class={self.class_name!r}, frames={len(self)})"
 
     @property
     def init_box(self) -> tuple[float, float, float, float]:

@@ -6,14 +6,13 @@ and another drifts to the background.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from collections.abc import Sequence as SequenceABC
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from ..data.sequence import Sequence
+from ..data.sequence import TrackingSequence
 from ..errors import FusionAdapterError
 from ..fileio import atomic_write_bytes
 from .runner import read_results, results_path
@@ -30,7 +29,7 @@ def _draw_box(image: np.ndarray, box: np.ndarray, colour: tuple[int, int, int], 
 
 
 def qualitative_strip(
-    sequences: SequenceABC[Sequence],
+    sequences: Sequence[TrackingSequence],
     results: Mapping[str, str | Path],
     out_path: str | Path,
     *,

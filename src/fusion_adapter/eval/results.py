@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from collections.abc import Sequence as SequenceABC
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..data.sequence import ATTRIBUTES, Sequence
+from ..data.sequence import ATTRIBUTES, TrackingSequence
 from ..errors import FusionAdapterError, MissingFileError, UnknownNameError
 from .metrics import OPEResult, aggregate_ope, ope
 from .runner import read_results, results_path
@@ -43,7 +42,7 @@ class Evaluation:
 
 
 def evaluate(
-    dataset: SequenceABC[Sequence],
+    dataset: Sequence[TrackingSequence],
     results: Mapping[str, str | Path],
     *,
     convention: str = "pytracking",

@@ -16,8 +16,7 @@ import queue as queue_module
 import re
 import time
 import traceback
-from collections.abc import Callable, Iterable
-from collections.abc import Sequence as SequenceABC
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +25,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..data.dataset import ON_ERROR, DatasetError, SkippedSequence
-from ..data.sequence import FrameReadError, Sequence
+from ..data.sequence import FrameReadError, TrackingSequence
 from ..errors import FusionAdapterError
 from ..fileio import atomic_write_text
 from .protocol import Box, Tracker
@@ -98,7 +97,7 @@ def read_results(path: str | Path) -> np.ndarray:
     return np.array(rows, dtype=np.float64).reshape(-1, 4)
 
 
-def is_finished(results_dir: str | Path, sequence: Sequence) -> bool:
+def is_finished(results_dir: str | Path, sequence: TrackingSequence) -> bool:
     """True when the sequence's results file exists with one row per frame."""
     path = results_path(results_dir, sequence.name)
     if not path.is_file():
@@ -127,7 +126,7 @@ def _as_box(output: Any, sequence: str, frame: int) -> Box:
 
 
 def track_sequence(
-    tracker: Tracker, sequence: Sequence, on_frames: Callable[[int], None] | None = None
+    tracker: Tracker, sequence: TrackingSequence, on_frames: Callable[[int], None] | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Run one sequence: initialise on frame 0 with its ground truth, track the rest; boxes and seconds."""
     boxes, times = [sequence.init_box], []
@@ -166,7 +165,7 @@ def _make_tracker(tracker: TrackerOrFactory) -> Tracker:
 
 def _run_shard(
     tracker: TrackerOrFactory,
-    sequences: list[Sequence],
+    sequences: list[TrackingSequence],
     results_dir: Path,
     on_error: str,
     report: Callable[[tuple[Any, ...]], None],
@@ -185,7 +184,7 @@ def _run_shard(
         report(("done", sequence.name, len(boxes), float(times.sum())))
 
 
-def _worker(tracker: TrackerOrFactory, sequences: list[Sequence], results_dir: Path, on_error: str, queue: Any) -> None:
+def _worker(tracker: TrackerOrFactory, sequences: list[TrackingSequence], results_dir: Path, on_error: str, queue: Any) -> None:
     try:
         _run_shard(tracker, sequences, results_dir, on_error, queue.put)
     except BaseException as exc:  # the parent re-raises it with the worker's traceback
@@ -207,7 +206,7 @@ def distributed_shard() -> tuple[int, int]:
 
 def run_tracker(
     tracker: TrackerOrFactory,
-    dataset: SequenceABC[Sequence],
+    dataset: Sequence[TrackingSequence],
     results_dir: str | Path,
     *,
     workers: int = 1,
@@ -269,7 +268,7 @@ def run_tracker(
 
 def _run_parallel(
     tracker: TrackerOrFactory,
-    todo: list[Sequence],
+    todo: list[TrackingSequence],
     results_dir: Path,
     on_error: str,
     workers: int,

@@ -26,8 +26,7 @@ import json
 import math
 import os
 import platform
-from collections.abc import Iterable, Mapping
-from collections.abc import Sequence as SequenceABC
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -131,7 +130,7 @@ def learning_rate(step: int, config: PretrainConfig) -> float:
     return config.lr * (floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
-def select_classes(dataset: Dataset, patterns: SequenceABC[str], name: str | None = None) -> Dataset:
+def select_classes(dataset: Dataset, patterns: Sequence[str], name: str | None = None) -> Dataset:
     """The sequences of ``dataset`` whose class matches one of the glob ``patterns`` (e.g. 'Opaque*')."""
     kept = dataset.filter(lambda s: any(fnmatch.fnmatchcase(s.class_name or "", p) for p in patterns), name=name)
     if not len(kept):
@@ -142,7 +141,7 @@ def select_classes(dataset: Dataset, patterns: SequenceABC[str], name: str | Non
     return kept
 
 
-def describe_data(datasets: SequenceABC[Dataset]) -> list[dict[str, Any]]:
+def describe_data(datasets: Sequence[Dataset]) -> list[dict[str, Any]]:
     """What a run trained on: per dataset its name, root, size and a digest of its sequence names and lengths."""
     out = []
     for dataset in datasets:
@@ -185,7 +184,7 @@ class PretrainJob(Job):
 
     nan_hint = "lower --lr or raise --warmup-steps, then rerun the same command to resume"
 
-    def __init__(self, datasets: SequenceABC[Dataset], config: PretrainConfig) -> None:
+    def __init__(self, datasets: Sequence[Dataset], config: PretrainConfig) -> None:
         names = [d.name for d in datasets]
         if len(set(names)) != len(names):
             raise PretrainError(f"datasets must have distinct names, got {names}; rename them (Dataset.filter(name=...))")
@@ -272,7 +271,7 @@ class PretrainJob(Job):
 
 
 def pretrain(
-    datasets: SequenceABC[Dataset],
+    datasets: Sequence[Dataset],
     out_dir: str | os.PathLike[str],
     config: PretrainConfig | None = None,
     *,

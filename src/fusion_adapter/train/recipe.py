@@ -20,11 +20,11 @@ import tomllib
 
 from ..adapter import AdapterConfig
 from ..data.processing import Augmentation
+from ..data.readers import DATASETS
 from ..errors import FusionAdapterError, MissingFileError
 
 SCHEDULERS = ("constant", "step", "cosine")
 PRECISIONS = ("fp32", "bf16", "fp16")
-DATASET_KINDS = ("totb", "lasot", "got10k", "folder", "video")
 
 
 class RecipeError(FusionAdapterError):
@@ -69,9 +69,9 @@ class DatasetSpec:
         return self.source or self.name
 
     def __post_init__(self) -> None:
-        if self.kind not in DATASET_KINDS:
+        if self.kind not in DATASETS:
             raise RecipeError(
-                f"data.datasets[{self.name!r}].kind={self.kind!r} is unknown; choose one of {DATASET_KINDS}"
+                f"data.datasets[{self.name!r}].kind={self.kind!r} is unknown; choose one of {DATASETS}"
             )
         if self.weight < 0:
             raise RecipeError(f"data.datasets[{self.name!r}].weight must be >= 0, got {self.weight}")

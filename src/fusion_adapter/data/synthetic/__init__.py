@@ -10,7 +10,7 @@ from __future__ import annotations
 from .benchmark import render_benchmark, sequence_names, write_sequence
 from .contact import contact_sheet
 from .presets import PRESETS, SynthPreset, get_preset
-from .scene import ATTRIBUTES, OPAQUE_CLASSES, THRESHOLDS, TRANSPARENT_CLASSES, Sequence, render_sequence
+from .scene import ATTRIBUTES, OPAQUE_CLASSES, THRESHOLDS, TRANSPARENT_CLASSES, RenderedSequence, render_sequence
 
 __all__ = [
     "ATTRIBUTES",
@@ -18,7 +18,7 @@ __all__ = [
     "PRESETS",
     "THRESHOLDS",
     "TRANSPARENT_CLASSES",
-    "Sequence",
+    "RenderedSequence",
     "SynthPreset",
     "contact_sheet",
     "get_preset",

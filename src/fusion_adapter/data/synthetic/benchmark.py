@@ -8,7 +8,7 @@ import multiprocessing
 import os
 import shutil
 import time
-from collections.abc import Sequence as SequenceABC
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -20,7 +20,7 @@ from tqdm import tqdm
 from ...errors import FusionAdapterError
 from ...fileio import atomic_write_text
 from .presets import SynthPreset, get_preset
-from .scene import ATTRIBUTES, TRANSPARENT_CLASSES, Sequence, render_sequence
+from .scene import ATTRIBUTES, TRANSPARENT_CLASSES, RenderedSequence, render_sequence
 
 MANIFEST = "manifest.json"
 PARTIAL = ".partial"
@@ -32,7 +32,7 @@ def sequence_rng(preset: SynthPreset, seed: int, class_name: str, index: int) ->
     return np.random.default_rng(int.from_bytes(hashlib.sha256(key).digest()[:16], "little"))
 
 
-def sequence_names(preset: SynthPreset, classes: SequenceABC[str] | None = None) -> list[tuple[str, int]]:
+def sequence_names(preset: SynthPreset, classes: Sequence[str] | None = None) -> list[tuple[str, int]]:
     """(class, index) of every sequence of the preset, optionally only for some classes."""
     wanted = list(preset.transparent_classes) + list(preset.opaque_classes)
     if classes is not None:
@@ -51,7 +51,7 @@ def _line(values: np.ndarray) -> str:
     return ",".join(str(int(v)) for v in values) + "\n"
 
 
-def write_sequence(seq: Sequence, folder: Path, jpeg_quality: int) -> None:
+def write_sequence(seq: RenderedSequence, folder: Path, jpeg_quality: int) -> None:
     """Write frames, masks and the TOTB annotation files of one sequence into ``folder``."""
     (folder / "img").mkdir(parents=True)
     (folder / "mask").mkdir()
@@ -100,7 +100,7 @@ def _render_one(preset: SynthPreset, seed: int, class_name: str, index: int, roo
 
 
 def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset = "totb-mini", seed: int = 0,
-                     classes: SequenceABC[str] | None = None, workers: int | None = None,
+                     classes: Sequence[str] | None = None, workers: int | None = None,
                      progress: bool = True) -> dict[str, Any]:
     """Render a TOTB-layout benchmark into ``out_dir`` (resuming what is there) and return its manifest.
 

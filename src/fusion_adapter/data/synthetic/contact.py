@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence as SequenceABC
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
@@ -28,7 +28,7 @@ def _sequences(root: Path) -> list[tuple[str, list[str]]]:
 
 
 def contact_sheet(root: str | os.PathLike[str], out_path: str | os.PathLike[str],
-                  sequences: SequenceABC[str] | None = None, frames_per_sequence: int = 4,
+                  sequences: Sequence[str] | None = None, frames_per_sequence: int = 4,
                   max_sequences: int = 16, columns: int = 2) -> Path:
     """Draw frames of several sequences with their ground-truth boxes into one PNG, so a person can check them.
 

@@ -21,12 +21,12 @@ import torch
 import torch.nn.functional as F
 
 from ...errors import FusionAdapterError
+from ..sequence import ATTRIBUTES
 from .backgrounds import make_scene, object_texture, wood
 from .shapes import OPAQUE_FAMILIES, TRANSPARENT_FAMILIES, ShapeFamily, pole
 
 Tensor = torch.Tensor
 
-ATTRIBUTES: tuple[str, ...] = ("IV", "POC", "DEF", "MB", "ROT", "BC", "SV", "FOC", "FM", "OV", "LR", "ARC")
 TRANSPARENT_CLASSES: tuple[str, ...] = tuple(TRANSPARENT_FAMILIES)
 OPAQUE_CLASSES: tuple[str, ...] = tuple(OPAQUE_FAMILIES)
 
@@ -54,7 +54,7 @@ PLAN_PROBABILITY: dict[str, float] = {
 
 
 @dataclass
-class Sequence:
+class RenderedSequence:
     """A rendered sequence: RGB frames, masks, TOTB annotations and what was generated."""
 
     frames: np.ndarray  # (T, H, W, 3) uint8 RGB
@@ -510,7 +510,7 @@ def measure(boxes: np.ndarray, visible: np.ndarray, occluded: np.ndarray, full_o
 
 
 def render_sequence(class_name: str, width: int, height: int, n: int, rng: np.random.Generator,
-                    aim: Iterable[str] | None = None) -> Sequence:
+                    aim: Iterable[str] | None = None) -> RenderedSequence:
     """Plan, render and label one sequence of ``n`` frames of the given class.
 
     ``aim`` names attributes to stage (e.g. ``{"FOC", "SV"}``; default: drawn at random); labels are measured.
@@ -531,7 +531,7 @@ def single_thread() -> Iterator[None]:
 
 
 def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Generator,
-            aim: Iterable[str] | None) -> Sequence:
+            aim: Iterable[str] | None) -> RenderedSequence:
     glass = class_name in TRANSPARENT_FAMILIES
     if not glass and class_name not in OPAQUE_FAMILIES:
         known = ", ".join(TRANSPARENT_CLASSES + OPAQUE_CLASSES)
@@ -618,4 +618,4 @@ def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Gen
     attributes, values = measure(boxes, visible, occluded, full_occ, out_of_view, width, height, extras)
     info = {"scene": scene_kind, "planned": [k for k in ATTRIBUTES if plan[k]], "distractors": distractor_info,
             "occluder": None if occluder is None else ("full" if plan["FOC"] else "partial"), "measured": values}
-    return Sequence(frames, masks.astype(np.uint8), boxes, full_occ, out_of_view, attributes, info)
+    return RenderedSequence(frames, masks.astype(np.uint8), boxes, full_occ, out_of_view, attributes, info)
