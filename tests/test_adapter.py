@@ -181,3 +181,14 @@ def test_config_round_trips_and_reads_forward_compatibly():
     assert "future_option" in str(caught[0].message)
     with pytest.raises(ValueError, match="upgrade fusion-adapter"):
         AdapterConfig.from_dict({**data, "version": 99})
+
+
+def test_options_come_from_adapter_config_in_one_place():
+    config = fa.AdapterConfig(main_dim=16, side_dims=(8, 4), d_model=32, num_layers=1, nhead=4, dim_feedforward=64)
+    built = fa.FeatureFusionAdapter(config=config)
+    assert built.config == config
+    assert fa.FeatureFusionAdapter(16, (8, 4), d_model=32, num_layers=1, nhead=4, dim_feedforward=64).config == config
+    with pytest.raises(TypeError, match=r"unknown adapter option\(s\) \['d_modle'\]"):
+        fa.FeatureFusionAdapter(16, (8,), d_modle=32)
+    with pytest.raises(TypeError, match="not both"):
+        fa.FeatureFusionAdapter(16, config=config)

@@ -18,6 +18,7 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
+from typing import Any
 
 import kornia
 import torch
@@ -229,62 +230,61 @@ class FeatureFusionAdapter(nn.Module):
 
     def __init__(
         self,
-        main_dim: int,
-        side_dims: Sequence[int] = (256,),
-        d_model: int = 256,
-        num_layers: int = 4,
-        nhead: int = 8,
-        dim_feedforward: int = 2048,
-        dropout: float = 0.1,
-        use_query: bool = True,
-        fusion: str = "transformer",
-        projection: str = "mlp",
-        projection_dim: int = 1024,
-        out_norm: str = "l2",
-        out_norm_scale: float | None = None,
-        ffn_layers: int = 8,
-        side_only: bool = False,
+        main_dim: int | None = None,
+        side_dims: Sequence[int] | None = None,
+        *,
+        config: AdapterConfig | None = None,
+        **options: Any,
     ) -> None:
+        """Build from ``config``, or from ``main_dim``, ``side_dims`` and any other :class:`AdapterConfig` field."""
         super().__init__()
-        self.config = AdapterConfig(
-            main_dim=main_dim, side_dims=tuple(side_dims), d_model=d_model, num_layers=num_layers, nhead=nhead,
-            dim_feedforward=dim_feedforward, dropout=dropout, use_query=use_query, fusion=fusion,
-            projection=projection, projection_dim=projection_dim, out_norm=out_norm,
-            out_norm_scale=out_norm_scale, ffn_layers=ffn_layers, side_only=side_only,
-        )
-        cfg = self.config
-        self.main_in = nn.Linear(main_dim, d_model) if main_dim != d_model else None
+        if config is None:
+            if main_dim is None:
+                raise TypeError("FeatureFusionAdapter needs main_dim (the tracker's feature channels) or config=")
+            valid = {f.name for f in fields(AdapterConfig)} - {"main_dim", "side_dims", "version"}
+            unknown = sorted(set(options) - valid)
+            if unknown:
+                raise TypeError(f"unknown adapter option(s) {unknown}; the options are AdapterConfig's: {sorted(valid)}")
+            extra = {} if side_dims is None else {"side_dims": tuple(side_dims)}
+            config = AdapterConfig(main_dim=main_dim, **extra, **options)
+        elif main_dim is not None or side_dims is not None or options:
+            raise TypeError("give either config= or main_dim/side_dims/options, not both")
+        self.config = cfg = config
+        d_model = cfg.d_model
+        self.main_in = nn.Linear(cfg.main_dim, d_model) if cfg.main_dim != d_model else None
         self.side_in = nn.ModuleList(nn.Linear(c, d_model) if c != d_model else nn.Identity() for c in cfg.side_dims)
-        self.query = nn.Parameter(torch.empty(1, d_model)) if use_query and fusion == "transformer" else None
-        if fusion == "transformer":
+        transformer = cfg.fusion == "transformer"
+        self.query = nn.Parameter(torch.empty(1, d_model)) if cfg.use_query and transformer else None
+        if transformer:
             self.encoder = nn.ModuleList(
-                FusionEncoderLayer(d_model, nhead, dim_feedforward, dropout) for _ in range(num_layers)
+                FusionEncoderLayer(d_model, cfg.nhead, cfg.dim_feedforward, cfg.dropout) for _ in range(cfg.num_layers)
             )
             self.ffn = None
         else:
-            budget = encoder_parameter_count(d_model, num_layers, dim_feedforward, use_query)
+            budget = encoder_parameter_count(d_model, cfg.num_layers, cfg.dim_feedforward, cfg.use_query)
             in_dim = (1 + len(cfg.side_dims)) * d_model
-            width = matched_ffn_width(in_dim, d_model, ffn_layers, budget)
+            width = matched_ffn_width(in_dim, d_model, cfg.ffn_layers, budget)
             self.encoder = None
-            self.ffn = FusionMLP(in_dim, width, d_model, ffn_layers, dropout)
-        if projection == "mlp":
-            self.phi = nn.Sequential(nn.Linear(d_model, projection_dim), nn.ReLU(inplace=True), nn.Linear(projection_dim, main_dim))
+            self.ffn = FusionMLP(in_dim, width, d_model, cfg.ffn_layers, cfg.dropout)
+        if cfg.projection == "mlp":
+            self.phi = nn.Sequential(
+                nn.Linear(d_model, cfg.projection_dim), nn.ReLU(inplace=True), nn.Linear(cfg.projection_dim, cfg.main_dim)
+            )
         else:
             self.phi = None
-        if out_norm == "l2":
-            scale = out_norm_scale if out_norm_scale is not None else math.sqrt(1.0 / main_dim)
+        if cfg.out_norm == "l2":
+            scale = cfg.out_norm_scale if cfg.out_norm_scale is not None else math.sqrt(1.0 / cfg.main_dim)
             self.out_norm = InstanceL2Norm(scale=scale)
-        elif out_norm == "instance":
-            self.out_norm = nn.InstanceNorm2d(main_dim)
+        elif cfg.out_norm == "instance":
+            self.out_norm = nn.InstanceNorm2d(cfg.main_dim)
         else:
             self.out_norm = nn.Identity()
         self.reset_parameters()
 
     @classmethod
     def from_config(cls, config: AdapterConfig) -> FeatureFusionAdapter:
-        kwargs = config.to_dict()
-        kwargs.pop("version")
-        return cls(**kwargs)
+        """The adapter ``config`` describes (a copy of it: side_only may change during training)."""
+        return cls(config=AdapterConfig.from_dict(config.to_dict()))
 
     @property
     def side_only(self) -> bool:
