@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from tests.helpers import SYNTHETIC_CLASSES
 from tests.tiny_models import TinySide, TinyTracker, tiny_adapter
 
 # Test models are tiny: intra-op threads only add synchronisation (and thrash on a busy machine).
@@ -25,9 +26,12 @@ def images():
 
 @pytest.fixture(scope="session")
 def synthetic_tiny(tmp_path_factory):
-    """The 'tiny' synthetic TOTB-format benchmark, rendered once per test session (a few seconds)."""
+    """The 'tiny' synthetic TOTB-format benchmark (SYNTHETIC_CLASSES), rendered once per test session.
+
+    Tests take what they need with splits: 'totem-train' (Beaker, GlassBall, WubbleBubble), 'classes:Opaque*', ...
+    """
     from fusion_adapter.data.synthetic import render_benchmark
 
     root = tmp_path_factory.mktemp("synthetic-tiny")
-    render_benchmark(root, preset="tiny", seed=0, classes=["Beaker", "GlassBall", "OpaqueBall"], progress=False)
+    render_benchmark(root, preset="tiny", seed=0, classes=list(SYNTHETIC_CLASSES), progress=False)
     return root

@@ -100,13 +100,16 @@ def test_batched_images_split_later_keep_their_pairing(tiny_parts, images):
 
 
 class MinimalTracker(nn.Module):
-    """The least network with ToMP's two hook points, so 10,000 frames replay in seconds."""
+    """The least network with ToMP's two hook points, so a long sequence replays in a second."""
 
     def __init__(self) -> None:
         super().__init__()
         self.feature_extractor = nn.Conv2d(3, 4, 4, stride=4)
         self.head = nn.Module()
         self.head.feature_extractor = nn.Conv2d(4, 4, 1)
+
+
+LONG_SEQUENCE = 1_000  # 60 times the cache bound: far more frames than any cache could hold unbounded
 
 
 def test_bookkeeping_is_bounded_over_a_long_sequence():
@@ -119,7 +122,7 @@ def test_bookkeeping_is_bounded_over_a_long_sequence():
     with torch.no_grad():
         init_backbone = net.feature_extractor(initial)
         latest = init_backbone
-        for step in range(10_000):
+        for step in range(LONG_SEQUENCE):
             backbone = net.feature_extractor(initial + 1e-3 * (step + 1))
             net.head.feature_extractor(torch.cat([init_backbone, latest, backbone]))
             if step % 50 == 0:
@@ -127,7 +130,7 @@ def test_bookkeeping_is_bounded_over_a_long_sequence():
             assert len(hooks.side_cache) <= hooks.side_cache.capacity <= 16
             assert len(hooks.fused_cache) <= hooks.fused_cache.capacity <= 16
         torch.testing.assert_close(net.head.feature_extractor(init_backbone), expected_fused_minimal(fused, initial))
-    assert hooks.fused_computed == 10_000 + 1  # one new frame each step, plus the initial frame once
+    assert hooks.fused_computed == LONG_SEQUENCE + 1  # one new frame each step, plus the initial frame once
     fused.detach()
 
 

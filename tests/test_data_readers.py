@@ -20,52 +20,7 @@ from fusion_adapter.data import (
     load_video,
     parse_boxes,
 )
-
-SIZE = (24, 32)  # H, W
-
-
-def frame_image(index: int) -> np.ndarray:
-    """A BGR frame whose red channel encodes the index (survives JPEG)."""
-    image = np.zeros((*SIZE, 3), np.uint8)
-    image[..., 2] = 40 + 20 * index  # BGR: red
-    return image
-
-
-def write_sequence(
-    folder: Path,
-    n: int,
-    *,
-    frame_dir: str = "img",
-    digits: int = 5,
-    first: int = 1,
-    boxes: list[str] | None = None,
-    flags: bool = True,
-    masks: bool = False,
-    ext: str = ".jpg",
-) -> Path:
-    """A sequence folder with n frames, a groundtruth.txt and (optionally) flag files and masks."""
-    frames = folder / frame_dir if frame_dir else folder
-    frames.mkdir(parents=True, exist_ok=True)
-    for i in range(n):
-        cv2.imwrite(str(frames / f"{i + first:0{digits}d}{ext}"), frame_image(i))
-        if masks:
-            (folder / "mask").mkdir(exist_ok=True)
-            cv2.imwrite(str(folder / "mask" / f"{i + first:0{digits}d}.png"), np.full(SIZE, 255, np.uint8))
-    lines = boxes if boxes is not None else [f"{2 + i},3,10,8" for i in range(n)]
-    (folder / "groundtruth.txt").write_text("\n".join(lines) + "\n")
-    if flags:
-        (folder / "full_occlusion.txt").write_text(",".join("1" if i == 1 else "0" for i in range(n)))
-        (folder / "out_of_view.txt").write_text(",".join("1" if i == 2 else "0" for i in range(n)))
-    return folder
-
-
-def make_totb(root: Path, classes=("Beaker", "Bulb"), per_class: int = 2, n: int = 4) -> Path:
-    """A TOTB-layout root with a class folder level and per-sequence attributes.txt."""
-    for c in classes:
-        for k in range(1, per_class + 1):
-            seq = write_sequence(root / c / f"{c}_{k}", n, masks=(c == "Beaker"))
-            (seq / "attributes.txt").write_text(",".join("1" if j in (0, k) else "0" for j in range(12)) + "\n")
-    return root
+from tests.helpers import SIZE, frame_image, make_totb, write_sequence
 
 
 def test_totb_with_class_folders(tmp_path):

@@ -13,7 +13,7 @@ import pytest
 from fusion_adapter.data import load_totb
 from fusion_adapter.eval import attribute_table, evaluate, summary_table, write_report, write_results
 from fusion_adapter.eval import cli as eval_cli
-from tests.test_data_readers import make_totb
+from tests.helpers import make_totb
 
 PERFECT = 100 * 2 * 20 / (4 * 21)  # 4 frames, 2 absent (failures), 2 perfect (20 of 21 thresholds)
 POOR = 100 * 1 * 20 / (4 * 21)  # only the first frame (forced to the ground truth) succeeds

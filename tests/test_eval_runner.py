@@ -7,7 +7,7 @@ import pytest
 
 from fusion_adapter.data import load_totb
 from fusion_adapter.eval import Tracker, is_finished, read_results, run_tracker, times_path
-from tests.test_data_readers import make_totb
+from tests.helpers import make_totb
 
 
 class ShiftTracker:

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 import torch
 
 from fusion_adapter.nn import ResNet, resnet18, resnet34, resnet50, resnet101
+from tests.helpers import DATA
 
-SHAPES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "pytracking_state_dict_shapes.json"
+SHAPES = DATA / "pytracking_state_dict_shapes.json"
 
 
 def _backbone_shapes(network: str) -> dict[str, list[int]]:

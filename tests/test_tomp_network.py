@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import pytest
 import torch
@@ -23,8 +22,7 @@ from fusion_adapter.trackers.tomp.network import (
     LinearFilterClassifier,
     Transformer,
 )
-
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+from tests.helpers import DATA as FIXTURES
 
 
 @pytest.mark.parametrize("name", ["tomp50", "tomp101"])

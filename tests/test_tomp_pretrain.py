@@ -12,7 +12,6 @@ from safetensors.torch import load_file
 
 import fusion_adapter as fa
 from fusion_adapter.data import load_totb
-from fusion_adapter.data.synthetic import render_benchmark
 from fusion_adapter.train.pretrain import (
     PretrainConfig,
     PretrainError,
@@ -22,14 +21,10 @@ from fusion_adapter.train.pretrain import (
 )
 from fusion_adapter.weights import bundled_weights
 
-OPAQUE = ["OpaqueBall", "OpaqueBox"]
-
 
 @pytest.fixture(scope="module")
-def opaque_data(tmp_path_factory: pytest.TempPathFactory) -> fa.data.Dataset:
-    root = tmp_path_factory.mktemp("synth-tiny")
-    render_benchmark(root, preset="tiny", seed=0, classes=OPAQUE, workers=1, progress=False)
-    return select_classes(load_totb(root), ["Opaque*"], name="tiny-opaque")
+def opaque_data(synthetic_tiny: Path) -> fa.data.Dataset:
+    return select_classes(load_totb(synthetic_tiny), ["Opaque*"], name="tiny-opaque")
 
 
 def _config(**overrides: object) -> PretrainConfig:

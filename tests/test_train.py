@@ -12,7 +12,6 @@ import signal
 from pathlib import Path
 
 import pytest
-import tomllib
 import torch
 from safetensors.torch import load_file
 
@@ -23,61 +22,9 @@ from fusion_adapter.train import (
     TwoStepTrainer,
     build_fused,
     load_finetuned,
-    recipe_from_dict,
 )
 from fusion_adapter.train.loop import TrainingInterrupted, list_checkpoints, load_checkpoint
-
-TINY_RECIPE = """
-name = "tiny-test"
-seed = 7
-[tracker]
-name = "tomp_tiny"
-[side]
-name = "trans2seg_tiny"
-[adapter]
-d_model = 32
-num_layers = 1
-nhead = 4
-dim_feedforward = 64
-projection_dim = 64
-[data]
-max_gap = 4
-num_workers = 0
-[[data.datasets]]
-name = "synthetic"
-kind = "totb"
-split = "totem-train"
-[augment]
-blur = 0.2
-[[steps]]
-name = "side-only"
-side_only = true
-epochs = 1
-samples_per_epoch = 4
-batch_size = 2
-lr = 1e-3
-[[steps]]
-name = "fused"
-epochs = 2
-samples_per_epoch = 4
-batch_size = 2
-lr = 1e-3
-"""
-
-
-def synthetic_root(base: Path) -> Path:
-    """The tiny synthetic benchmark's training classes (rendered once per test session)."""
-    from fusion_adapter.data.synthetic import render_benchmark
-
-    root = base / "synthetic-train"
-    render_benchmark(root, preset="tiny", seed=0, classes=["Beaker", "GlassBall", "WubbleBubble"], progress=False)
-    return root
-
-
-def tiny_recipe(root: Path, **top: object):
-    data = tomllib.loads(TINY_RECIPE)
-    data.update(top)
-    return recipe_from_dict(data, {"synthetic": str(root)})
+from tests.helpers import TINY_RECIPE, tiny_recipe
 
 
 class Scripted:
@@ -125,8 +72,8 @@ def with_objective(fused, objective):
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory) -> Path:
-    return synthetic_root(tmp_path_factory.getbasetemp())
+def root(synthetic_tiny) -> Path:
+    return synthetic_tiny
 
 
 def train(recipe, out: Path, resume: bool = False, **scripted):

@@ -16,7 +16,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from tests.test_train import TINY_RECIPE, synthetic_root, tiny_recipe
+from tests.helpers import TINY_RECIPE, tiny_recipe
 
 STEPS = [{"name": "fused", "epochs": 1, "samples_per_epoch": 4, "batch_size": 2, "lr": 1e-3}]
 TIMEOUT_S = 120
@@ -58,8 +58,8 @@ def _worker(rank: int, world: int, port: int, root: str, base: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory) -> Path:
-    return synthetic_root(tmp_path_factory.getbasetemp())
+def root(synthetic_tiny) -> Path:
+    return synthetic_tiny
 
 
 def test_two_gloo_ranks_hold_identical_adapters_and_only_rank0_writes(root, tmp_path):
