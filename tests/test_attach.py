@@ -423,3 +423,15 @@ def test_side_branches_that_declare_feature_info_are_checked_at_attach(tiny_part
         fa.attach(net, adapter, side, spec=TINY_SPEC)
     side.feature_info = [{"num_chs": 6, "reduction": 4}]  # what the adapter expects: attach goes ahead
     fa.attach(net, adapter, side, spec=TINY_SPEC).detach()
+
+
+def test_an_adapter_must_write_features_of_the_norm_the_head_reads(tiny_parts):
+    net, _, side = tiny_parts
+    binding = fa.TrackerBinding(
+        hook_spec=TINY_SPEC, feature_dim=8, feature_stride=8, build_network=TinyTracker, feature_norm_scale=0.125
+    )
+    assert binding.output_norm_scale == 0.125
+    with pytest.raises(ValueError, match=r"scale 0\.353553 but .* scale 0\.125.*out_norm_scale=0\.125"):
+        fa.attach(net, tiny_adapter(), side, tracker=binding)  # default scale sqrt(1/8)
+    fa.attach(net, tiny_adapter(out_norm_scale=0.125), side, tracker=binding).detach()
+    fa.attach(net, tiny_adapter(out_norm="none"), side, tracker=binding).detach()  # no norm: nothing to match

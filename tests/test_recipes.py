@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from functools import cache
 from pathlib import Path
 
@@ -70,7 +71,8 @@ def test_recipe_loads_and_sizes_its_adapter(path):
     assert recipe.description
     binding = fa.trackers.get(recipe.tracker.name)
     assert recipe.side.name in fa.side_branches.list()
-    config = recipe.adapter_config(binding.feature_dim, side_channels(recipe.side.name))
+    config = recipe.adapter_config(binding, side_channels(recipe.side.name))
+    assert config.out_norm != "l2" or config.out_norm_scale == pytest.approx(binding.output_norm_scale)
     assert config.main_dim == binding.feature_dim
     adapter = fa.FeatureFusionAdapter.from_config(config)
     assert sum(p.numel() for p in adapter.parameters()) > 0
@@ -93,7 +95,7 @@ def test_the_paper_recipe_has_the_papers_settings():
             4000,
         )
     assert {d.name: d.split for d in recipe.data.datasets} == {"totb": "totem-train", "lasot": None}
-    config = recipe.adapter_config(256, (256,))
+    config = recipe.adapter_config(fa.trackers.get("tomp50"), (256,))
     paper = fa.FeatureFusionAdapter.from_config(config)
     assert abs(sum(p.numel() for p in paper.parameters()) - 5.78e6) < 0.05e6
     assert load_recipe(ADAPTERS / "tomp50-trans2seg-no-query.toml").adapter["use_query"] is False
@@ -157,15 +159,16 @@ def test_adapter_dimensions_must_fit_tracker_and_side():
     data["adapter"]["main_dim"] = 128
     recipe = recipe_from_dict(data)
     with pytest.raises(RecipeError, match="adapter.main_dim=128 but the tracker 'tomp_tiny' gives 64"):
-        recipe.adapter_config(64, (128,))
+        recipe.adapter_config(fa.trackers.get("tomp_tiny"), (128,))
     data = base_recipe()
     data["adapter"]["side_dims"] = [256]
     with pytest.raises(RecipeError, match="side branch 'trans2seg_tiny'"):
-        recipe_from_dict(data).adapter_config(64, (128,))
+        recipe_from_dict(data).adapter_config(fa.trackers.get("tomp_tiny"), (128,))
     data = base_recipe()
     data["adapter"]["projection"] = "none"
+    narrow = dataclasses.replace(fa.trackers.get("tomp_tiny"), feature_dim=32, feature_norm_scale=None)
     with pytest.raises(RecipeError, match="d_model == main_dim"):
-        recipe_from_dict(data).adapter_config(32, (128,))
+        recipe_from_dict(data).adapter_config(narrow, (128,))
 
 
 def test_factory_kwargs_carry_the_checkpoint_so_adapter_json_can_rebuild_the_side():

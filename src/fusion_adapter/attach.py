@@ -426,10 +426,19 @@ def attach(
     tracker_name = tracker if isinstance(tracker, str) else None
     if binding is not None:
         spec = binding.hook_spec
-        if adapter.config.main_dim != binding.feature_dim:
+        config = adapter.config
+        if config.main_dim != binding.feature_dim:
             raise FusionAdapterError(
-                f"the adapter has main_dim={adapter.config.main_dim} but {tracker_name or 'the binding'} fuses "
+                f"the adapter has main_dim={config.main_dim} but {tracker_name or 'the binding'} fuses "
                 f"{binding.feature_dim}-channel features; build it with main_dim={binding.feature_dim}"
+            )
+        wanted = binding.output_norm_scale
+        scale = config.out_norm_scale if config.out_norm_scale is not None else (1.0 / config.main_dim) ** 0.5
+        if config.out_norm == "l2" and abs(scale - wanted) > 1e-6 * wanted:
+            raise FusionAdapterError(
+                f"the adapter normalises its output to scale {scale:.6g} but {tracker_name or 'the binding'}'s "
+                f"features have scale {wanted:.6g}, so its head would see features of the wrong norm; build the "
+                f"adapter with out_norm_scale={wanted!r}"
             )
     recorded = getattr(adapter, "checkpoint_info", None)
     if recorded is not None and recorded.tracker and tracker_name and recorded.tracker != tracker_name:

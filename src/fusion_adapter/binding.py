@@ -143,8 +143,11 @@ class TrackerBinding:
 
     ``build_network(checkpoint=None, **kwargs)`` returns the network (an nn.Module);
     ``tracker_factory(net, **params)`` an online tracker with ``initialize(image, box)`` /
-    ``track(image) -> (box, score)``. ``objective`` (an :class:`Objective`) needs ``crop``. Only the
-    hook spec, the feature size and the builder are required, so that any module can be registered.
+    ``track(image) -> (box, score)``. ``objective`` (an :class:`Objective`) needs ``crop``.
+    ``feature_norm_scale`` is the InstanceL2Norm scale the fused features carry (pytracking:
+    ``sqrt(1 / (C * k * k))`` for a k x k filter; None means ``sqrt(1 / C)``): an adapter must write
+    features of that norm for the frozen head to read them. Only the hook spec, the feature size and
+    the builder are required, so that any module can be registered.
     """
 
     hook_spec: HookSpec
@@ -155,6 +158,7 @@ class TrackerBinding:
     objective: Objective | None = None
     crop: CropSettings | None = None
     normalization: ImageNormalization = IMAGENET
+    feature_norm_scale: float | None = None
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -168,6 +172,8 @@ class TrackerBinding:
             raise TypeError("TrackerBinding.build_network must be callable (it returns the network module)")
         if self.tracker_factory is not None and not callable(self.tracker_factory):
             raise TypeError("TrackerBinding.tracker_factory must be callable (net, **params) -> online tracker")
+        if self.feature_norm_scale is not None and not self.feature_norm_scale > 0:
+            raise FusionAdapterError(f"TrackerBinding.feature_norm_scale must be > 0, got {self.feature_norm_scale!r}")
         if not isinstance(self.normalization, ImageNormalization):
             raise TypeError("TrackerBinding.normalization must be a fa.ImageNormalization")
         if self.objective is not None:
@@ -180,6 +186,11 @@ class TrackerBinding:
                 raise FusionAdapterError(
                     "a TrackerBinding with an objective needs crop=fa.CropSettings(...): where training crops are cut"
                 )
+
+    @property
+    def output_norm_scale(self) -> float:
+        """The InstanceL2Norm scale an adapter's output must have to stand in for the hooked features."""
+        return self.feature_norm_scale if self.feature_norm_scale is not None else (1.0 / self.feature_dim) ** 0.5
 
     @property
     def trainable(self) -> bool:

@@ -19,6 +19,7 @@ from typing import Any
 import tomllib
 
 from ..adapter import AdapterConfig
+from ..binding import TrackerBinding
 from ..data.processing import Augmentation
 from ..data.readers import DATASETS
 from ..errors import FusionAdapterError, MissingFileError
@@ -185,9 +186,13 @@ class Recipe:
         data["augment"]["blur_sigma"] = list(self.augment.blur_sigma)
         return _drop_none(data)
 
-    def adapter_config(self, main_dim: int, side_dims: tuple[int, ...]) -> AdapterConfig:
-        """The adapter's config, checked against the tracker's and side branch's feature sizes."""
+    def adapter_config(self, binding: TrackerBinding, side_dims: tuple[int, ...]) -> AdapterConfig:
+        """The adapter's config, checked against the tracker's and side branch's feature sizes; its output
+        norm scale defaults to the one of the features it replaces (``binding.output_norm_scale``)."""
+        main_dim = binding.feature_dim
         options = dict(self.adapter)
+        if options.get("out_norm", "l2") == "l2":
+            options.setdefault("out_norm_scale", binding.output_norm_scale)
         for key, actual, source in (
             ("main_dim", main_dim, f"tracker {self.tracker.name!r}"),
             ("side_dims", tuple(side_dims), f"side branch {self.side.name!r}"),

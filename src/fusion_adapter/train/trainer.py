@@ -121,7 +121,7 @@ def build_fused(recipe: Recipe, device: torch.device | str = "cpu") -> FusedMode
     binding = fa.trackers.get(recipe.tracker.name)
     net = fa.trackers.create(recipe.tracker.name, **tracker_kwargs).to(device)
     side = fa.side_branches.create(recipe.side.name, **side_kwargs).to(device)
-    config = recipe.adapter_config(binding.feature_dim, side_dims(side))
+    config = recipe.adapter_config(binding, side_dims(side))
     adapter = FeatureFusionAdapter.from_config(config)
     return fa.attach(net, adapter, side, tracker=recipe.tracker.name)
 

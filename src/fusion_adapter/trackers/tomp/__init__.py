@@ -14,6 +14,7 @@ import os
 from typing import Any
 
 from ...binding import IMAGENET, TrackerBinding
+from ...nn.normalization import head_feature_scale
 from ...registry import register_tracker
 from ...spec import HookSpec
 from ..building import build_configured, choose_weights
@@ -100,6 +101,7 @@ def _binding(builder, config: ToMPConfig, description: str, giou_smooth: float =
         objective=ToMPObjective(crop, feature_sz=config.feature_sz, stride=config.stride, giou_smooth=giou_smooth),
         crop=crop,
         normalization=IMAGENET,
+        feature_norm_scale=head_feature_scale(config.d_model),
         description=description,
     )
 
