@@ -8,11 +8,11 @@ import pytest
 import torch
 
 import fusion_adapter as fa
+from fusion_adapter.nn.losses import lbhinge_loss
 from fusion_adapter.trackers.tomp.training import (
     ToMPObjective,
     gaussian_labels,
     giou_loss,
-    lbhinge_loss,
     ltrb_targets,
 )
 from fusion_adapter.weights import bundled_weights

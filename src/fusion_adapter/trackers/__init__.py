@@ -31,7 +31,7 @@ def create(name: str, **kwargs: Any) -> nn.Module:
 
 
 def create_tracker(name: str, **network_kwargs: Any) -> Any:
-    """The online tracker (``initialize`` / ``track``) of binding ``name`` on its network built with ``network_kwargs``."""
+    """The online tracker (``initialize`` / ``track``) of binding ``name``, its network built with network_kwargs."""
     binding = TRACKERS.get(name)
     if binding.tracker_factory is None:
         raise FusionAdapterError(f"tracker {name!r} has no online tracker to run; register one with tracker_factory=")
@@ -43,4 +43,5 @@ def unregister(name: str) -> None:
     TRACKERS.unregister(name)
 
 
-from . import tomp  # noqa: E402,F401  (registers tomp50, tomp101, tomp_tiny)
+# Each family registers its bindings when imported.
+from . import dimp, tomp  # noqa: E402,F401  (dimp18, dimp50, dimp_tiny; tomp50, tomp101, tomp_tiny)

@@ -1,1 +1,117 @@
-"""DiMP tracker family."""
+"""DiMP tracker family: dimp50 and dimp18 (pytracking-compatible) and dimp_tiny (small, CPU-fast).
+
+    net = fa.trackers.create("dimp50", checkpoint="dimp50.pth")        # pytracking checkpoint, strict
+    tracker = fa.trackers.get("dimp50").tracker_factory(net)           # initialize(image, box) / track(image)
+    losses = fa.trackers.get("dimp50").objective.loss(net, batch)      # training objective (fa.Objective)
+
+Images enter ``feature_extractor`` (the ResNet); the adapter replaces the output of
+``classifier.feature_extractor`` (512 channels for DiMP-50, 256 for DiMP-18, InstanceL2Norm, stride 16). The
+IoU-Net (``bb_regressor``) keeps reading the raw backbone features.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from ...binding import IMAGENET, TrackerBinding
+from ...registry import register_tracker
+from ...spec import HookSpec
+from ..building import build_configured, choose_weights
+from ..pytracking_checkpoint import load_tracker_checkpoint
+from .network import DiMPConfig, DiMPnet, build_dimp
+from .training import DiMPObjective, dimp_crop
+
+__all__ = [
+    "DIMP18_CONFIG",
+    "DIMP50_CONFIG",
+    "HOOK_SPEC",
+    "TINY_CONFIG",
+    "DiMPConfig",
+    "DiMPObjective",
+    "DiMPnet",
+    "build_dimp",
+    "dimp18",
+    "dimp50",
+    "dimp_crop",
+    "dimp_tiny",
+    "load_checkpoint",
+]
+
+DIMP50_CONFIG = DiMPConfig(backbone="resnet50", clf_feat_blocks=0, out_feature_dim=512)
+DIMP18_CONFIG = DiMPConfig(backbone="resnet18", clf_feat_blocks=1, out_feature_dim=256)
+TINY_CONFIG = DiMPConfig(
+    backbone="resnet18",
+    backbone_base_width=16,
+    backbone_layers=(1, 1, 1, 1),
+    backbone_num_classes=None,
+    clf_feat_blocks=1,
+    out_feature_dim=32,
+    iou_input_dim=(32, 32),
+    iou_inter_dim=(32, 32),
+    feature_sz=10,
+)
+
+HOOK_SPEC = HookSpec(image_module="feature_extractor", feature_module="classifier.feature_extractor")
+
+
+def load_checkpoint(net: DiMPnet, checkpoint: str | os.PathLike[str]) -> DiMPnet:
+    """Load weights strictly: a ``.safetensors`` state dict or a pytracking ``.pth(.tar)`` (weights under 'net')."""
+    return load_tracker_checkpoint(
+        net,
+        checkpoint,
+        "DiMP",
+        hint="Build the network the checkpoint was trained with: dimp18 for ResNet-18 checkpoints "
+        "(256-d classification features), dimp50 for ResNet-50 ones (512-d).",
+    )
+
+
+def _build(base: DiMPConfig, checkpoint: str | os.PathLike[str] | None, overrides: dict[str, Any]) -> DiMPnet:
+    net = build_configured(build_dimp, base, overrides, "DiMP")
+    return load_checkpoint(net, checkpoint) if checkpoint is not None else net
+
+
+def dimp50(checkpoint: str | os.PathLike[str] | None = None, **overrides: Any) -> DiMPnet:
+    """DiMP-50 (ResNet-50, 512-d classification features, 4x4 filter, 288 px crops); loads pytracking's dimp50.pth."""
+    return _build(DIMP50_CONFIG, checkpoint, overrides)
+
+
+def dimp18(checkpoint: str | os.PathLike[str] | None = None, **overrides: Any) -> DiMPnet:
+    """DiMP-18 (ResNet-18, 256-d classification features, otherwise as DiMP-50); loads pytracking's dimp18.pth."""
+    return _build(DIMP18_CONFIG, checkpoint, overrides)
+
+
+def dimp_tiny(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> DiMPnet:
+    """A small DiMP (ResNet-18 at width 16 with one block per stage, 32-d features, 160 px crops) for tests and demos;
+    ``pretrained`` loads the package's bundled ``dimp_tiny`` weights."""
+    return _build(TINY_CONFIG, choose_weights("dimp_tiny", checkpoint, pretrained), overrides)
+
+
+def _create_tracker(net: DiMPnet, **params: Any) -> Any:
+    """The online DiMP tracker on ``net`` (imported on first use)."""
+    from .tracker import create_dimp_tracker
+
+    return create_dimp_tracker(net, **params)
+
+
+def _binding(builder: Any, config: DiMPConfig, description: str) -> TrackerBinding:
+    crop = dimp_crop(config.crop_size)
+    return TrackerBinding(
+        hook_spec=HOOK_SPEC,
+        feature_dim=config.out_feature_dim,
+        feature_stride=config.stride,
+        build_network=builder,
+        tracker_factory=_create_tracker,
+        objective=DiMPObjective(
+            crop, feature_sz=config.feature_sz, stride=config.stride, filter_size=config.filter_size
+        ),
+        crop=crop,
+        normalization=IMAGENET,
+        feature_norm_scale=config.feature_norm_scale,
+        description=description,
+    )
+
+
+register_tracker("dimp50", _binding(dimp50, DIMP50_CONFIG, "DiMP-50 (pytracking-compatible; ResNet-50, 288 px)"))
+register_tracker("dimp18", _binding(dimp18, DIMP18_CONFIG, "DiMP-18 (pytracking-compatible; ResNet-18, 288 px)"))
+register_tracker("dimp_tiny", _binding(dimp_tiny, TINY_CONFIG, "small DiMP for tests and demos (ResNet-18/16, 160 px)"))

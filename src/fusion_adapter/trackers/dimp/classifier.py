@@ -86,7 +86,9 @@ def apply_feat_transpose(feat: torch.Tensor, input: torch.Tensor, filter_ksz: in
     kernel = input.permute(1, 0, 2, 3)  # (sequences, images, oH, oW)
     out = F.conv2d(stacked, kernel, padding=padding, groups=num_sequences)  # (C, sequences, fH, fW)
     if tuple(out.shape[-2:]) != ksz:
-        raise FusionAdapterError(f"input of spatial size {tuple(input.shape[-2:])} is not the score map of a {ksz} filter")
+        raise FusionAdapterError(
+            f"input of spatial size {tuple(input.shape[-2:])} is not the score map of a {ksz} filter"
+        )
     return out.permute(1, 0, 2, 3).contiguous()
 
 
@@ -143,7 +145,9 @@ def residual_bottleneck(
     out_dim = feature_dim if out_dim is None else out_dim
     input_dim = 4 * feature_dim if input_dim is None else input_dim
     if num_blocks > 0 and input_dim != 4 * feature_dim:
-        raise FusionAdapterError(f"Bottleneck blocks need input_dim == 4*feature_dim, got {input_dim} and {feature_dim}")
+        raise FusionAdapterError(
+            f"Bottleneck blocks need input_dim == 4*feature_dim, got {input_dim} and {feature_dim}"
+        )
     if num_blocks > 0 and not final_conv and out_dim != 4 * feature_dim:
         raise FusionAdapterError("a Bottleneck cannot change the channel count; use final_conv=True to reach out_dim")
     layers: list[nn.Module] = [Bottleneck(input_dim, feature_dim) for _ in range(num_blocks)]
@@ -262,7 +266,9 @@ class DiMPSteepestDescentGN(nn.Module):
     ) -> None:
         super().__init__()
         if score_act != "relu":
-            raise FusionAdapterError(f"only score_act='relu' (DiMP's parametric leaky ReLU) is supported, got {score_act!r}")
+            raise FusionAdapterError(
+                f"only score_act='relu' (DiMP's parametric leaky ReLU) is supported, got {score_act!r}"
+            )
         if mask_act not in ("sigmoid", "linear"):
             raise FusionAdapterError(f"mask_act must be 'sigmoid' or 'linear', got {mask_act!r}")
         self.num_iter = num_iter

@@ -21,7 +21,7 @@ from ..building import build_configured, choose_weights
 from ..pytracking_checkpoint import load_tracker_checkpoint
 from .network import ToMPConfig, ToMPnet, build_tomp
 from .tracker import ToMPTracker, ToMPTrackerParams, create_tomp_tracker
-from .training import ToMPObjective, giou_loss, lbhinge_loss, tomp_crop
+from .training import ToMPObjective, giou_loss, tomp_crop
 
 __all__ = [
     "TINY_CONFIG",
@@ -34,7 +34,6 @@ __all__ = [
     "ToMPnet",
     "build_tomp",
     "giou_loss",
-    "lbhinge_loss",
     "load_checkpoint",
     "tomp50",
     "tomp101",

@@ -19,6 +19,7 @@ from torch import nn
 
 from ...binding import CropSettings, check_batch
 from ...errors import FusionAdapterError
+from ...nn.losses import lbhinge_loss
 
 SEARCH_AREA_FACTOR = 5.0
 CENTER_JITTER = {"train": 0.0, "test": 4.5}
@@ -65,7 +66,9 @@ def giou_loss(
     ``smooth`` is added to intersection and union as in ToMP's training (1.0); 0 gives the plain IoU.
     """
     if pred.shape[-3] != 4 or target.shape[-3:] != pred.shape[-3:]:
-        raise FusionAdapterError(f"pred and target must be (..., 4, H, W); got {tuple(pred.shape)} and {tuple(target.shape)}")
+        raise FusionAdapterError(
+            f"pred and target must be (..., 4, H, W); got {tuple(pred.shape)} and {tuple(target.shape)}"
+        )
     p = pred.movedim(-3, -1).reshape(-1, 4)
     t = target.movedim(-3, -1).reshape(-1, 4)
     target_area = (t[:, 0] + t[:, 2]) * (t[:, 1] + t[:, 3])
@@ -84,15 +87,6 @@ def giou_loss(
         if selected.any():
             return losses[selected].mean(), ious[selected]
     return losses.mean(), ious
-
-
-def lbhinge_loss(prediction: torch.Tensor, label: torch.Tensor, threshold: float = 0.05) -> torch.Tensor:
-    """Hinge-like MSE for score maps: below ``threshold`` the label counts as background and only
-    positive scores are penalised; elsewhere the score regresses the label."""
-    negative = (label < threshold).to(prediction.dtype)
-    positive = 1.0 - negative
-    prediction = negative * torch.relu(prediction) + positive * prediction
-    return torch.mean((prediction - positive * label) ** 2)
 
 
 @dataclass

@@ -1,0 +1,294 @@
+"""DiMP's training objective (a ``fa.Objective``): score labels, IoU-Net proposals, the 3-train + 3-test pass.
+
+``objective.loss(net, batch)`` takes the batch the library's contract describes (``fa.binding``: normalised crops
+and crop-pixel boxes) and returns ``{"total", "loss_iou", "loss_clf", "loss_clf_init", "loss_clf_iter",
+"mean_iou"}``; ``objective.forward(net, batch)`` is the training pass alone and ``objective.targets(boxes)`` the
+label and proposal generation alone. DiMP's crop geometry (:func:`dimp_crop`) is the binding's. ``mean_iou`` is
+the true IoU of the proposal the IoU-Net ranks highest in each test frame, averaged (how good a box it would pick).
+
+The loss is pytracking's (released DiMP-18/50 weights): LBHinge (threshold 0.05) of the test-frame scores of the
+final filter (weight 100), of the initial filter (100) and the mean over the intermediate iterates (400), plus the
+MSE of the IoU-Net's predictions against the proposals' IoU mapped to [-1, 1] (weight 1).
+
+Score labels (:func:`score_labels`) live on the classifier's output grid of ``feature_sz + (filter_size + 1) % 2``
+cells (19 for a 4x4 filter on 18x18 features; pytracking's ``gaussian_label_function`` with ``end_pad_if_even``).
+Output cell ``j`` is centred at crop pixel ``j * stride`` for even filters and ``(j + 0.5) * stride`` for odd ones,
+so a target centred at ``c`` peaks at cell ``c / stride - (filter_size % 2) / 2`` -- the convention the filter
+optimizer's own label function uses.
+
+Proposals (:func:`sample_proposals`): 8 per test box, as pytracking's DiMP training. Each perturbs the box's centre
+and size with Gaussian noise of standard deviation ``sigma * sqrt(w * h)``, ``sigma`` drawn uniformly from
+(0.01, 0.05, 0.1, 0.2, 0.3); a width or height at or below one pixel becomes 15-50 % of the target's; boxes are
+rounded to whole pixels; a proposal whose IoU with the box is not above 0.1 is drawn again with 0.9 times the spread
+(up to 100 times). IoUs are of continuous boxes (corners x, x + w). The random generator is seeded from the batch's
+boxes and ``meta`` (:func:`batch_seed`), so the same batch gets the same proposals in any process: a resumed
+training run stays bit-identical to an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ...binding import CropSettings, check_batch
+from ...errors import FusionAdapterError
+from ...nn.losses import lbhinge_loss
+
+__all__ = [
+    "CENTER_JITTER",
+    "LOSS_WEIGHTS",
+    "OUTPUT_SIGMA_FACTOR",
+    "PROPOSAL_MIN_IOU",
+    "PROPOSAL_SIGMA_FACTORS",
+    "PROPOSALS_PER_FRAME",
+    "SCALE_JITTER",
+    "SEARCH_AREA_FACTOR",
+    "DiMPObjective",
+    "batch_seed",
+    "box_iou",
+    "dimp_crop",
+    "sample_proposals",
+    "score_labels",
+]
+
+SEARCH_AREA_FACTOR = 5.0
+OUTPUT_SIGMA_FACTOR = 0.25
+CENTER_JITTER = {"train": 3.0, "test": 4.5}
+SCALE_JITTER = {"train": 0.25, "test": 0.5}
+PROPOSALS_PER_FRAME = 8
+PROPOSAL_MIN_IOU = 0.1
+PROPOSAL_SIGMA_FACTORS = (0.01, 0.05, 0.1, 0.2, 0.3)
+LOSS_WEIGHTS = {"iou": 1.0, "test_clf": 100.0, "test_init_clf": 100.0, "test_iter_clf": 400.0}
+_PROPOSAL_TRIES = 100
+_SEED_SALT = b"fusion_adapter.dimp.proposals.v1"
+
+
+def dimp_crop(crop_size: int) -> CropSettings:
+    """DiMP's training crops: search area 5; centre jitter 3 / 4.5 and scale jitter 0.25 / 0.5 (train / test)."""
+    return CropSettings(crop_size, SEARCH_AREA_FACTOR, CENTER_JITTER, SCALE_JITTER)
+
+
+def score_labels(boxes: torch.Tensor, feature_sz: int, stride: int, sigma: float, filter_size: int) -> torch.Tensor:
+    """Gaussian target labels (..., n, n), n = feature_sz + (filter_size + 1) % 2, for boxes (..., 4) in crop pixels.
+
+    Peak at cell ``centre / stride - (filter_size % 2) / 2`` (see the module docstring); sigma in cells.
+    """
+    size = feature_sz + (filter_size + 1) % 2
+    cells = torch.arange(size, dtype=boxes.dtype, device=boxes.device)
+    offset = (filter_size % 2) / 2.0
+    cx = ((boxes[..., 0] + 0.5 * boxes[..., 2]) / stride - offset).unsqueeze(-1)
+    cy = ((boxes[..., 1] + 0.5 * boxes[..., 3]) / stride - offset).unsqueeze(-1)
+    gx = torch.exp(-0.5 * ((cells - cx) / sigma) ** 2)
+    gy = torch.exp(-0.5 * ((cells - cy) / sigma) ** 2)
+    return gy.unsqueeze(-1) * gx.unsqueeze(-2)
+
+
+def box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """IoU of continuous boxes (..., 4) as x, y, w, h (corners x and x + w), broadcasting; 0 for empty unions."""
+    x1 = torch.maximum(a[..., 0], b[..., 0])
+    y1 = torch.maximum(a[..., 1], b[..., 1])
+    x2 = torch.minimum(a[..., 0] + a[..., 2], b[..., 0] + b[..., 2])
+    y2 = torch.minimum(a[..., 1] + a[..., 3], b[..., 1] + b[..., 3])
+    inter = (x2 - x1).clamp(min=0) * (y2 - y1).clamp(min=0)
+    union = a[..., 2] * a[..., 3] + b[..., 2] * b[..., 3] - inter
+    return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(inter))
+
+
+def _perturb(boxes: torch.Tensor, spread: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """One jittered, pixel-rounded candidate per box (M, 4) with per-box noise scale ``spread`` (M,)."""
+    noise = torch.randn(boxes.shape[0], 4, generator=generator, dtype=boxes.dtype) * spread.unsqueeze(1)
+    fallback = 0.15 + 0.35 * torch.rand(boxes.shape[0], 4, generator=generator, dtype=boxes.dtype)
+    w, h = boxes[:, 2], boxes[:, 3]
+    cx = boxes[:, 0] + 0.5 * w + noise[:, 0]
+    cy = boxes[:, 1] + 0.5 * h + noise[:, 1]
+    new_w = w + noise[:, 2]
+    new_h = h + noise[:, 3]
+    new_w = torch.where(new_w <= 1, w * fallback[:, 0], new_w)
+    new_h = torch.where(new_h <= 1, h * fallback[:, 1], new_h)
+    out = torch.stack((cx - 0.5 * new_w, cy - 0.5 * new_h, new_w, new_h), dim=1).round()
+    out[:, 2] = torch.where(out[:, 2] <= 1, w * fallback[:, 2], out[:, 2])
+    out[:, 3] = torch.where(out[:, 3] <= 1, h * fallback[:, 3], out[:, 3])
+    return out
+
+
+def sample_proposals(
+    boxes: torch.Tensor,
+    generator: torch.Generator,
+    num_proposals: int = PROPOSALS_PER_FRAME,
+    min_iou: float = PROPOSAL_MIN_IOU,
+    sigma_factors: Sequence[float] = PROPOSAL_SIGMA_FACTORS,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Jittered proposals (..., P, 4) around boxes (..., 4) and their IoUs (..., P) with the box, in [0, 1].
+
+    Sampled on the CPU with ``generator`` (a CPU ``torch.Generator``) in float32, returned on the boxes' device and
+    dtype; see the module docstring for the distribution.
+    """
+    if boxes.shape[-1] != 4 or num_proposals < 1 or not sigma_factors:
+        raise FusionAdapterError(
+            f"sample_proposals needs boxes (..., 4), num_proposals >= 1 and sigma factors; got {tuple(boxes.shape)}, "
+            f"{num_proposals}, {tuple(sigma_factors)}"
+        )
+    lead = boxes.shape[:-1]
+    target = boxes.detach().to("cpu", torch.float32).reshape(-1, 1, 4).expand(-1, num_proposals, 4).reshape(-1, 4)
+    count = target.shape[0]
+    factors = torch.tensor(tuple(sigma_factors), dtype=torch.float32)
+    sigma = factors[torch.randint(len(factors), (count,), generator=generator)]
+    spread = (target[:, 2] * target[:, 3]).clamp(min=0).sqrt() * sigma
+    proposals = target.clone()
+    ious = torch.zeros(count)
+    pending = torch.arange(count)
+    for _ in range(_PROPOSAL_TRIES):
+        candidates = _perturb(target[pending], spread[pending], generator)
+        candidate_iou = box_iou(target[pending], candidates)
+        proposals[pending] = candidates
+        ious[pending] = candidate_iou
+        rejected = candidate_iou <= min_iou
+        pending = pending[rejected]
+        if pending.numel() == 0:
+            break
+        spread[pending] *= 0.9
+    proposals = proposals.reshape(*lead, num_proposals, 4).to(device=boxes.device, dtype=boxes.dtype)
+    return proposals, ious.reshape(*lead, num_proposals).to(device=boxes.device, dtype=boxes.dtype)
+
+
+def batch_seed(batch: Mapping[str, Any]) -> int:
+    """A 63-bit seed from the batch's train/test boxes (their float32 bytes) and its ``meta``: equal batches, equal
+    seeds, in every process and on every device."""
+    digest = hashlib.blake2b(_SEED_SALT, digest_size=8)
+    for key in ("train_boxes", "test_boxes"):
+        boxes = batch[key].detach().to("cpu", torch.float32).contiguous()
+        digest.update(repr(tuple(boxes.shape)).encode())
+        digest.update(boxes.numpy().tobytes())
+    meta = batch.get("meta")
+    if meta:
+        digest.update(json.dumps(meta, sort_keys=True, default=str).encode())
+    return int.from_bytes(digest.digest(), "little") & ((1 << 63) - 1)
+
+
+@dataclass
+class DiMPObjective:
+    """DiMP's training objective for a network of the given geometry (see the module docstring)."""
+
+    crop: CropSettings = field(default_factory=lambda: dimp_crop(288))
+    feature_sz: int = 18
+    stride: int = 16
+    filter_size: int = 4
+    output_sigma_factor: float = OUTPUT_SIGMA_FACTOR
+    num_train_frames: int = 3
+    num_test_frames: int = 3
+    proposals_per_frame: int = PROPOSALS_PER_FRAME
+    proposal_min_iou: float = PROPOSAL_MIN_IOU
+    proposal_sigma_factors: tuple[float, ...] = PROPOSAL_SIGMA_FACTORS
+    iou_weight: float = LOSS_WEIGHTS["iou"]
+    clf_weight: float = LOSS_WEIGHTS["test_clf"]
+    clf_init_weight: float = LOSS_WEIGHTS["test_init_clf"]
+    clf_iter_weight: float = LOSS_WEIGHTS["test_iter_clf"]
+    hinge_threshold: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.feature_sz * self.stride != self.crop.crop_size:
+            raise FusionAdapterError(
+                f"crop_size ({self.crop.crop_size}) must equal feature_sz * stride ({self.feature_sz} * {self.stride})"
+            )
+        if self.filter_size < 1 or self.proposals_per_frame < 1:
+            raise FusionAdapterError(
+                f"filter_size and proposals_per_frame must be positive, got {self.filter_size}, "
+                f"{self.proposals_per_frame}"
+            )
+        self.proposal_sigma_factors = tuple(float(s) for s in self.proposal_sigma_factors)
+
+    @property
+    def crop_size(self) -> int:
+        """Side of the square training crops in pixels."""
+        return self.crop.crop_size
+
+    @property
+    def sigma(self) -> float:
+        """Label standard deviation in cells (0.9 for DiMP's 288 px crops)."""
+        return self.crop.label_sigma(self.output_sigma_factor, self.feature_sz)
+
+    @property
+    def score_sz(self) -> int:
+        """Side of the classifier's score map (and of the labels)."""
+        return self.feature_sz + (self.filter_size + 1) % 2
+
+    def targets(self, boxes: torch.Tensor, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Targets of boxes (frames, B, 4) in crop pixels: ``label`` (frames, B, n, n) on the score grid,
+        ``proposals`` (frames, B, P, 4), their ``proposal_iou`` (frames, B, P) in [0, 1] and ``iou_target``
+        (2 * IoU - 1, what the IoU-Net regresses). Without ``generator`` the proposals are seeded from ``boxes``."""
+        if generator is None:
+            generator = torch.Generator().manual_seed(batch_seed({"train_boxes": boxes[:0], "test_boxes": boxes}))
+        proposals, ious = sample_proposals(
+            boxes, generator, self.proposals_per_frame, self.proposal_min_iou, self.proposal_sigma_factors
+        )
+        return {
+            "label": score_labels(boxes, self.feature_sz, self.stride, self.sigma, self.filter_size),
+            "proposals": proposals,
+            "proposal_iou": ious,
+            "iou_target": 2.0 * ious - 1.0,
+        }
+
+    def _check(self, net: nn.Module, batch: Mapping[str, Any]) -> None:
+        check_batch(batch, self, self.crop_size, "DiMP objective")
+        config = _dimp_config(net)
+        if config is not None:
+            built = (config.feature_sz, config.stride, config.filter_size)
+            if built != (self.feature_sz, self.stride, self.filter_size):
+                raise FusionAdapterError(
+                    f"DiMP objective for {self.feature_sz}x{self.feature_sz} features at stride {self.stride} with a "
+                    f"{self.filter_size}x{self.filter_size} filter got a network built for {built[0]} at {built[1]} "
+                    f"with {built[2]}; use that network's binding objective"
+                )
+
+    def forward(self, net: nn.Module, batch: Mapping[str, Any]) -> dict[str, Any]:
+        """The training pass: test-frame targets (proposals seeded by :func:`batch_seed`), then the network on
+        3 train + 3 test frames. Returns the targets plus ``target_scores`` (list over filter iterates, each
+        (F_te, B, n, n)) and ``iou_pred`` (F_te, B, P)."""
+        self._check(net, batch)
+        generator = torch.Generator().manual_seed(batch_seed(batch))
+        test = self.targets(batch["test_boxes"], generator)
+        target_scores, iou_pred = net(
+            batch["train_images"], batch["test_images"], batch["train_boxes"], test["proposals"]
+        )
+        return {**test, "target_scores": list(target_scores), "iou_pred": iou_pred}
+
+    def loss(self, net: nn.Module, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """IoU-Net MSE (weight 1) + LBHinge of the final (100), initial (100) and intermediate (400, mean) iterates."""
+        out = self.forward(net, batch)
+        scores = out["target_scores"]
+        clf = [lbhinge_loss(s, out["label"], self.hinge_threshold) for s in scores]
+        loss_clf, loss_clf_init = clf[-1], clf[0]
+        loss_clf_iter = torch.stack(clf[1:-1]).mean() if len(clf) > 2 else loss_clf.new_zeros(())
+        iou_pred = out["iou_pred"]
+        loss_iou = F.mse_loss(iou_pred, out["iou_target"])
+        total = (
+            self.iou_weight * loss_iou
+            + self.clf_weight * loss_clf
+            + self.clf_init_weight * loss_clf_init
+            + self.clf_iter_weight * loss_clf_iter
+        )
+        best = iou_pred.detach().argmax(dim=-1, keepdim=True)
+        return {
+            "total": total,
+            "loss_iou": loss_iou.detach(),
+            "loss_clf": loss_clf.detach(),
+            "loss_clf_init": loss_clf_init.detach(),
+            "loss_clf_iter": loss_clf_iter.detach(),
+            "mean_iou": out["proposal_iou"].gather(-1, best).mean(),
+        }
+
+
+def _dimp_config(net: nn.Module) -> Any:
+    """The DiMP configuration of ``net`` or of the network inside a wrapper (FusedModel, DDP), if it has one."""
+    for candidate in (net, *(getattr(net, name, None) for name in ("net", "module", "model"))):
+        config = getattr(candidate, "config", None) if isinstance(candidate, nn.Module) else None
+        if config is not None and all(hasattr(config, k) for k in ("feature_sz", "stride", "filter_size")):
+            return config
+    return None
