@@ -80,7 +80,9 @@ class AdapterConfig:
                 f"got {self.side_dims!r}"
             )
         if self.d_model % self.nhead:
-            raise FusionAdapterError(f"d_model={self.d_model} is not divisible by nhead={self.nhead}; pick nhead dividing d_model")
+            raise FusionAdapterError(
+                f"d_model={self.d_model} is not divisible by nhead={self.nhead}; pick nhead dividing d_model"
+            )
         if self.fusion not in FUSIONS:
             raise FusionAdapterError(f"unknown fusion {self.fusion!r}; choose one of {FUSIONS}")
         if self.projection not in PROJECTIONS:
@@ -244,7 +246,9 @@ class FeatureFusionAdapter(nn.Module):
             valid = {f.name for f in fields(AdapterConfig)} - {"main_dim", "side_dims", "version"}
             unknown = sorted(set(options) - valid)
             if unknown:
-                raise TypeError(f"unknown adapter option(s) {unknown}; the options are AdapterConfig's: {sorted(valid)}")
+                raise TypeError(
+                    f"unknown adapter option(s) {unknown}; the options are AdapterConfig's: {sorted(valid)}"
+                )
             extra = {} if side_dims is None else {"side_dims": tuple(side_dims)}
             config = AdapterConfig(main_dim=main_dim, **extra, **options)
         elif main_dim is not None or side_dims is not None or options:
@@ -383,7 +387,9 @@ class FeatureFusionAdapter(nn.Module):
             )
         for k, (side, channels) in enumerate(zip(sides, cfg.side_dims)):
             if not isinstance(side, torch.Tensor) or side.dim() != 4 or min(side.shape[-2:], default=0) <= 0:
-                raise FusionAdapterError(f"side stream {k} must be a non-empty (B,C,h,w) map to resample, got {_describe(side)}")
+                raise FusionAdapterError(
+                    f"side stream {k} must be a non-empty (B,C,h,w) map to resample, got {_describe(side)}"
+                )
             if side.shape[0] != main.shape[0]:
                 raise FusionAdapterError(
                     f"side stream {k} has batch {side.shape[0]} but the main features have batch {main.shape[0]}: "

@@ -144,13 +144,17 @@ def load_adapter(
     config_path, weights_path = directory / CONFIG_FILE, directory / WEIGHTS_FILE
     for path in (config_path, weights_path):
         if not path.is_file():
-            raise MissingFileError(f"{path} does not exist; an adapter directory holds {CONFIG_FILE} and {WEIGHTS_FILE}")
+            raise MissingFileError(
+                f"{path} does not exist; an adapter directory holds {CONFIG_FILE} and {WEIGHTS_FILE}"
+            )
     try:
         description = json.loads(config_path.read_text())
     except json.JSONDecodeError as exc:
         raise FusionAdapterError(f"{config_path} is not valid JSON ({exc}); the checkpoint is damaged") from None
     if description.get("format") != FORMAT_NAME:
-        raise FusionAdapterError(f"{config_path} is not a fusion-adapter description (format={description.get('format')!r})")
+        raise FusionAdapterError(
+            f"{config_path} is not a fusion-adapter description (format={description.get('format')!r})"
+        )
     version = int(description.get("format_version", 0))
     if version > FORMAT_VERSION:
         raise FusionAdapterError(
@@ -215,16 +219,22 @@ def load_fused(
     adapter, info = load_adapter(directory)
     if net is None:
         if info.tracker is None:
-            raise FusionAdapterError(f"{directory} records no tracker binding; pass net= (and attach with its HookSpec)")
+            raise FusionAdapterError(
+                f"{directory} records no tracker binding; pass net= (and attach with its HookSpec)"
+            )
         net = TRACKERS.create(info.tracker, **network_kwargs)
     if side is None:
         if not info.sides:
-            raise FusionAdapterError(f"{directory} records no side branch; pass side= (the module the adapter was trained with)")
+            raise FusionAdapterError(
+                f"{directory} records no side branch; pass side= (the module the adapter was trained with)"
+            )
         side = [_rebuild_side(record, directory) for record in info.sides]
     if info.tracker is not None:
         return attach(net, adapter, side, tracker=info.tracker)
     if info.hook_spec is None:
-        raise FusionAdapterError(f"{directory} records neither a tracker nor a hook spec; attach it yourself with fa.attach")
+        raise FusionAdapterError(
+            f"{directory} records neither a tracker nor a hook spec; attach it yourself with fa.attach"
+        )
     return attach(net, adapter, side, spec=info.hook_spec)
 
 

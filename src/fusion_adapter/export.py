@@ -256,7 +256,9 @@ def export_fused_path_onnx(
     path = Path(path)
     count = path_module.num_side_inputs
     if count and (side_shapes is None or len(side_shapes) != count):
-        raise FusionAdapterError(f"this fused path takes {count} side map(s): pass side_shapes=[(C, h, w), ...] for them")
+        raise FusionAdapterError(
+            f"this fused path takes {count} side map(s): pass side_shapes=[(C, h, w), ...] for them"
+        )
     shapes = [(batch, 3, *image_size)] + [(batch, *shape) for shape in (side_shapes or [])]
     names = [IMAGES_INPUT, *side_input_names(count)]
     inputs = _example_inputs(path_module, shapes)

@@ -60,7 +60,9 @@ class Augmentation:
                 raise FusionAdapterError(f"augmentation {name} must be in [0, 1), got {getattr(self, name)}")
         low, high = (float(v) for v in self.blur_sigma)
         if not 0.0 < low <= high:
-            raise FusionAdapterError(f"augmentation blur_sigma must be (low, high) with 0 < low <= high, got {self.blur_sigma}")
+            raise FusionAdapterError(
+                f"augmentation blur_sigma must be (low, high) with 0 < low <= high, got {self.blur_sigma}"
+            )
         object.__setattr__(self, "blur_sigma", (low, high))
 
 

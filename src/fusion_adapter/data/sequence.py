@@ -142,10 +142,14 @@ class TrackingSequence:
         self.gt_boxes = np.asarray(self.gt_boxes, dtype=np.float64).reshape(-1, 4)
         self.absent = np.asarray(self.absent, dtype=bool).reshape(-1)
         if len(self.absent) != len(self.gt_boxes):
-            raise FusionAdapterError(f"sequence {self.name}: {len(self.absent)} absent flags for {len(self.gt_boxes)} boxes")
+            raise FusionAdapterError(
+                f"sequence {self.name}: {len(self.absent)} absent flags for {len(self.gt_boxes)} boxes"
+            )
         unknown = set(self.attributes) - set(ATTRIBUTES)
         if unknown:
-            raise FusionAdapterError(f"sequence {self.name}: unknown attributes {sorted(unknown)}; use {', '.join(ATTRIBUTES)}")
+            raise FusionAdapterError(
+                f"sequence {self.name}: unknown attributes {sorted(unknown)}; use {', '.join(ATTRIBUTES)}"
+            )
         self.attributes = frozenset(self.attributes)
 
     def __len__(self) -> int:

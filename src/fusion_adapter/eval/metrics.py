@@ -119,7 +119,9 @@ def aggregate_ope(results: Iterable[OPEResult]) -> OPEResult:
         raise FusionAdapterError("aggregate_ope needs at least one per-sequence OPEResult")
     conventions = {r.convention for r in results}
     if len(conventions) != 1:
-        raise FusionAdapterError(f"cannot aggregate results of different conventions {sorted(conventions)}; score them alike")
+        raise FusionAdapterError(
+            f"cannot aggregate results of different conventions {sorted(conventions)}; score them alike"
+        )
     weights = np.array([r.num_sequences for r in results], dtype=np.float64)
 
     def mean(name: str) -> np.ndarray:
@@ -218,7 +220,9 @@ def _pytracking_errors(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray | N
         norm[box_valid & ~visible] = np.inf
     if exclude:
         if not valid.any():
-            raise FusionAdapterError("no valid frame left with exclude_invalid_frames=True; this sequence cannot be scored")
+            raise FusionAdapterError(
+                "no valid frame left with exclude_invalid_frames=True; this sequence cannot be scored"
+            )
         return FrameErrors(iou[valid], center[valid], norm[valid], int(valid.sum()))
     return FrameErrors(iou, center, norm, n)
 

@@ -43,7 +43,9 @@ def qualitative_strip(
     if not sequences or not results:
         raise FusionAdapterError("qualitative_strip needs at least one sequence and one result set")
     if len(results) > len(TRACKER_COLOURS):
-        raise FusionAdapterError(f"qualitative_strip draws at most {len(TRACKER_COLOURS)} result sets, got {len(results)}")
+        raise FusionAdapterError(
+            f"qualitative_strip draws at most {len(TRACKER_COLOURS)} result sets, got {len(results)}"
+        )
     boxes = {name: {s.name: read_results(results_path(folder, s.name)) for s in sequences} for name, folder in results.items()}
     rows = []
     for sequence in sequences:

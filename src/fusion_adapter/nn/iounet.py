@@ -139,7 +139,9 @@ class AtomIoUNet(nn.Module):
         if bb1.dim() != 3:
             raise FusionAdapterError(f"bb1 must be (frames, sequences, 4), got {tuple(bb1.shape)}")
         if proposals2.dim() != 4:
-            raise FusionAdapterError(f"proposals2 must be (frames, sequences, proposals, 4), got {tuple(proposals2.shape)}")
+            raise FusionAdapterError(
+                f"proposals2 must be (frames, sequences, proposals, 4), got {tuple(proposals2.shape)}"
+            )
         num_images, num_sequences = proposals2.shape[:2]
         # Only the first train frame provides the reference.
         feat1 = [f[0] if f.dim() == 5 else f.reshape(-1, num_sequences, *f.shape[-3:])[0] for f in feat1]

@@ -92,7 +92,9 @@ def _check_inputs(features: torch.Tensor, rois: torch.Tensor, pooled_height: int
         raise FusionAdapterError(f"prroi_pool2d: features must be a 4-D tensor (B, C, H, W), got {shape}")
     if not isinstance(rois, torch.Tensor) or rois.dim() != 2 or rois.shape[1] != 5:
         shape = tuple(rois.shape) if isinstance(rois, torch.Tensor) else type(rois).__name__
-        raise FusionAdapterError(f"prroi_pool2d: rois must be a (K, 5) tensor of [batch_index, x1, y1, x2, y2], got {shape}")
+        raise FusionAdapterError(
+            f"prroi_pool2d: rois must be a (K, 5) tensor of [batch_index, x1, y1, x2, y2], got {shape}"
+        )
     if not features.is_floating_point() or not rois.is_floating_point():
         raise FusionAdapterError(
             f"prroi_pool2d: features and rois must be floating point, got {features.dtype} and {rois.dtype}"
@@ -131,7 +133,9 @@ def prroi_pool2d(
     low, high = int(batch_index.min()), int(batch_index.max())
     if low < 0 or high >= batch:
         bad = low if low < 0 else high
-        raise FusionAdapterError(f"prroi_pool2d: rois batch_index {bad} out of range for features with batch size {batch}")
+        raise FusionAdapterError(
+            f"prroi_pool2d: rois batch_index {bad} out of range for features with batch size {batch}"
+        )
 
     wx = _axis_weights(x1, x2, pooled_width, width).to(features.dtype)  # (K, PW, W)
     wy = _axis_weights(y1, y2, pooled_height, height).to(features.dtype)  # (K, PH, H)

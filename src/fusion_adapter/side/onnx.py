@@ -105,7 +105,9 @@ class OnnxSideBranch(SideBranch):
         names = list(available) if outputs is None else list(outputs)
         for name in names:
             if name not in available:
-                raise FusionAdapterError(f"ONNX side branch {path.name}: no output {name!r}; the model has {list(available)}")
+                raise FusionAdapterError(
+                    f"ONNX side branch {path.name}: no output {name!r}; the model has {list(available)}"
+                )
             if len(available[name].shape) not in (3, 4):
                 raise FusionAdapterError(
                     f"ONNX side branch {path.name}: output {name!r} has shape {available[name].shape}; "
@@ -136,7 +138,9 @@ class OnnxSideBranch(SideBranch):
         channel_list = [channels] * count if isinstance(channels, int) or channels is None else list(channels)
         stride_list = [stride] * count if isinstance(stride, int) or stride is None else list(stride)
         if len(channel_list) != count or len(stride_list) != count:
-            raise FusionAdapterError(f"ONNX side branch {self.path.name}: give one channels/stride value per output ({count})")
+            raise FusionAdapterError(
+                f"ONNX side branch {self.path.name}: give one channels/stride value per output ({count})"
+            )
         for index, output in enumerate(outputs):
             shape = list(output.shape)
             if channel_list[index] is None:

@@ -187,7 +187,9 @@ class SideTrainConfig:
         if self.branch not in CONFIGS:
             raise FusionAdapterError(f"train-side trains one of {sorted(CONFIGS)}, got {self.branch!r}")
         if self.size % 16 or self.size < 32:
-            raise FusionAdapterError(f"size must be a multiple of 16 (the branch's stride), at least 32; got {self.size}")
+            raise FusionAdapterError(
+                f"size must be a multiple of 16 (the branch's stride), at least 32; got {self.size}"
+            )
         if self.epochs < 1 or self.batch_size < 1:
             raise FusionAdapterError("epochs and batch_size must be positive")
 

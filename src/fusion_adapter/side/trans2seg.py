@@ -384,7 +384,9 @@ def load_trans2seg_weights(
             " The checkpoint is probably a different Trans2Seg size: use 'trans2seg' for medium, or pass the "
             "matching config." if report.mismatched else ""
         )
-        raise FusionAdapterError(f"cannot load the Trans2Seg checkpoint: {report}.{hint} Pass strict=False to load the rest.")
+        raise FusionAdapterError(
+            f"cannot load the Trans2Seg checkpoint: {report}.{hint} Pass strict=False to load the rest."
+        )
     if adopt_pos and mapped[pos_key].shape != own[pos_key].shape:
         branch.vit.pos_embed = nn.Parameter(mapped[pos_key].clone(), requires_grad=branch.vit.pos_embed.requires_grad)
     branch.load_state_dict({k: v for k, v in mapped.items() if k not in report.mismatched}, strict=False)

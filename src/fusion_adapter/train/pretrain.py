@@ -187,7 +187,9 @@ class PretrainJob(Job):
     def __init__(self, datasets: Sequence[Dataset], config: PretrainConfig) -> None:
         names = [d.name for d in datasets]
         if len(set(names)) != len(names):
-            raise PretrainError(f"datasets must have distinct names, got {names}; rename them (Dataset.filter(name=...))")
+            raise PretrainError(
+                f"datasets must have distinct names, got {names}; rename them (Dataset.filter(name=...))"
+            )
         self.config = config
         self.name = f"pretrain {config.tracker}"
         self.binding = resolve_binding(config.tracker)
@@ -208,7 +210,9 @@ class PretrainJob(Job):
         try:
             self.net: nn.Module = self.binding.build_network(**config.network_options)
         except TypeError as exc:
-            raise PretrainError(f"network_options {config.network_options} do not fit {config.tracker}: {exc}") from None
+            raise PretrainError(
+                f"network_options {config.network_options} do not fit {config.tracker}: {exc}"
+            ) from None
         parameters = list(self.net.parameters())
         self._optimization = Optimization(
             "adamw", torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay), parameters

@@ -38,7 +38,9 @@ def sequence_names(preset: SynthPreset, classes: Sequence[str] | None = None) ->
     if classes is not None:
         unknown = [c for c in classes if c not in wanted]
         if unknown:
-            raise FusionAdapterError(f"classes {unknown} are not in preset {preset.name!r}; its classes: {', '.join(wanted)}")
+            raise FusionAdapterError(
+                f"classes {unknown} are not in preset {preset.name!r}; its classes: {', '.join(wanted)}"
+            )
         wanted = [c for c in wanted if c in set(classes)]
     out = []
     for name in wanted:

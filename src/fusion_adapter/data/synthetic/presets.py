@@ -38,7 +38,9 @@ class SynthPreset:
         if not self.stream:
             object.__setattr__(self, "stream", self.name)
         if self.width < 32 or self.height < 32:
-            raise FusionAdapterError(f"preset {self.name!r}: frames must be at least 32x32, got {self.width}x{self.height}")
+            raise FusionAdapterError(
+                f"preset {self.name!r}: frames must be at least 32x32, got {self.width}x{self.height}"
+            )
         if not 1 <= self.min_frames <= self.max_frames:
             raise FusionAdapterError(f"preset {self.name!r}: need 1 <= min_frames <= max_frames, got "
                              f"{self.min_frames}..{self.max_frames}")

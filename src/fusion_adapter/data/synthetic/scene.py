@@ -543,7 +543,9 @@ def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Gen
     else:
         aim = set(aim)
         if aim - set(ATTRIBUTES):
-            raise FusionAdapterError(f"unknown attributes {sorted(aim - set(ATTRIBUTES))}; known: {', '.join(ATTRIBUTES)}")
+            raise FusionAdapterError(
+                f"unknown attributes {sorted(aim - set(ATTRIBUTES))}; known: {', '.join(ATTRIBUTES)}"
+            )
         plan = {k: k in aim for k in ATTRIBUTES}
     if plan["FOC"]:
         plan["POC"] = False
