@@ -30,6 +30,8 @@ def run(args: argparse.Namespace) -> int:
         network_kwargs["checkpoint"] = args.checkpoint
     if args.pretrained:
         network_kwargs["pretrained"] = True
+    if args.tracker is not None:
+        fa.trackers.get(args.tracker)  # an unknown name fails before any data is read
     dataset = load_dataset_from_args(args)
     if args.adapter is not None:
         fused = fa.load_fused(args.adapter, **network_kwargs)

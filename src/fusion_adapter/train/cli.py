@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 
@@ -39,12 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch.distributed as dist
 
-    from ..data.dataset import DatasetError
-    from ..data.sampling import SamplingError
-    from ..data.sequence import FrameReadError
     from . import distributed as ddp
-    from .recipe import RecipeError, check_data_roots, load_recipe
-    from .trainer import NonFiniteLossError, TwoStepTrainer, build_fused
+    from .recipe import check_data_roots, load_recipe
+    from .trainer import TwoStepTrainer, build_fused
 
     joined = False
     try:
@@ -62,17 +58,6 @@ def run(args: argparse.Namespace) -> int:
         fused = build_fused(recipe, device)
         trainer = TwoStepTrainer(fused, recipe, out_dir=out, progress=not args.quiet)
         result = trainer.fit(resume=args.resume)
-    except (
-        RecipeError,
-        SamplingError,
-        DatasetError,
-        FrameReadError,
-        FileNotFoundError,
-        FileExistsError,
-        NonFiniteLossError,
-    ) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
     finally:
         if joined and dist.is_initialized():
             dist.destroy_process_group()
