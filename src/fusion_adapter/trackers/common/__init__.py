@@ -1,5 +1,10 @@
-"""Building blocks shared by the online trackers of several families (DiMP, ATOM).
+"""Building blocks shared by the online trackers of several families (ToMP, DiMP, ATOM).
 
+``frames``: frame conversion (HxWx3 uint8 RGB; grayscale / RGBA converted) and box checks.
+``patches``: search-region sampling with pytracking's 'replicate' / 'inside_major' border modes (kornia).
+``localization``: score-map localisation with the not-found / distractor / hard-negative flags.
+``memory``: a bounded sample memory with learning-rate weights (DiMP, ATOM).
+``iou_refine``: IoU-Net box refinement by gradient ascent on the predicted IoU (DiMP, ATOM).
 ``optimization``: Gauss-Newton / conjugate-gradient least squares over lists of tensors (ATOM's online classifier).
 ``augmentation``: the augmented first-frame samples and the feature-dropout copies (DiMP and ATOM).
 """
@@ -15,20 +20,57 @@ from .augmentation import (
     expanded_patch_size,
     feature_dropout,
 )
+from .frames import check_box, check_frame_size, frame_to_tensor
+from .iou_refine import (
+    BoxRefinementParams,
+    IoUPredictor,
+    RefinedBox,
+    initial_proposals,
+    iounet_modulation,
+    iounet_predictor,
+    optimize_boxes,
+    refine_box,
+    select_box,
+)
+from .localization import FLAGS, Localization, LocalizationParams, localize, peak
+from .memory import SampleMemory
 from .optimization import ConjugateGradient, GaussNewtonCG, Preconditioner, ResidualFn, axpy, inner
+from .patches import BORDER_MODES, Patch, place_patch, sample_patch
 
 __all__ = [
     "ATOM_AUGMENTATION",
+    "BORDER_MODES",
     "DIMP_AUGMENTATION",
+    "FLAGS",
     "AugmentationParams",
+    "BoxRefinementParams",
     "ConjugateGradient",
     "GaussNewtonCG",
+    "IoUPredictor",
+    "Localization",
+    "LocalizationParams",
+    "Patch",
     "Preconditioner",
+    "RefinedBox",
     "ResidualFn",
+    "SampleMemory",
     "SampleTransform",
     "augment_initial_patch",
     "axpy",
+    "check_box",
+    "check_frame_size",
     "expanded_patch_size",
     "feature_dropout",
+    "frame_to_tensor",
+    "initial_proposals",
     "inner",
+    "iounet_modulation",
+    "iounet_predictor",
+    "localize",
+    "optimize_boxes",
+    "peak",
+    "place_patch",
+    "refine_box",
+    "sample_patch",
+    "select_box",
 ]

@@ -28,12 +28,13 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
-from kornia.geometry.transform import crop_and_resize
 from torch import nn
 
 from ...binding import IMAGENET, label_sigma
 from ...errors import FusionAdapterError, StateError
+from ..common.frames import check_box, check_frame_size, frame_to_tensor
+from ..common.localization import LocalizationParams, localize
+from ..common.patches import sample_patch
 from .training import SEARCH_AREA_FACTOR, gaussian_labels, ltrb_targets
 
 
@@ -94,71 +95,27 @@ class ToMPTracker:
         self.feature_sz = config.feature_sz
         self.crop_size = config.crop_size
         first = next(iter(net.parameters()), None)
-        self.device = torch.device(self.params.device) if self.params.device else (first.device if first is not None else torch.device("cpu"))
+        default = first.device if first is not None else torch.device("cpu")
+        self.device = torch.device(self.params.device) if self.params.device else default
         self.sigma = label_sigma(self.params.output_sigma_factor, self.params.search_area_scale, self.feature_sz)
         self.frame_num = 0
 
     # ------------------------------------------------------------------ input checks
     def _to_tensor(self, image: np.ndarray) -> torch.Tensor:
-        if not isinstance(image, np.ndarray):
-            raise TypeError(f"frames must be numpy arrays (HxWx3 uint8 RGB), got {type(image).__name__}")
-        if image.dtype != np.uint8:
-            raise TypeError(f"frames must be uint8 (0..255 RGB), got dtype {image.dtype}; convert with (x * 255).astype(np.uint8)")
-        if image.ndim == 2:
-            image = image[:, :, None]
-        if image.ndim != 3 or image.shape[2] not in (1, 3, 4):
-            raise FusionAdapterError(f"frames must be HxWx3 RGB (HxW or HxWx1 grayscale and HxWx4 RGBA are converted), got shape {image.shape}")
-        if image.shape[0] < 1 or image.shape[1] < 1:
-            raise FusionAdapterError(f"empty frame of shape {image.shape}")
-        if image.shape[2] == 1:
-            image = np.repeat(image, 3, axis=2)
-        elif image.shape[2] == 4:
-            image = image[:, :, :3]
-        tensor = torch.from_numpy(np.ascontiguousarray(image)).to(self.device)
-        return tensor.permute(2, 0, 1).unsqueeze(0).float()
+        """A checked frame as a float tensor (1, 3, H, W), values 0..255, on the tracker's device."""
+        return frame_to_tensor(image, self.device)
 
     def _check_box(self, box: Sequence[float], width: int, height: int) -> torch.Tensor:
-        try:
-            values = [float(v) for v in box]
-        except (TypeError, ValueError) as exc:
-            raise FusionAdapterError(f"box must be four numbers x, y, w, h; got {box!r}") from exc
-        if len(values) != 4:
-            raise FusionAdapterError(f"box must be four numbers x, y, w, h; got {len(values)} values")
-        x, y, w, h = values
-        if not all(math.isfinite(v) for v in values):
-            raise FusionAdapterError(f"box contains NaN or infinity: {values}")
-        if w <= 0 or h <= 0:
-            raise FusionAdapterError(f"box width and height must be positive, got w={w}, h={h}")
-        if x >= width or y >= height or x + w <= 0 or y + h <= 0:
-            raise FusionAdapterError(f"box {values} lies outside the {width}x{height} image")
-        return torch.tensor(values, dtype=torch.float64)
+        """The checked box x, y, w, h as float64 (see trackers.common.frames.check_box)."""
+        return check_box(box, width, height)
 
     # ------------------------------------------------------------------ geometry
     def _crop(self, image: torch.Tensor, center: torch.Tensor, side: float) -> tuple[torch.Tensor, torch.Tensor, float]:
         """Square crop (1, 3, S, S) of ``side`` image pixels around ``center`` (x, y); returns it, its
         top-left corner (x, y) in image coordinates and its side after the border handling."""
-        height, width = image.shape[-2:]
-        im_sz = torch.tensor([width, height], dtype=torch.float64)
-        if self.params.border_mode == "inside_major":
-            shrink = min(side / width, side / height)
-            side = side / min(max(shrink, 1.0), self.params.patch_max_scale_change)
-        tl = center - side / 2
-        br = center + side / 2
-        if self.params.border_mode == "inside_major":
-            shift = (-tl).clamp(min=0) - (br - im_sz).clamp(min=0)
-            tl, br = tl + shift, br + shift
-            outside = ((-tl).clamp(min=0) + (br - im_sz).clamp(min=0)) / 2
-            tl = torch.where(outside > 0, -outside, tl)
-        step = side / self.crop_size
-        factor = int(step) if step >= 2 else 1
-        source = F.avg_pool2d(image, factor, ceil_mode=True) if factor > 1 else image
-        lo = (tl + 0.5 * step) / factor - 0.5  # centres of the first and last output pixels, in source pixels
-        hi = (tl + (self.crop_size - 0.5) * step) / factor - 0.5
-        corners = torch.tensor(
-            [[[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]]], dtype=torch.float32, device=image.device
-        )
-        patch = crop_and_resize(source, corners, (self.crop_size, self.crop_size), padding_mode="border")
-        return patch, tl, side
+        patch = sample_patch(image, center, side, self.crop_size, self.params.border_mode,
+                             self.params.patch_max_scale_change)
+        return patch.image, patch.tl, patch.size[0]
 
     def _sample_center(self) -> torch.Tensor:
         """Crop centre: the target centre, moved half a cell for even grids so the target sits on a cell centre."""
@@ -231,11 +188,7 @@ class ToMPTracker:
         if self.frame_num == 0:
             raise StateError("call initialize(image, box) before track(image)")
         tensor = self._to_tensor(image)
-        if tuple(tensor.shape[-2:]) != self.image_hw:
-            raise FusionAdapterError(
-                f"frame size {tensor.shape[-1]}x{tensor.shape[-2]} differs from the first frame's "
-                f"{self.image_hw[1]}x{self.image_hw[0]}; re-initialize the tracker for a new sequence"
-            )
+        check_frame_size(tensor, self.image_hw)
         self.frame_num += 1
         patch, tl, side = self._crop(tensor, self._sample_center(), self.target_scale * self.crop_size)
         self.search_area_box = [float(tl[0]), float(tl[1]), side, side]
@@ -289,34 +242,16 @@ class ToMPTracker:
     def _localize(self, scores: torch.Tensor, tl: torch.Tensor, scale: float) -> tuple[str, tuple[int, int]]:
         """Classify the frame as normal / hard_negative / uncertain / not_found and pick the peak cell (row, col)."""
         p = self.params
-        size = scores.shape[-1]
-        max1 = float(scores.max())
-        idx1 = divmod(int(scores.argmax()), size)
-        if max1 < p.target_not_found_threshold:
-            return "not_found", idx1
-        neigh = p.target_neighborhood_scale * (self.target_sz / scale) / self.stride  # (w, h) in cells
-        top = max(round(idx1[0] - float(neigh[1]) / 2), 0)
-        bottom = min(round(idx1[0] + float(neigh[1]) / 2 + 1), size)
-        left = max(round(idx1[1] - float(neigh[0]) / 2), 0)
-        right = min(round(idx1[1] + float(neigh[0]) / 2 + 1), size)
-        masked = scores.clone()
-        masked[top:bottom, left:right] = 0
-        max2 = float(masked.max())
-        idx2 = divmod(int(masked.argmax()), size)
         previous = (self.center - tl) / scale / self.stride - 0.5  # previous target centre in cell indices (x, y)
-        previous = torch.tensor([float(previous[1]), float(previous[0])])
-        if max2 > p.distractor_threshold * max1:
-            d1 = float(torch.linalg.vector_norm(torch.tensor(idx1, dtype=torch.float32) - previous))
-            d2 = float(torch.linalg.vector_norm(torch.tensor(idx2, dtype=torch.float32) - previous))
-            threshold = p.displacement_scale * size / 2
-            if d2 > threshold and d1 < threshold:
-                return "hard_negative", idx1
-            if d2 < threshold and d1 > threshold:
-                return "hard_negative", idx2
-            return "uncertain", idx1
-        if max2 > p.hard_negative_threshold * max1 and max2 > p.target_not_found_threshold:
-            return "hard_negative", idx1
-        return "normal", idx1
+        result = localize(
+            scores,
+            self.target_sz / scale,
+            (float(previous[1]), float(previous[0])),
+            self.stride,
+            LocalizationParams(p.target_not_found_threshold, p.distractor_threshold, p.hard_negative_threshold,
+                               p.target_neighborhood_scale, p.displacement_scale),
+        )
+        return result.flag, result.peak
 
 
 def create_tomp_tracker(net: nn.Module, **params: Any) -> ToMPTracker:
