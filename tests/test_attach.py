@@ -435,3 +435,30 @@ def test_an_adapter_must_write_features_of_the_norm_the_head_reads(tiny_parts):
         fa.attach(net, tiny_adapter(), side, tracker=binding)  # default scale sqrt(1/8)
     fa.attach(net, tiny_adapter(out_norm_scale=0.125), side, tracker=binding).detach()
     fa.attach(net, tiny_adapter(out_norm="none"), side, tracker=binding).detach()  # no norm: nothing to match
+
+
+class DictHead(nn.Module):
+    """A head feature module that returns a one-entry dict, as some trackers' feature blocks do."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(16, 8, 1)
+
+    def forward(self, x: torch.Tensor) -> dict:
+        return {"features": self.conv(x)}
+
+
+def test_a_one_entry_dict_output_needs_no_key_in_the_hooks_and_the_export_path_alike(images):
+    from fusion_adapter.export import FusedFeaturePath
+
+    torch.manual_seed(0)
+    net = TinyTracker()
+    net.head.feature_extractor = DictHead()
+    net.head.forward = lambda feat: net.head.feature_extractor(feat)["features"]
+    adapter = tiny_adapter().eval()
+    fused = fa.attach(net, adapter, TinySide(), spec=TINY_SPEC).eval()
+    with torch.no_grad():
+        hooked = net.head.feature_extractor(net.feature_extractor(images)["layer3"])["features"]
+        direct = FusedFeaturePath.from_fused(fused, backbone_key="layer3")(images)
+    torch.testing.assert_close(direct, hooked)
+    fused.detach()

@@ -28,7 +28,7 @@ def opaque_data(synthetic_tiny: Path) -> fa.data.Dataset:
 
 
 def _config(**overrides: object) -> PretrainConfig:
-    base = dict(epochs=2, samples_per_epoch=8, batch_size=4, warmup_steps=1, seed=3, threads=1)
+    base = dict(tracker="tomp_tiny", epochs=2, samples_per_epoch=8, batch_size=4, warmup_steps=1, seed=3, threads=1)
     return PretrainConfig(**{**base, **overrides})
 
 
@@ -62,7 +62,7 @@ def test_weights_load_into_the_binding(opaque_data: fa.data.Dataset, tmp_path: P
 
 
 def test_learning_rate_schedule() -> None:
-    config = PretrainConfig(epochs=2, samples_per_epoch=100, batch_size=10, warmup_steps=5, lr=1e-3)
+    config = PretrainConfig("tomp_tiny", epochs=2, samples_per_epoch=100, batch_size=10, warmup_steps=5, lr=1e-3)
     rates = [learning_rate(s, config) for s in range(config.total_steps)]
     assert rates[4] == pytest.approx(1e-3) and rates[0] == pytest.approx(2e-4)
     assert rates[-1] < rates[10] < rates[5] and rates[-1] >= 1e-3 * config.final_lr_fraction
@@ -91,6 +91,8 @@ def test_command_trains_and_resumes(
     parser = argparse.ArgumentParser()
     pretrain_cli.add_arguments(parser)
     argv = [
+        "--tracker",
+        "tomp_tiny",
         "--data",
         str(opaque_data.root),
         "--out",

@@ -25,7 +25,7 @@ from torch import nn
 from .adapter import FeatureFusionAdapter
 from .errors import FusionAdapterError
 from .registry import TrackerBinding, resolve_binding
-from .side.base import run_sides, side_dims
+from .side.base import declared_side_dims, run_sides
 from .spec import HookSpec, resolve_submodule, select_entry, select_output
 
 MAIN_INPUT = "main"
@@ -96,9 +96,10 @@ class FusedFeaturePath(nn.Module):
         self.backbone_key = backbone_key
         self.adapter = adapter
         branches = [] if sides is None else ([sides] if isinstance(sides, nn.Module) else list(sides))
-        if branches and side_dims(branches) != adapter.config.side_dims:
+        declared = declared_side_dims(branches) if branches else None
+        if declared is not None and declared != adapter.config.side_dims:
             raise FusionAdapterError(
-                f"the side branches give channels {side_dims(branches)} but the adapter expects "
+                f"the side branches give channels {declared} but the adapter expects "
                 f"{adapter.config.side_dims}; pass the branches the adapter was trained with"
             )
         self.sides = nn.ModuleList(branches)

@@ -34,8 +34,8 @@ from .sampling import EpochBatchIndices, TripletSampler, sample_rng
 
 @dataclass(frozen=True)
 class Augmentation:
-    """Photometric and geometric augmentation (defaults as pytracking trains ToMP: grayscale 5%,
-    brightness 0.2, horizontal flip 50%; no saturation jitter, no blur).
+    """Photometric and geometric augmentation of training crops (defaults: pytracking's training
+    transforms, grayscale 5%, brightness 0.2, horizontal flip 50%; no saturation jitter, no blur).
 
     ``flip`` is the probability of mirroring all frames of a sample, ``grayscale`` of turning all of
     them gray, ``brightness`` and ``saturation`` the half-widths of per-frame multiplicative jitters

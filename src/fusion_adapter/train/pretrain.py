@@ -60,9 +60,12 @@ class PretrainError(FusionAdapterError):
 
 @dataclass
 class PretrainConfig:
-    """Settings of one pretraining run; everything that decides its result is here and in the data."""
+    """Settings of one pretraining run; everything that decides its result is here and in the data.
 
-    tracker: str = "tomp_tiny"
+    ``tracker`` names the registered binding whose network trains (it needs an objective).
+    """
+
+    tracker: str
     epochs: int = 10
     samples_per_epoch: int = 3200
     batch_size: int = 16
@@ -277,7 +280,7 @@ class PretrainJob(Job):
 def pretrain(
     datasets: Sequence[Dataset],
     out_dir: str | os.PathLike[str],
-    config: PretrainConfig | None = None,
+    config: PretrainConfig,
     *,
     resume: bool = True,
     progress: bool = True,
@@ -291,7 +294,6 @@ def pretrain(
     """
     from .. import __version__
 
-    config = config or PretrainConfig()
     out = Path(out_dir)
     weights_path, sidecar_path = out / f"{config.tracker}.safetensors", out / f"{config.tracker}.json"
     previous_threads = torch.get_num_threads()

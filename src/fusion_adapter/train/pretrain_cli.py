@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The command's options; defaults are those of :class:`PretrainConfig`."""
     from .pretrain import PretrainConfig
 
-    d = PretrainConfig()
+    d = PretrainConfig(tracker="")
     parser.add_argument(
         "--data",
         type=Path,
@@ -58,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--render-seed", type=int, default=0, help="seed of the rendered training set (default 0)")
     parser.add_argument("--out", type=Path, required=True, help="run folder: checkpoints, final weights and sidecar")
     parser.add_argument(
-        "--tracker", default=d.tracker, help=f"tracker binding whose network trains (default {d.tracker})"
+        "--tracker", required=True, help="tracker binding whose network trains, e.g. tomp_tiny (fusion-adapter list)"
     )
     parser.add_argument("--epochs", type=int, default=d.epochs)
     parser.add_argument("--samples-per-epoch", type=int, default=d.samples_per_epoch)
