@@ -462,3 +462,20 @@ def test_a_one_entry_dict_output_needs_no_key_in_the_hooks_and_the_export_path_a
         direct = FusedFeaturePath.from_fused(fused, backbone_key="layer3")(images)
     torch.testing.assert_close(direct, hooked)
     fused.detach()
+
+
+def test_adapters_for_raw_features_end_without_the_l2_norm(tiny_parts):
+    net, _, side = tiny_parts
+    raw = fa.TrackerBinding(
+        hook_spec=TINY_SPEC, feature_dim=8, feature_stride=8, build_network=TinyTracker, feature_norm="none"
+    )
+    assert raw.adapter_defaults() == {"main_dim": 8, "out_norm": "none"} and raw.output_norm_scale is None
+    with pytest.raises(ValueError, match="raw features.*out_norm='none'"):
+        fa.attach(net, tiny_adapter(), side, tracker=raw)
+    side.feature_info = [{"num_chs": 6, "reduction": 4}]
+    adapter = fa.FeatureFusionAdapter.for_tracker(raw, side, d_model=16, num_layers=1, nhead=2, dim_feedforward=32)
+    assert adapter.config.out_norm == "none" and adapter.config.side_dims == (6,)
+    fa.attach(net, adapter, side, tracker=raw).detach()
+    with pytest.raises(ValueError, match="feature_norm must be one of"):
+        fa.TrackerBinding(hook_spec=TINY_SPEC, feature_dim=8, feature_stride=8, build_network=TinyTracker,
+                          feature_norm="instance")

@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .binding import TrackerBinding
 from .errors import FusionAdapterError
 from .nn.normalization import InstanceL2Norm
 
@@ -284,6 +285,15 @@ class FeatureFusionAdapter(nn.Module):
         else:
             self.out_norm = nn.Identity()
         self.reset_parameters()
+
+    @classmethod
+    def for_tracker(cls, tracker: str | TrackerBinding, side: nn.Module | Sequence[nn.Module], **options: Any):
+        """An adapter sized for a tracker binding and side branches: ``main_dim`` and the output norm from the
+        binding (``adapter_defaults``), ``side_dims`` from the branches' ``feature_info``; ``options`` override."""
+        from .registry import resolve_binding
+        from .side.base import side_dims
+
+        return cls(side_dims=side_dims(side), **{**resolve_binding(tracker).adapter_defaults(), **options})
 
     @classmethod
     def from_config(cls, config: AdapterConfig) -> FeatureFusionAdapter:

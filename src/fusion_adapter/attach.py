@@ -434,6 +434,12 @@ def attach(
             )
         wanted = binding.output_norm_scale
         scale = config.out_norm_scale if config.out_norm_scale is not None else (1.0 / config.main_dim) ** 0.5
+        if config.out_norm == "l2" and wanted is None:
+            raise FusionAdapterError(
+                f"the adapter ends in an InstanceL2Norm but {tracker_name or 'the binding'} fuses raw features "
+                "(feature_norm='none') whose norm varies per image; build the adapter with out_norm='none' "
+                "(FeatureFusionAdapter.for_tracker does)"
+            )
         if config.out_norm == "l2" and abs(scale - wanted) > 1e-6 * wanted:
             raise FusionAdapterError(
                 f"the adapter normalises its output to scale {scale:.6g} but {tracker_name or 'the binding'}'s "

@@ -30,6 +30,8 @@ from .spec import HookSpec
 IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
 IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
 BATCH_KEYS = ("train_images", "test_images", "train_boxes", "test_boxes")
+#: How the fused features are normalised: "l2" (InstanceL2Norm at feature_norm_scale) or "none" (raw features).
+FEATURE_NORMS = ("l2", "none")
 
 
 @dataclass(frozen=True)
@@ -144,9 +146,11 @@ class TrackerBinding:
     ``build_network(checkpoint=None, **kwargs)`` returns the network (an nn.Module);
     ``tracker_factory(net, **params)`` an online tracker with ``initialize(image, box)`` /
     ``track(image) -> (box, score)``. ``objective`` (an :class:`Objective`) needs ``crop``.
-    ``feature_norm_scale`` is the InstanceL2Norm scale the fused features carry (pytracking:
-    ``sqrt(1 / (C * k * k))`` for a k x k filter; None means ``sqrt(1 / C)``): an adapter must write
-    features of that norm for the frozen head to read them. Only the hook spec, the feature size and
+    ``feature_norm`` says how the fused features are normalised, so that an adapter writes features
+    the frozen head can read: ``"l2"`` (ToMP's and DiMP's head features end in InstanceL2Norm at
+    ``feature_norm_scale``, pytracking's ``sqrt(1 / (C * k * k))`` for a k x k filter; None means
+    ``sqrt(1 / C)``) or ``"none"`` (raw backbone features, ATOM's layer3, whose norm varies per image).
+    :meth:`adapter_defaults` turns this into adapter options. Only the hook spec, the feature size and
     the builder are required, so that any module can be registered.
     """
 
@@ -158,6 +162,7 @@ class TrackerBinding:
     objective: Objective | None = None
     crop: CropSettings | None = None
     normalization: ImageNormalization = IMAGENET
+    feature_norm: str = "l2"
     feature_norm_scale: float | None = None
     description: str = ""
 
@@ -172,6 +177,10 @@ class TrackerBinding:
             raise TypeError("TrackerBinding.build_network must be callable (it returns the network module)")
         if self.tracker_factory is not None and not callable(self.tracker_factory):
             raise TypeError("TrackerBinding.tracker_factory must be callable (net, **params) -> online tracker")
+        if self.feature_norm not in FEATURE_NORMS:
+            raise FusionAdapterError(f"TrackerBinding.feature_norm must be one of {FEATURE_NORMS}, got {self.feature_norm!r}")
+        if self.feature_norm == "none" and self.feature_norm_scale is not None:
+            raise FusionAdapterError("TrackerBinding.feature_norm_scale applies to feature_norm='l2' only")
         if self.feature_norm_scale is not None and not self.feature_norm_scale > 0:
             raise FusionAdapterError(f"TrackerBinding.feature_norm_scale must be > 0, got {self.feature_norm_scale!r}")
         if not isinstance(self.normalization, ImageNormalization):
@@ -188,9 +197,19 @@ class TrackerBinding:
                 )
 
     @property
-    def output_norm_scale(self) -> float:
-        """The InstanceL2Norm scale an adapter's output must have to stand in for the hooked features."""
+    def output_norm_scale(self) -> float | None:
+        """The InstanceL2Norm scale an adapter's output must have to stand in for the hooked features
+        (None for raw features)."""
+        if self.feature_norm == "none":
+            return None
         return self.feature_norm_scale if self.feature_norm_scale is not None else (1.0 / self.feature_dim) ** 0.5
+
+    def adapter_defaults(self) -> dict[str, Any]:
+        """The adapter options this binding fixes: ``main_dim`` and the output normalisation."""
+        defaults: dict[str, Any] = {"main_dim": self.feature_dim, "out_norm": self.feature_norm}
+        if self.feature_norm == "l2":
+            defaults["out_norm_scale"] = self.output_norm_scale
+        return defaults
 
     @property
     def trainable(self) -> bool:

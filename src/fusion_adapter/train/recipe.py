@@ -188,11 +188,13 @@ class Recipe:
 
     def adapter_config(self, binding: TrackerBinding, side_dims: tuple[int, ...]) -> AdapterConfig:
         """The adapter's config, checked against the tracker's and side branch's feature sizes; its output
-        norm scale defaults to the one of the features it replaces (``binding.output_norm_scale``)."""
-        main_dim = binding.feature_dim
+        normalisation defaults to the one of the features it replaces (``binding.adapter_defaults()``)."""
+        defaults = binding.adapter_defaults()
+        main_dim = defaults.pop("main_dim")
         options = dict(self.adapter)
-        if options.get("out_norm", "l2") == "l2":
-            options.setdefault("out_norm_scale", binding.output_norm_scale)
+        options.setdefault("out_norm", defaults.pop("out_norm"))
+        if options["out_norm"] == "l2" and binding.feature_norm == "l2":
+            options.setdefault("out_norm_scale", defaults["out_norm_scale"])
         for key, actual, source in (
             ("main_dim", main_dim, f"tracker {self.tracker.name!r}"),
             ("side_dims", tuple(side_dims), f"side branch {self.side.name!r}"),
