@@ -44,4 +44,4 @@ def unregister(name: str) -> None:
 
 
 # Each family registers its bindings when imported.
-from . import dimp, tomp  # noqa: E402,F401  (dimp18, dimp50, dimp_tiny; tomp50, tomp101, tomp_tiny)
+from . import atom, dimp, tomp  # noqa: E402,F401  (atom*, dimp*, tomp*: see each family's __init__)

@@ -7,6 +7,7 @@
 ``iou_refine``: IoU-Net box refinement by gradient ascent on the predicted IoU (DiMP, ATOM).
 ``optimization``: Gauss-Newton / conjugate-gradient least squares over lists of tensors (ATOM's online classifier).
 ``augmentation``: the augmented first-frame samples and the feature-dropout copies (DiMP and ATOM).
+``proposals``: IoU-Net training proposals, box IoU and batch-seeded sampling (DiMP and ATOM objectives).
 """
 
 from __future__ import annotations
@@ -36,12 +37,22 @@ from .localization import FLAGS, Localization, LocalizationParams, localize, pea
 from .memory import SampleMemory
 from .optimization import ConjugateGradient, GaussNewtonCG, Preconditioner, ResidualFn, axpy, inner
 from .patches import BORDER_MODES, Patch, place_patch, sample_patch
+from .proposals import (
+    PROPOSAL_MIN_IOU,
+    PROPOSAL_SIGMA_FACTORS,
+    batch_seed,
+    best_proposal_iou,
+    box_iou,
+    sample_proposals,
+)
 
 __all__ = [
     "ATOM_AUGMENTATION",
     "BORDER_MODES",
     "DIMP_AUGMENTATION",
     "FLAGS",
+    "PROPOSAL_MIN_IOU",
+    "PROPOSAL_SIGMA_FACTORS",
     "AugmentationParams",
     "BoxRefinementParams",
     "ConjugateGradient",
@@ -57,6 +68,9 @@ __all__ = [
     "SampleTransform",
     "augment_initial_patch",
     "axpy",
+    "batch_seed",
+    "best_proposal_iou",
+    "box_iou",
     "check_box",
     "check_frame_size",
     "expanded_patch_size",
@@ -72,5 +86,6 @@ __all__ = [
     "place_patch",
     "refine_box",
     "sample_patch",
+    "sample_proposals",
     "select_box",
 ]
