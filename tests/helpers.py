@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import sys
+import types
 from pathlib import Path
 
 import cv2
 import numpy as np
 import tomllib
+import torch
 
 from fusion_adapter.train import recipe_from_dict
 
@@ -105,3 +108,41 @@ def tiny_recipe(root: Path, **top: object):
     data = tomllib.loads(TINY_RECIPE)
     data.update(top)
     return recipe_from_dict(data, {"synthetic": str(root)})
+
+
+def save_pytracking_checkpoint(
+    path: Path, state_dict: dict, net_type: str, constructor: tuple[str, str, dict], legacy: bool = False
+) -> None:
+    """torch.save a checkpoint shaped like pytracking's: the weights under 'net', and pickled objects of a fake
+    ``ltr`` package (a NetConstructor, a statistics AverageMeter) that nothing here may import or run."""
+    names = ["ltr", "ltr.admin", "ltr.admin.model_constructor", "ltr.admin.stats"]
+    modules = {name: types.ModuleType(name) for name in names}
+
+    class NetConstructor:
+        def __init__(self, fun_name, fun_module, args, kwds):
+            self.fun_name, self.fun_module, self.args, self.kwds = fun_name, fun_module, args, kwds
+
+    class AverageMeter:
+        def __init__(self):
+            self.avg, self.count = 0.5, 3
+
+    for cls, module in ((NetConstructor, "ltr.admin.model_constructor"), (AverageMeter, "ltr.admin.stats")):
+        cls.__module__ = module
+        cls.__qualname__ = cls.__name__
+        setattr(modules[module], cls.__name__, cls)
+    sys.modules.update(modules)
+    fun_name, fun_module, kwds = constructor
+    try:
+        checkpoint = {
+            "epoch": 300,
+            "actor_type": f"{net_type}Actor",
+            "net_type": net_type,
+            "net": state_dict,
+            "net_info": None,
+            "constructor": NetConstructor(fun_name, fun_module, (), kwds),
+            "stats": {"train": {"Loss/total": AverageMeter()}},
+        }
+        torch.save(checkpoint, path, _use_new_zipfile_serialization=not legacy)
+    finally:
+        for name in names:
+            sys.modules.pop(name, None)

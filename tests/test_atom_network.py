@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
-import types
 from pathlib import Path
 
 import pytest
@@ -12,41 +10,13 @@ import torch
 
 import fusion_adapter as fa
 from fusion_adapter.trackers.atom import ATOM_CONFIG, HOOK_SPEC, TINY_CONFIG, ATOMnet, atom_tiny
+from tests.helpers import save_pytracking_checkpoint
 
 DATA = Path(__file__).resolve().parent / "data"
 
 
-class NetConstructor:
-    """Stands in for ltr.admin.model_constructor.NetConstructor when a test writes a pytracking-style checkpoint."""
-
-    def __init__(self, fun_name: str, fun_module: str, args: tuple, kwds: dict) -> None:
-        self.fun_name, self.fun_module, self.args, self.kwds = fun_name, fun_module, args, kwds
-
-
 def _save_pytracking_checkpoint(path: Path, state_dict: dict) -> None:
-    """torch.save a dict shaped like pytracking's ATOM checkpoints, pickling a NetConstructor of a fake ``ltr``."""
-    names = ["ltr", "ltr.admin", "ltr.admin.model_constructor"]
-    modules = {name: types.ModuleType(name) for name in names}
-    saved = (NetConstructor.__module__, NetConstructor.__qualname__)
-    NetConstructor.__module__, NetConstructor.__qualname__ = "ltr.admin.model_constructor", "NetConstructor"
-    modules["ltr.admin.model_constructor"].NetConstructor = NetConstructor
-    sys.modules.update(modules)
-    try:
-        torch.save(
-            {
-                "epoch": 40,
-                "actor_type": "AtomActor",
-                "net_type": "ATOMnet",
-                "net": state_dict,
-                "net_info": None,
-                "constructor": NetConstructor("atom_resnet18", "ltr.models.bbreg.atom", (), {}),
-            },
-            path,
-        )
-    finally:
-        for name in names:
-            sys.modules.pop(name, None)
-        NetConstructor.__module__, NetConstructor.__qualname__ = saved
+    save_pytracking_checkpoint(path, state_dict, "ATOMnet", ("atom_resnet18", "ltr.models.bbreg.atom", {}))
 
 
 def test_keys_and_shapes_equal_pytracking():

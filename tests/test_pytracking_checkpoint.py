@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pickle
 import sys
-import types
 
 import pytest
 import torch
@@ -18,40 +17,13 @@ from fusion_adapter.trackers.pytracking_checkpoint import (
     load_pytracking_state_dict,
     load_state_dict_strict,
 )
+from tests.helpers import save_pytracking_checkpoint
 
 
 def _save_with_foreign_objects(path, state_dict, legacy: bool = False) -> None:
-    """Write a checkpoint shaped like pytracking's, pickling classes of a fake ``ltr`` package."""
-    names = ["ltr", "ltr.admin", "ltr.admin.model_constructor", "ltr.admin.stats"]
-    modules = {name: types.ModuleType(name) for name in names}
-
-    class NetConstructor:
-        def __init__(self, fun_name, fun_module, args, kwds):
-            self.fun_name, self.fun_module, self.args, self.kwds = fun_name, fun_module, args, kwds
-
-    class AverageMeter:
-        def __init__(self):
-            self.avg, self.count = 0.5, 3
-
-    for cls, module in ((NetConstructor, "ltr.admin.model_constructor"), (AverageMeter, "ltr.admin.stats")):
-        cls.__module__ = module
-        cls.__qualname__ = cls.__name__
-        setattr(modules[module], cls.__name__, cls)
-    sys.modules.update(modules)
-    try:
-        checkpoint = {
-            "epoch": 300,
-            "actor_type": "ToMPActor",
-            "net_type": "ToMPnet",
-            "net": state_dict,
-            "net_info": None,
-            "constructor": NetConstructor("tompnet50", "ltr.models.tracking.tompnet", (), {"head_layer": "layer3"}),
-            "stats": {"train": {"Loss/total": AverageMeter()}},
-        }
-        torch.save(checkpoint, path, _use_new_zipfile_serialization=not legacy)
-    finally:
-        for name in names:
-            sys.modules.pop(name, None)
+    save_pytracking_checkpoint(
+        path, state_dict, "ToMPnet", ("tompnet50", "ltr.models.tracking.tompnet", {"head_layer": "layer3"}), legacy
+    )
 
 
 @pytest.fixture(scope="module")

@@ -26,6 +26,7 @@ from torch import nn
 
 from ...errors import FusionAdapterError
 from ...nn.iounet import AtomIoUNet
+from ...nn.layout import frame_major_images
 from ...nn.resnet import ResNet, resnet18, resnet50
 
 __all__ = ["CLASSIFICATION_LAYER", "ATOMConfig", "ATOMnet", "build_atom"]
@@ -114,22 +115,11 @@ class ATOMnet(nn.Module):
             raise FusionAdapterError(
                 f"train_bb has {train_bb.shape[1]} sequences but test_proposals {test_proposals.shape[1]}"
             )
-        train_imgs = self._flat_images(train_imgs, train_bb.shape[0] * train_bb.shape[1], "train_imgs")
-        test_imgs = self._flat_images(test_imgs, test_proposals.shape[0] * test_proposals.shape[1], "test_imgs")
+        train_imgs = frame_major_images(train_imgs, train_bb.shape[0] * train_bb.shape[1], "ATOMnet.forward train_imgs")
+        test_imgs = frame_major_images(test_imgs, test_proposals.shape[0] * test_proposals.shape[1], "ATOMnet.forward test_imgs")
         train_feat = self.get_backbone_bbreg_feat(self.extract_backbone_features(train_imgs))
         test_feat = self.get_backbone_bbreg_feat(self.extract_backbone_features(test_imgs))
         return self.bb_regressor(train_feat, test_feat, train_bb, test_proposals)
-
-    @staticmethod
-    def _flat_images(images: torch.Tensor, count: int, name: str) -> torch.Tensor:
-        if images.dim() == 5:
-            images = images.reshape(-1, *images.shape[-3:])
-        if images.dim() != 4 or images.shape[0] != count:
-            raise FusionAdapterError(
-                f"ATOMnet.forward: {name} must be (frames, sequences, 3, H, W) or flattened frame-major to "
-                f"({count}, 3, H, W) as its boxes say, got {tuple(images.shape)}"
-            )
-        return images
 
     def extract_backbone_features(
         self, im: torch.Tensor, layers: Sequence[str] | None = None

@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ...errors import FusionAdapterError
+from ...nn.layout import flatten_frames
 from ...nn.normalization import InstanceL2Norm
 from ...nn.prroi_pool import PrRoIPool2D
 from ...nn.resnet import BasicBlock, Bottleneck
@@ -421,10 +422,7 @@ class LinearFilter(nn.Module):
         if train_bb.dim() != 3:
             raise FusionAdapterError(f"train_bb must be (frames, sequences, 4), got {tuple(train_bb.shape)}")
         num_sequences = train_bb.shape[1]
-        if train_feat.dim() == 5:
-            train_feat = train_feat.reshape(-1, *train_feat.shape[-3:])
-        if test_feat.dim() == 5:
-            test_feat = test_feat.reshape(-1, *test_feat.shape[-3:])
+        train_feat, test_feat = flatten_frames(train_feat), flatten_frames(test_feat)
         train_feat = self.extract_classification_feat(train_feat, num_sequences)
         test_feat = self.extract_classification_feat(test_feat, num_sequences)
         _, filter_iterates, _ = self.get_filter(train_feat, train_bb, *args, **kwargs)

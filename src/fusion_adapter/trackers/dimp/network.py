@@ -31,6 +31,7 @@ from torch import nn
 from ...binding import label_sigma
 from ...errors import FusionAdapterError
 from ...nn.iounet import AtomIoUNet
+from ...nn.layout import frame_major_images
 from ...nn.resnet import BasicBlock, ResNet, resnet18, resnet50
 from .classifier import (
     DiMPSteepestDescentGN,
@@ -161,8 +162,8 @@ class DiMPnet(nn.Module):
             raise FusionAdapterError(
                 f"test_proposals must be (frames, sequences, proposals, 4), got {tuple(test_proposals.shape)}"
             )
-        train_imgs = self._flat_images(train_imgs, train_bb.shape[0] * train_bb.shape[1], "train_imgs")
-        test_imgs = self._flat_images(test_imgs, test_proposals.shape[0] * test_proposals.shape[1], "test_imgs")
+        train_imgs = frame_major_images(train_imgs, train_bb.shape[0] * train_bb.shape[1], "DiMPnet.forward train_imgs")
+        test_imgs = frame_major_images(test_imgs, test_proposals.shape[0] * test_proposals.shape[1], "DiMPnet.forward test_imgs")
         train_feat = self.extract_backbone_features(train_imgs)
         test_feat = self.extract_backbone_features(test_imgs)
         target_scores = self.classifier(
@@ -172,17 +173,6 @@ class DiMPnet(nn.Module):
             self.get_backbone_bbreg_feat(train_feat), self.get_backbone_bbreg_feat(test_feat), train_bb, test_proposals
         )
         return target_scores, iou_pred
-
-    @staticmethod
-    def _flat_images(images: torch.Tensor, count: int, name: str) -> torch.Tensor:
-        if images.dim() == 5:
-            images = images.reshape(-1, *images.shape[-3:])
-        if images.dim() != 4 or images.shape[0] != count:
-            raise FusionAdapterError(
-                f"DiMPnet.forward: {name} must be (frames, sequences, 3, H, W) or flattened frame-major to "
-                f"({count}, 3, H, W) as its boxes say, got {tuple(images.shape)}"
-            )
-        return images
 
     def extract_backbone_features(
         self, im: torch.Tensor, layers: Sequence[str] | None = None
