@@ -113,3 +113,19 @@ def test_command_trains_and_resumes(
     assert "rerun the same command" in capsys.readouterr().out
     assert pretrain_cli.run(parser.parse_args(argv)) == 0
     assert json.loads((tmp_path / "tomp_tiny.json").read_text())["epochs"] == 2
+
+
+def test_a_family_pretrains_on_another_ones_frozen_backbone(opaque_data: fa.data.Dataset, tmp_path: Path) -> None:
+    # ATOM trains its IoU-Net on a fixed backbone (pytracking: an ImageNet ResNet-18); atom_tiny's is tomp_tiny's
+    tomp = load_file(str(bundled_weights("tomp_tiny")))
+    config = _config(tracker="atom_tiny", epochs=1, init_weights=str(bundled_weights("tomp_tiny")),
+                     freeze=["feature_extractor"])
+    result = pretrain([opaque_data], tmp_path, config, progress=False)
+    weights = load_file(str(result.weights))
+    backbone = [k for k in weights if k.startswith("feature_extractor.")]
+    assert backbone and all(torch.equal(weights[k], tomp[k]) for k in backbone)  # started there, never moved
+    torch.manual_seed(3)
+    fresh = fa.trackers.create("atom_tiny").state_dict()
+    assert any(not torch.equal(weights[k], fresh[k]) for k in weights if k.startswith("bb_regressor."))
+    with pytest.raises(fa.FusionAdapterError, match="not a submodule"):
+        pretrain([opaque_data], tmp_path / "bad", _config(tracker="atom_tiny", freeze=["backbone"]), progress=False)

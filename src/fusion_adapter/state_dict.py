@@ -108,6 +108,17 @@ def read_safetensors(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{path} is not a readable safetensors file ({exc}); copy it again") from None
 
 
+def load_matching(module: nn.Module, state: Mapping[str, torch.Tensor], source: str) -> list[str]:
+    """Copy the tensors of ``state`` whose names and shapes ``module`` has (e.g. a backbone out of another
+    tracker's weights); returns the names copied, and refuses a file that shares none."""
+    own = module.state_dict()
+    matching = {k: v for k, v in state.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
+    if not matching:
+        raise CheckpointError(f"{source} shares no tensor name and shape with {type(module).__name__}")
+    module.load_state_dict({**own, **matching}, strict=True)
+    return sorted(matching)
+
+
 def load_parameters(module: nn.Module, state: Mapping[str, torch.Tensor], source: str) -> list[str]:
     """Copy ``state`` (a subset of ``module``'s named parameters, e.g. fine-tuned parts) into ``module``.
 

@@ -9,7 +9,10 @@ the bundled tiny trackers are made (docs/results.md gives each command).
     net = fa.trackers.create("tomp_tiny", checkpoint=result.weights)
 
 ``objective_options`` replace fields of the binding's objective (a dataclass), ``network_options``
-go to its network builder (e.g. ``{"dropout": 0.0}`` for ToMP). Runs are deterministic on CPU:
+go to its network builder (e.g. ``{"dropout": 0.0}`` for ToMP). ``init_weights`` starts the network
+from the tensors of a weights file that fit it (another tracker's backbone, as pytracking starts from
+ImageNet ones) and ``freeze`` keeps modules as they are (eval mode, no gradients), as ATOM trains its
+IoU-Net on a fixed backbone. Runs are deterministic on CPU:
 samples are pure functions of ``(seed, epoch, index)``, the network is initialised from ``seed`` and
 the dropout generator is reseeded at every epoch; the shared training loop (``train/loop.py``)
 checkpoints after every epoch (and on Ctrl-C), so a resumed run ends with the same weights as one
@@ -43,7 +46,8 @@ from ..data.synthetic.presets import PRESETS
 from ..errors import FusionAdapterError
 from ..fileio import atomic_write_bytes, atomic_write_text
 from ..registry import resolve_binding
-from ..state_dict import load_state_dict_strict, unique_state_dict
+from ..spec import resolve_submodule
+from ..state_dict import load_matching, load_state_dict_strict, read_safetensors, unique_state_dict
 from .loop import Job, Optimization, Progress, TrainingLoop
 
 #: The synthetic training set of the bundled tiny trackers: opaque classes only, rendered under their
@@ -78,6 +82,8 @@ class PretrainConfig:
     augmentation: dict[str, Any] = field(default_factory=lambda: dataclasses.asdict(Augmentation()))
     objective_options: dict[str, Any] = field(default_factory=dict)
     network_options: dict[str, Any] = field(default_factory=dict)
+    init_weights: str | None = None
+    freeze: list[str] = field(default_factory=list)
     num_workers: int = 0
     threads: int | None = None
 
@@ -216,7 +222,12 @@ class PretrainJob(Job):
             raise PretrainError(
                 f"network_options {config.network_options} do not fit {config.tracker}: {exc}"
             ) from None
-        parameters = list(self.net.parameters())
+        if config.init_weights is not None:
+            load_matching(self.net, read_safetensors(config.init_weights), f"init_weights {config.init_weights}")
+        self.frozen = [resolve_submodule(self.net, path, "freeze module") for path in config.freeze]
+        for module in self.frozen:
+            module.requires_grad_(False)
+        parameters = [p for p in self.net.parameters() if p.requires_grad]
         self._optimization = Optimization(
             "adamw", torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay), parameters
         )
@@ -255,6 +266,8 @@ class PretrainJob(Job):
 
     def begin_epoch(self, epoch: int) -> None:
         self.net.train()
+        for module in self.frozen:
+            module.eval()
         torch.manual_seed(_epoch_seed(self.config.seed, epoch))
         self.sampler.set_epoch(epoch)
 

@@ -89,6 +89,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="keyword for the binding's network builder (repeatable), e.g. dropout=0.0",
     )
+    parser.add_argument(
+        "--init-weights", type=Path, metavar="FILE",
+        help="start from the tensors of this safetensors file that fit the network (e.g. another tracker's backbone)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--freeze", action="append", default=[], metavar="MODULE",
+        help="keep this module (dotted path, e.g. feature_extractor) as it is: no gradients, eval mode (repeatable)",
+    )  # fmt: skip
     parser.add_argument("--seed", type=int, default=d.seed, help="initialisation, sampling and dropout seed")
     parser.add_argument("--workers", type=int, default=d.num_workers, help="DataLoader worker processes")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
@@ -131,6 +139,8 @@ def run(args: argparse.Namespace) -> int:
         max_gap=args.max_gap,
         objective_options=dict(args.objective_option),
         network_options=dict(args.network_option),
+        init_weights=None if args.init_weights is None else str(args.init_weights),
+        freeze=list(args.freeze),
         seed=args.seed,
         num_workers=args.workers,
         threads=args.threads,
