@@ -1,6 +1,7 @@
 """The demo's tables of docs/results.md: the demo recipe and its ablations, each trained with several seeds.
 
     python benchmarks/results.py --out runs/results --seeds 0 1 2 --jobs 2
+    python benchmarks/results.py --out runs/results-dimp --recipes dimp_tiny-synthetic --seeds 0 1 2
 
 Every run is the demo's own stages (``fusion_adapter.demo``) on one rendered ``totb-mini`` benchmark
 (and the ``tomp-pretrain-mini`` sequences the recipes train on besides):
@@ -46,13 +47,14 @@ def train_and_track(recipe: str, seed: int, out: Path) -> None:
     demo.track_fused(recipe_path, adapter, splits, out / "results" / f"{recipe}-seed{seed}", workers=1)
 
 
-def summarize(numbers: dict[str, dict], recipes: list[str], seeds: list[int]) -> str:
-    """A markdown table: per recipe, mean +- sd over seeds of each score and its change against the baseline."""
+def summarize(numbers: dict[str, dict], recipes: list[str], seeds: list[int], tracker: str) -> str:
+    """A markdown table: per recipe, mean +- sd over seeds of each score and its change against the frozen
+    ``tracker``."""
     baseline = numbers["baseline"]
     header = ["recipe", *(f"{split} {metric}" for split in SPLITS for metric in ("SUC", "PRE", "NPRE")),
               "transparent dSUC", "opaque dSUC"]
     lines = ["| " + " | ".join(header) + " |", "|---" + "|---:" * (len(header) - 1) + "|"]
-    lines.append("| frozen tomp_tiny | " + " | ".join(
+    lines.append(f"| frozen {tracker} | " + " | ".join(
         f"{baseline[split][metric]:.1f}" for split in SPLITS for metric in METRICS) + " | | |")
     for recipe in recipes:
         runs = [numbers[f"{recipe}-seed{seed}"] for seed in seeds]
@@ -84,12 +86,17 @@ def main() -> None:
 
     from fusion_adapter import demo
     from fusion_adapter.fileio import atomic_write_text
+    from fusion_adapter.train import load_recipe
 
+    trackers = {load_recipe(ADAPTERS / f"{r}.toml").tracker.name for r in args.recipes}
+    if len(trackers) != 1:
+        parser.error(f"the recipes of a sweep share one frozen baseline and so one tracker; got {sorted(trackers)}")
     torch.set_num_threads(1)
     splits = demo.demo_splits(args.out / "synthetic")
     for recipe in args.recipes:   # render once, before the trainings start side by side
         demo.data_roots(ADAPTERS / f"{recipe}.toml", args.out / "synthetic", args.out / "tracker-pretraining")
-    demo.track_baseline(ADAPTERS / f"{args.recipes[0]}.toml", splits, args.out / "results" / "baseline", workers=args.jobs)
+    baseline = args.out / "results" / "baseline"
+    demo.track_baseline(ADAPTERS / f"{args.recipes[0]}.toml", splits, baseline, workers=args.jobs)
     runs = [(recipe, seed) for recipe in args.recipes for seed in args.seeds]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         for future in [pool.submit(train_and_track, r, s, args.out) for r, s in runs]:
@@ -98,7 +105,7 @@ def main() -> None:
     results.update({f"{r}-seed{s}": args.out / "results" / f"{r}-seed{s}" for r, s in runs})
     numbers = demo.score(splits, results)
     atomic_write_text(args.out / "summary.json", json.dumps(numbers, indent=2) + "\n")
-    table = summarize(numbers, args.recipes, args.seeds)
+    table = summarize(numbers, args.recipes, args.seeds, trackers.pop())
     atomic_write_text(args.out / "summary.md", table)
     print(table)
 
