@@ -30,7 +30,7 @@ def centre_crop(patch: torch.Tensor, size=SAMPLE) -> torch.Tensor:
 def test_presets_and_count():
     assert DIMP_AUGMENTATION == AugmentationParams.dimp() and ATOM_AUGMENTATION == AugmentationParams.atom()
     assert DIMP_AUGMENTATION.dropout == (2, 0.2) and ATOM_AUGMENTATION.dropout == (7, 0.2)
-    assert DIMP_AUGMENTATION.random_shift_factor == pytest.approx(1 / 3) and ATOM_AUGMENTATION.random_shift_factor == 0
+    assert DIMP_AUGMENTATION.random_shift_factor == ATOM_AUGMENTATION.random_shift_factor == pytest.approx(1 / 3)
     assert PATCH == (32, 40) and expanded_patch_size((15, 16), 2.0) == (31, 32)  # H - h, W - w kept even
     for params in (DIMP_AUGMENTATION, ATOM_AUGMENTATION):
         samples, transforms = augment_initial_patch(random_patch(), SAMPLE, params)

@@ -15,3 +15,21 @@ def test_missing_bundled_weights_name_the_file_and_the_alternatives():
 def test_bundled_weights_resolve_inside_the_package():
     for path in WEIGHTS_DIR.glob("*.safetensors"):
         assert bundled_weights(path.stem) == path
+
+
+@pytest.mark.parametrize("name", ["tomp_tiny", "atom_tiny"])
+def test_bundled_tracker_weights_load_with_pretrained_and_record_how_they_were_made(name):
+    import json
+
+    import torch
+    from safetensors.torch import load_file
+
+    import fusion_adapter as fa
+
+    weights = bundled_weights(name)
+    net = fa.trackers.create(name, pretrained=True)
+    saved = load_file(str(weights))
+    assert all(torch.equal(net.state_dict()[k], v) for k, v in saved.items()) and not net.training
+    sidecar = json.loads(weights.with_suffix(".json").read_text())
+    assert sidecar["tracker"] == name and sidecar["epochs"] >= 1 and sidecar["pretrain_config"]["seed"] == 0
+    assert weights.stat().st_size < 8 * 2**20  # a few MB at most

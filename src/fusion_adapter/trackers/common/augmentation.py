@@ -139,7 +139,7 @@ ATOM_AUGMENTATION = AugmentationParams(
     relative_shift=_DIAGONAL_SHIFTS,
     dropout=(7, 0.2),
     expansion_factor=2.0,
-    random_shift_factor=0.0,
+    random_shift_factor=1 / 3,
 )
 
 
