@@ -73,7 +73,8 @@ def test_class_pattern_splits_and_intersections(tmp_path):
     root = make_totb(tmp_path, classes=("Beaker", "GlassBall", "GlassJar", "Bulb"), per_class=3, n=2)
     assert {s.class_name for s in load_totb(root, split="classes:Glass*")} == {"GlassBall", "GlassJar"}
     assert load_totb(root, split="classes:Glass*,Bulb&videos:1").names == ["Bulb_1", "GlassBall_1", "GlassJar_1"]
-    assert load_totb(root, split="totem-train&videos:2-3").names == ["Beaker_2", "Beaker_3", "GlassBall_2", "GlassBall_3"]
+    expected = ["Beaker_2", "Beaker_3", "GlassBall_2", "GlassBall_3"]
+    assert load_totb(root, split="totem-train&videos:2-3").names == expected
     with pytest.raises(ValueError, match="names no class"):
         get_split("classes:")
     with pytest.raises(ValueError, match="unknown split 'nonsense'"):

@@ -15,6 +15,7 @@ from .dataset import (
     TOTEM_TRAIN_CLASSES,
     Dataset,
     DatasetError,
+    DataWarning,
     SkippedSequence,
     Split,
     apply_split,
@@ -33,6 +34,7 @@ from .processing import (
 from .readers import (
     DATASETS,
     build_sequence,
+    check_init_box,
     find_frames,
     load_dataset,
     load_got10k,
@@ -44,6 +46,7 @@ from .readers import (
     parse_boxes,
     parse_flags,
     read_attribute_table,
+    warn_unannotated_frames,
 )
 from .sampling import EpochBatchIndices, SamplingError, Triplet, TripletSampler, sample_rng, usable_frames
 from .sequence import (
@@ -55,6 +58,8 @@ from .sequence import (
     TrackingSequence,
     VideoFrames,
     count_video_frames,
+    decode_image_file,
+    jpeg_is_complete,
     read_image,
 )
 
@@ -79,6 +84,7 @@ __all__ = [
     "TOTB_CLASSES",
     "TOTEM_TEST_CLASSES",
     "TOTEM_TRAIN_CLASSES",
+    "DataWarning",
     "Dataset",
     "DatasetError",
     "FrameReadError",
@@ -90,9 +96,12 @@ __all__ = [
     "VideoFrames",
     "apply_split",
     "build_sequence",
+    "check_init_box",
     "count_video_frames",
+    "decode_image_file",
     "find_frames",
     "get_split",
+    "jpeg_is_complete",
     "load_dataset",
     "load_got10k",
     "load_image_folder",
@@ -105,4 +114,5 @@ __all__ = [
     "read_attribute_table",
     "read_image",
     "video_index",
+    "warn_unannotated_frames",
 ]

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import difflib
 import fnmatch
+import os
 import re
+import sys
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +24,19 @@ TOTB_CLASSES: tuple[str, ...] = (
 TOTEM_TRAIN_CLASSES: tuple[str, ...] = ("Beaker", "GlassBall", "WubbleBubble")
 TOTEM_TEST_CLASSES: tuple[str, ...] = tuple(c for c in TOTB_CLASSES if c not in TOTEM_TRAIN_CLASSES)
 ON_ERROR = ("raise", "skip")
+_PACKAGE_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__))) + os.sep
+
+
+class DataWarning(UserWarning):
+    """Data that loads but is not used as a whole (e.g. frames after the last ground-truth box)."""
+
+
+def warn_data(message: str) -> None:
+    """Emit a :class:`DataWarning` attributed to the first caller outside fusion_adapter (the user's line)."""
+    level, frame = 2, sys._getframe(1)
+    while frame is not None and frame.f_code.co_filename.startswith(_PACKAGE_DIR):
+        frame, level = frame.f_back, level + 1
+    warnings.warn(message, DataWarning, stacklevel=level)
 
 
 class DatasetError(FusionAdapterError):
@@ -49,9 +66,11 @@ class Dataset(Sequence[TrackingSequence]):
         sequences: list[TrackingSequence],
         skipped: list[SkippedSequence] | None = None,
         root: Path | None = None,
+        split: str | None = None,
     ) -> None:
         self.name = name
         self.root = root
+        self.split = split  # the split name(s) applied, joined by '&'; None for the whole dataset
         self.sequences = list(sequences)
         self.skipped = list(skipped or [])
         self._by_name = {s.name: s for s in self.sequences}
@@ -93,16 +112,28 @@ class Dataset(Sequence[TrackingSequence]):
         return sorted({s.class_name for s in self.sequences if s.class_name})
 
     def summary(self) -> str:
-        """A human-readable account of what was loaded and every sequence that was skipped, with why."""
+        """A human-readable account of what was loaded, what is not used, and every skipped sequence with why."""
         lines = [f"{self.name}: {len(self)} sequences, {sum(len(s) for s in self)} frames"]
+        unannotated = [s for s in self if s.meta.get("unannotated_frames")]
+        if unannotated:
+            total = sum(s.meta["unannotated_frames"] for s in unannotated)
+            lines.append(
+                f"not used: {total} frame(s) after the last ground-truth box in {len(unannotated)} sequence(s):"
+            )
+            lines.extend(
+                f"  {s.name}: {s.meta['unannotated_frames']} frame(s) after frame {len(s)}" for s in unannotated
+            )
         if self.skipped:
             lines.append(f"skipped {len(self.skipped)} sequence(s):")
             lines.extend(f"  {s.name}: {s.reason}" for s in self.skipped)
         return "\n".join(lines)
 
-    def filter(self, keep: Callable[[TrackingSequence], bool], name: str | None = None) -> Dataset:
+    def filter(
+        self, keep: Callable[[TrackingSequence], bool], name: str | None = None, split: str | None = None
+    ) -> Dataset:
         """A new dataset of the sequences ``keep`` accepts (the skip record is carried over)."""
-        return Dataset(name or self.name, [s for s in self if keep(s)], self.skipped, self.root)
+        chosen = [s for s in self if keep(s)]
+        return Dataset(name or self.name, chosen, self.skipped, self.root, split or self.split)
 
 
 @dataclass(frozen=True)
@@ -158,8 +189,10 @@ def get_split(name: str) -> Split:
         return Split(name, classes=patterns)
     match = _INDEX_SPLIT.match(name)
     if match is None:
-        raise FusionAdapterError(
-            f"unknown split {name!r}; use one of {', '.join(SPLITS)}, 'videos:A-B[,C-D...]', "
+        suggestion = _close_split(name)
+        hint = f" (did you mean {suggestion!r}?)" if suggestion else ""
+        raise UnknownNameError(
+            f"unknown split {name!r}{hint}; use one of {', '.join(SPLITS)}, 'videos:A-B[,C-D...]', "
             "'classes:NAME[,PATTERN...]', or several joined by '&'"
         )
     indices: set[int] = set()
@@ -172,9 +205,21 @@ def get_split(name: str) -> Split:
     return Split(name, indices=frozenset(indices))
 
 
+def _close_split(name: str) -> str | None:
+    """The split name a mistyped one most likely meant ('totem_test' -> 'totem-test', 'video:1-3' -> 'videos:1-3')."""
+    head, sep, tail = name.partition(":")
+    if sep:
+        prefix = difflib.get_close_matches(head.strip().lower(), ["videos", "classes"], n=1, cutoff=0.6)
+        if prefix and prefix[0] != head:
+            return f"{prefix[0]}:{tail}"
+    close = difflib.get_close_matches(name.strip().lower(), list(SPLITS), n=1, cutoff=0.5)
+    return close[0] if close and close[0] != name else None
+
+
 def apply_split(dataset: Dataset, split: str | Split | None) -> Dataset:
-    """Restrict a dataset to a split (None keeps everything)."""
+    """Restrict a dataset to a split (None keeps everything); the result records the split's name."""
     if split is None:
         return dataset
     chosen = get_split(split) if isinstance(split, str) else split
-    return dataset.filter(chosen.accepts, name=f"{dataset.name}[{chosen.name}]")
+    applied = chosen.name if dataset.split is None else f"{dataset.split}&{chosen.name}"
+    return dataset.filter(chosen.accepts, name=f"{dataset.name}[{chosen.name}]", split=applied)

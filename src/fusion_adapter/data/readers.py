@@ -1,15 +1,18 @@
 """Readers for TOTB, LaSOT, GOT-10k, a plain image folder and a video file.
 
 Each returns a ``Dataset``. Bad data (a groundtruth line with NaN, fewer or more than 4 numbers or a
-negative size; a missing or unreadable frame; more boxes than frames; flag files of the wrong length)
-raises ``DatasetError`` naming the file and line with ``on_error="raise"``, or leaves the sequence out
-with ``on_error="skip"`` and records why in ``dataset.skipped`` (see ``dataset.summary()``).
+negative size; a first box without area; a missing, unreadable or truncated frame; more boxes than
+frames; flag files of the wrong length) raises ``DatasetError`` naming the file and line with
+``on_error="raise"``, or leaves the sequence out with ``on_error="skip"`` and records why in
+``dataset.skipped`` (see ``dataset.summary()``). Frames after the last box are not used: a
+``DataWarning`` says so and the summary lists them.
 """
 
 from __future__ import annotations
 
 import configparser
 import csv
+import io
 import math
 import re
 from collections.abc import Callable, Iterable
@@ -19,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import FusionAdapterError
-from .dataset import ON_ERROR, Dataset, DatasetError, SkippedSequence, apply_split
+from .dataset import ON_ERROR, Dataset, DatasetError, SkippedSequence, apply_split, warn_data
 from .sequence import (
     ATTRIBUTES,
     FrameReadError,
@@ -37,13 +40,20 @@ DATASETS = ("totb", "lasot", "got10k", "folder", "video")
 _SEPARATOR = re.compile(r"[,\s;]+")
 
 
+def _read_text(path: Path, what: str) -> str:
+    """A text file's contents as UTF-8 (a byte-order mark is dropped); DatasetError names the file otherwise."""
+    try:
+        return path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"cannot read the {what}: not UTF-8 text ({exc.reason} at byte {exc.start})", path) from None
+    except OSError as exc:
+        raise DatasetError(f"cannot read the {what} ({exc.strerror or exc})", path) from None
+
+
 def parse_boxes(path: str | Path) -> np.ndarray:
     """Read an x,y,w,h box per line (comma, tab or space separated) and check every line."""
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"cannot read the ground-truth file ({exc})", path) from None
+    lines = _read_text(path, "ground-truth file").splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
     if not lines:
@@ -72,10 +82,7 @@ def parse_flags(path: str | Path, count: int, allowed: Iterable[int] = (0, 1)) -
     path = Path(path)
     allowed = set(allowed)
     values: list[int] = []
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"cannot read the label file ({exc})", path) from None
+    text = _read_text(path, "label file")
     for number, line in enumerate(text.splitlines(), start=1):
         for field in (f for f in _SEPARATOR.split(line.strip()) if f):
             try:
@@ -105,8 +112,10 @@ def parse_attribute_line(line: str, path: Path, number: int) -> frozenset[str]:
 def read_attribute_table(path: str | Path) -> dict[str, frozenset[str]]:
     """Read a benchmark-level ``attributes.csv`` (header ``sequence,IV,POC,...``) into name -> attributes."""
     path = Path(path)
-    with path.open(newline="") as handle:
-        rows = list(csv.reader(handle))
+    try:
+        rows = list(csv.reader(io.StringIO(_read_text(path, "attribute table"), newline="")))
+    except csv.Error as exc:
+        raise DatasetError(f"cannot parse the attribute table as CSV ({exc})", path) from None
     if not rows or not rows[0] or rows[0][0].strip().lower() != "sequence":
         raise DatasetError("the first line must be the header 'sequence,IV,POC,...'", path, 1)
     header = [h.strip() for h in rows[0][1:]]
@@ -185,7 +194,7 @@ def _find_masks(sequence_dir: Path, frames: tuple[Path, ...]) -> tuple[Path, ...
 def _read_meta_info(path: Path) -> dict[str, str]:
     parser = configparser.ConfigParser(interpolation=None)
     try:
-        parser.read_string(path.read_text())
+        parser.read_string(_read_text(path, "meta_info.ini"))
     except configparser.Error as exc:
         raise DatasetError(f"cannot parse ({exc.__class__.__name__})", path) from None
     return {key: value for section in parser.sections() for key, value in parser.items(section)}
@@ -200,18 +209,24 @@ def build_sequence(
     attributes: frozenset[str] | None = None,
     groundtruth: Path | None = None,
     check_frames: bool = False,
+    warn_unannotated: bool = True,
 ) -> TrackingSequence:
-    """Read one sequence folder of any supported layout (TOTB, LaSOT, GOT-10k, plain image folder)."""
+    """Read one sequence folder of any supported layout (TOTB, LaSOT, GOT-10k, plain image folder).
+
+    Frames after the last ground-truth box are not used: ``meta["unannotated_frames"]`` counts them and a
+    ``DataWarning`` says so (``warn_unannotated=False`` leaves the warning to the caller, as the loaders do).
+    """
     sequence_dir = Path(sequence_dir)
     if groundtruth is None:
         groundtruth = next((sequence_dir / f for f in GROUNDTRUTH_FILES if (sequence_dir / f).is_file()), None)
         if groundtruth is None:
             raise DatasetError(f"no ground-truth file ({' or '.join(GROUNDTRUTH_FILES)})", sequence_dir)
     boxes = parse_boxes(groundtruth)
+    check_init_box(boxes, groundtruth)
     frames = find_frames(sequence_dir)
     if len(boxes) > len(frames):
         raise DatasetError(f"{len(boxes)} boxes but only {len(frames)} frames; frames are missing", groundtruth)
-    meta: dict[str, Any] = {}
+    meta: dict[str, Any] = {"groundtruth": Path(groundtruth)}
     if 1 < len(boxes) < len(frames):
         meta["unannotated_frames"] = len(frames) - len(boxes)  # frames past the last box are not used
         frames = frames[: len(boxes)]
@@ -230,16 +245,17 @@ def build_sequence(
         meta["meta_info"] = _read_meta_info(sequence_dir / "meta_info.ini")
         class_name = class_name or meta["meta_info"].get("object_class")
     if (sequence_dir / "nlp.txt").is_file():
-        meta["nlp"] = (sequence_dir / "nlp.txt").read_text().strip()
+        meta["nlp"] = _read_text(sequence_dir / "nlp.txt", "language description").strip()
     if (sequence_dir / "attributes.txt").is_file():
-        lines = [(n, line) for n, line in enumerate((sequence_dir / "attributes.txt").read_text().splitlines(), 1)]
+        text = _read_text(sequence_dir / "attributes.txt", "attributes")
+        lines = [(n, line) for n, line in enumerate(text.splitlines(), 1)]
         lines = [(n, line) for n, line in lines if line.strip()]
         if len(lines) != 1:
             raise DatasetError(
                 f"expected one line of {len(ATTRIBUTES)} values, found {len(lines)}", sequence_dir / "attributes.txt"
             )
         attributes = parse_attribute_line(lines[0][1], sequence_dir / "attributes.txt", lines[0][0])
-    return TrackingSequence(
+    sequence = TrackingSequence(
         name=name or sequence_dir.name,
         frames=ImageFrames(frames),
         gt_boxes=boxes,
@@ -251,6 +267,33 @@ def build_sequence(
         path=sequence_dir,
         meta=meta,
     )
+    if warn_unannotated:
+        warn_unannotated_frames([sequence])
+    return sequence
+
+
+def check_init_box(boxes: np.ndarray, groundtruth: str | Path) -> None:
+    """Refuse a first box without area: a tracker is initialised with it, so the error must name its line."""
+    x, y, w, h = (float(v) for v in boxes[0])
+    if not (w > 0 and h > 0):
+        raise DatasetError(
+            f"the first frame's box ({x:g}, {y:g}, {w:g}, {h:g}) has zero width or height; a tracker is "
+            "initialised with it, so it needs w > 0 and h > 0: fix the annotation (or on_error='skip')",
+            groundtruth,
+            1,
+        )
+
+
+def warn_unannotated_frames(sequences: Iterable[TrackingSequence]) -> None:
+    """One DataWarning per sequence whose frames after the last ground-truth box are left out."""
+    for sequence in sequences:
+        count = sequence.meta.get("unannotated_frames")
+        if count:
+            where = sequence.meta.get("groundtruth", sequence.path)
+            warn_data(
+                f"sequence {sequence.name}: {count} frame(s) after the last ground-truth box (frame {len(sequence)}) "
+                f"are not used; {where} has {len(sequence.gt_boxes)} boxes for {len(sequence) + count} frames"
+            )
 
 
 def _check_on_error(on_error: str) -> None:
@@ -270,6 +313,12 @@ def _collect(
                 raise
             skipped.append(SkippedSequence(name, str(exc)))
     return Dataset(dataset, sequences, skipped, root)
+
+
+def _warned(dataset: Dataset) -> Dataset:
+    """Warn about the unannotated frames of the sequences a loader returns (after its split)."""
+    warn_unannotated_frames(dataset)
+    return dataset
 
 
 def _looks_like_sequence(folder: Path) -> bool:
@@ -306,12 +355,17 @@ def load_totb(
         (
             folder.name,
             lambda folder=folder, cls=cls: build_sequence(
-                folder, class_name=cls, dataset="totb", attributes=table.get(folder.name), check_frames=check_frames
+                folder,
+                class_name=cls,
+                dataset="totb",
+                attributes=table.get(folder.name),
+                check_frames=check_frames,
+                warn_unannotated=False,
             ),
         )
         for folder, cls in _class_layout(root, "_")
     ]
-    return apply_split(_collect("totb", root, candidates, on_error), split)
+    return _warned(apply_split(_collect("totb", root, candidates, on_error), split))
 
 
 def load_lasot(
@@ -324,12 +378,12 @@ def load_lasot(
         (
             folder.name,
             lambda folder=folder, cls=cls: build_sequence(
-                folder, class_name=cls, dataset="lasot", check_frames=check_frames
+                folder, class_name=cls, dataset="lasot", check_frames=check_frames, warn_unannotated=False
             ),
         )
         for folder, cls in _class_layout(root, "-")
     ]
-    return apply_split(_collect("lasot", root, candidates, on_error), split)
+    return _warned(apply_split(_collect("lasot", root, candidates, on_error), split))
 
 
 def load_got10k(
@@ -348,16 +402,22 @@ def load_got10k(
         raise DatasetError(f"no GOT-10k subset folder {subset!r} here; pass subset='train', 'val' or 'test'", root)
     list_file = folder / "list.txt"
     if list_file.is_file():
-        names = [line.strip() for line in list_file.read_text().splitlines() if line.strip()]
+        names = [line.strip() for line in _read_text(list_file, "sequence list").splitlines() if line.strip()]
     else:
         names = [p.name for p in sorted(folder.iterdir(), key=_natural_key) if p.is_dir()]
     if not names:
         raise DatasetError("no GOT-10k sequences found (folders with groundtruth.txt and frames)", folder)
     candidates = [
-        (name, lambda name=name: build_sequence(folder / name, dataset="got10k", check_frames=check_frames))
+        (
+            name,
+            lambda name=name: build_sequence(
+                folder / name, dataset="got10k", check_frames=check_frames, warn_unannotated=False
+            ),
+        )
         for name in names
     ]
-    return apply_split(_collect(f"got10k-{subset}" if subset else "got10k", folder, candidates, on_error), split)
+    collected = _collect(f"got10k-{subset}" if subset else "got10k", folder, candidates, on_error)
+    return _warned(apply_split(collected, split))
 
 
 def load_image_folder(
@@ -375,9 +435,11 @@ def load_image_folder(
     seq_name = name or folder.name
 
     def build() -> TrackingSequence:
-        return build_sequence(folder, name=seq_name, dataset="folder", groundtruth=gt, check_frames=check_frames)
+        return build_sequence(
+            folder, name=seq_name, dataset="folder", groundtruth=gt, check_frames=check_frames, warn_unannotated=False
+        )
 
-    return _collect("folder", folder, [(seq_name, build)], on_error)
+    return _warned(_collect("folder", folder, [(seq_name, build)], on_error))
 
 
 def load_video(
@@ -393,15 +455,19 @@ def load_video(
         if not path.is_file():
             raise DatasetError("video file not found", path)
         boxes = parse_boxes(gt)
+        check_init_box(boxes, gt)
         count = count_video_frames(path)
         if len(boxes) > count:
             raise DatasetError(f"{len(boxes)} boxes but the video has only {count} readable frames", gt)
         used = len(boxes) if len(boxes) > 1 else count
+        meta: dict[str, Any] = {"groundtruth": gt}
+        if used < count:
+            meta["unannotated_frames"] = count - used
         return TrackingSequence(
-            seq_name, VideoFrames(path, used), boxes, np.zeros(len(boxes), bool), dataset="video", path=path
+            seq_name, VideoFrames(path, used), boxes, np.zeros(len(boxes), bool), dataset="video", path=path, meta=meta
         )
 
-    return _collect("video", path.parent, [(seq_name, build)], on_error)
+    return _warned(_collect("video", path.parent, [(seq_name, build)], on_error))
 
 
 def load_dataset(kind: str, root: str | Path, **options: Any) -> Dataset:

@@ -43,12 +43,70 @@ class FrameSource(Protocol):
     def __iter__(self) -> Iterator[np.ndarray]: ...
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """Decode an image file with OpenCV into an HxWx3 RGB uint8 array."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+_JPEG_START = b"\xff\xd8"
+_JPEG_END = b"\xff\xd9"
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_STANDALONE_MARKERS = frozenset({0x01, *range(0xD0, 0xDA)})  # TEM, RST0..7, SOI, EOI carry no length field
+
+
+def jpeg_is_complete(data: bytes) -> bool:
+    """True when JPEG data reaches its end-of-image marker (FF D9) after its first scan.
+
+    libjpeg decodes a truncated file anyway (the missing rows grey, only a warning on stderr), so the
+    marker is checked before decoding. The header segments are walked by their lengths to the first
+    start-of-scan (so an EXIF thumbnail's own FF D9 does not count); inside entropy-coded data FF D9
+    can only be the real end marker, and data appended after it (e.g. motion photos) is allowed.
+    """
+    n, pos = len(data), 2
+    while pos + 4 <= n:
+        if data[pos] != 0xFF:
+            return True  # not the marker layout this check knows: leave the verdict to the decoder
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            pos += 1
+        elif marker == 0xDA:  # start of scan
+            return data.find(_JPEG_END, pos + 2) != -1
+        elif marker in _STANDALONE_MARKERS:
+            pos += 2
+        else:
+            pos += 2 + int.from_bytes(data[pos + 2 : pos + 4], "big")
+    return False  # the file ends inside its header, before any image data
+
+
+def _check_complete(data: bytes, path: str | Path, what: str) -> None:
+    """Raise FrameReadError when an image file is visibly cut short (JPEG without EOI, PNG without IEND)."""
+    if data.startswith(_JPEG_START) and not jpeg_is_complete(data):
+        raise FrameReadError(
+            f"{what} {path} is truncated: its JPEG data ends without the end-of-image marker (FF D9), so its "
+            "lower part would decode grey; copy or extract the file again (on_error='skip' leaves the sequence out)"
+        )
+    if data.startswith(_PNG_SIGNATURE) and data.rfind(b"IEND") < len(_PNG_SIGNATURE):
+        raise FrameReadError(
+            f"{what} {path} is truncated: its PNG data ends before the IEND chunk; copy or extract the file again "
+            "(on_error='skip' leaves the sequence out)"
+        )
+
+
+def decode_image_file(path: str | Path, flags: int = cv2.IMREAD_COLOR, what: str = "frame") -> np.ndarray:
+    """Read an image file whole and decode it with OpenCV; FrameReadError names the file when it is
+    missing, truncated or not an image (a truncated JPEG is refused, not decoded with a grey bottom)."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise FrameReadError(f"cannot read {what} {path} ({exc.strerror or exc}); check that the file exists") from None
+    _check_complete(data, path, what)
+    try:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
+    except cv2.error:
+        image = None
     if image is None:
-        raise FrameReadError(f"cannot decode frame {path}: the file is missing, truncated or not an image")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        raise FrameReadError(f"cannot decode {what} {path}: the file is missing, truncated or not an image")
+    return image
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Decode an image file with OpenCV into an HxWx3 RGB uint8 array (complete files only)."""
+    return cv2.cvtColor(decode_image_file(path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 @dataclass(frozen=True)
@@ -190,7 +248,4 @@ class TrackingSequence:
         """Decode the transparency mask of frame ``index`` (HxW uint8)."""
         if self.mask_paths is None:
             raise FusionAdapterError(f"sequence {self.name} has no masks (expected a mask/ folder beside its frames)")
-        mask = cv2.imread(str(self.mask_paths[index]), cv2.IMREAD_GRAYSCALE)
-        if mask is None:
-            raise FrameReadError(f"cannot decode mask {self.mask_paths[index]}")
-        return mask
+        return decode_image_file(self.mask_paths[index], cv2.IMREAD_GRAYSCALE, what="mask")

@@ -23,14 +23,19 @@ from .metrics import (
 )
 from .protocol import Box, Tracker
 from .report import Table, attribute_table, plot_attributes, plot_curves, sequence_table, summary_table, write_report
-from .results import Evaluation, TrackerEvaluation, evaluate
+from .results import Evaluation, ResultsMismatchError, TrackerEvaluation, evaluate, record_mismatch
 from .runner import (
     RunSummary,
+    check_first_box,
     distributed_shard,
     is_finished,
+    read_record,
     read_results,
+    record_path,
     results_path,
+    run_provenance,
     run_tracker,
+    sequence_record,
     times_path,
     track_sequence,
     write_results,
@@ -45,6 +50,7 @@ __all__ = [
     "Evaluation",
     "FrameErrors",
     "OPEResult",
+    "ResultsMismatchError",
     "RunSummary",
     "Table",
     "Tracker",
@@ -52,6 +58,7 @@ __all__ = [
     "aggregate_ope",
     "attribute_table",
     "center_errors",
+    "check_first_box",
     "distributed_shard",
     "evaluate",
     "iou_continuous",
@@ -60,9 +67,14 @@ __all__ = [
     "ope",
     "plot_attributes",
     "plot_curves",
+    "read_record",
     "read_results",
+    "record_mismatch",
+    "record_path",
     "results_path",
+    "run_provenance",
     "run_tracker",
+    "sequence_record",
     "sequence_table",
     "summary_table",
     "times_path",

@@ -58,6 +58,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--convention", default="pytracking", choices=CONVENTIONS, help="metric convention")
     parser.add_argument("--exclude-invalid-frames", action="store_true", help="pytracking: leave invalid frames out")
     parser.add_argument("--skip-missing", action="store_true", help="score only sequences every result set has")
+    parser.add_argument(
+        "--pad-results", action="store_true",
+        help="results without a record may differ in length: pad with zero boxes or cut (pytracking's rule)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--force", action="store_true",
+        help="score results whose record says they were made on another benchmark (other lengths or first boxes)",
+    )  # fmt: skip
     parser.add_argument("--per-sequence", action="store_true", help="also print every sequence's scores")
 
 
@@ -76,9 +84,15 @@ def run(args: argparse.Namespace) -> int:
         exclude_invalid_frames=args.exclude_invalid_frames,
         skip_missing=args.skip_missing,
         dataset_name=dataset.name,
+        force=args.force,
+        pad=args.pad_results,
     )
     for name, missing in evaluation.missing.items():
         print(f"{name}: no results for {len(missing)} sequence(s), left out for all: {', '.join(missing)}")
+    for name, notes in evaluation.adjusted.items():
+        print(f"{name}: {len(notes)} sequence(s) do not fit the benchmark and were scored as asked:")
+        for note in notes:
+            print(f"  {note}")
     print()
     print(summary_table(evaluation).to_text())
     print()

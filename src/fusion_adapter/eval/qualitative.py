@@ -46,7 +46,10 @@ def qualitative_strip(
         raise FusionAdapterError(
             f"qualitative_strip draws at most {len(TRACKER_COLOURS)} result sets, got {len(results)}"
         )
-    boxes = {name: {s.name: read_results(results_path(folder, s.name)) for s in sequences} for name, folder in results.items()}
+    boxes = {
+        name: {s.name: read_results(results_path(folder, s.name)) for s in sequences}
+        for name, folder in results.items()
+    }
     rows = []
     for sequence in sequences:
         indices = np.linspace(0, len(sequence) - 1, frames_per_sequence).round().astype(int)
@@ -58,8 +61,8 @@ def qualitative_strip(
                 predicted = per_sequence[sequence.name]
                 if index < len(predicted):
                     _draw_box(frame, predicted[index] * scale, colour, 2)
-            cv2.putText(frame, f"{sequence.name} #{index + 1}", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
-                        cv2.LINE_AA)
+            label = f"{sequence.name} #{index + 1}"
+            cv2.putText(frame, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
             tiles.append(frame)
         rows.append(np.concatenate(tiles, axis=1))
     width = max(row.shape[1] for row in rows)

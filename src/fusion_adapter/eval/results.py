@@ -1,15 +1,30 @@
-"""Score result folders against a dataset: overall, per sequence and per attribute."""
+"""Score result folders against a dataset: overall, per sequence and per attribute.
+
+Results are checked against the benchmark before they are scored: a sequence whose record
+(``<name>_record.json``, written by the runner) names another frame count or first box, or whose
+results file changed after the run, is refused (``force=True`` scores it anyway); results without a
+record (pytracking, got10k) must have one row per ground-truth frame unless ``pad=True`` asks for the
+convention's padding rule.
+"""
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from ..data.sequence import ATTRIBUTES, TrackingSequence
 from ..errors import FusionAdapterError, MissingFileError, UnknownNameError
 from .metrics import OPEResult, aggregate_ope, ope
-from .runner import read_results, results_path
+from .runner import read_record, read_results, record_path, results_path
+
+
+class ResultsMismatchError(FusionAdapterError):
+    """Results that were not made on the benchmark they are scored against (other lengths or first boxes)."""
 
 
 @dataclass
@@ -33,6 +48,7 @@ class Evaluation:
     trackers: list[TrackerEvaluation]
     attribute_counts: dict[str, int]
     missing: dict[str, list[str]] = field(default_factory=dict)
+    adjusted: dict[str, list[str]] = field(default_factory=dict)  # result set -> what force/pad let through
 
     def __getitem__(self, name: str) -> TrackerEvaluation:
         for tracker in self.trackers:
@@ -49,11 +65,17 @@ def evaluate(
     exclude_invalid_frames: bool = False,
     skip_missing: bool = False,
     dataset_name: str | None = None,
+    force: bool = False,
+    pad: bool = False,
 ) -> Evaluation:
     """Score each named result folder (``<dir>/<sequence>.txt``) on every sequence of ``dataset``.
 
     A sequence without a results file is an error; with ``skip_missing`` it is left out for every
     result set (so all are compared on the same sequences) and listed in ``Evaluation.missing``.
+    Results whose record names another frame count or first box than the dataset's are refused
+    (``ResultsMismatchError``) unless ``force``; results without a record must have one row per frame
+    unless ``pad`` (or ``force``) lets the convention pad or cut them. What was let through is listed in
+    ``Evaluation.adjusted``.
     """
     if not results:
         raise FusionAdapterError("evaluate needs at least one result set: {'name': results_dir}")
@@ -83,11 +105,17 @@ def evaluate(
     if not scored:
         raise FusionAdapterError("no sequence has results in every result set; nothing to compare")
     counts = {a: sum(a in s.attributes for s in scored) for a in ATTRIBUTES}
+    predictions: dict[str, dict[str, np.ndarray]] = {}
+    adjusted: dict[str, list[str]] = {}
+    for name, folder in folders.items():
+        predictions[name], notes = _checked_results(name, folder, scored, force=force, pad=pad)
+        if notes:
+            adjusted[name] = notes
     trackers = []
     for name, folder in folders.items():
         per_sequence = {}
         for sequence in scored:
-            pred = read_results(results_path(folder, sequence.name))
+            pred = predictions[name][sequence.name]
             try:
                 per_sequence[sequence.name] = ope(
                     pred,
@@ -112,4 +140,76 @@ def evaluate(
         trackers=trackers,
         attribute_counts=counts,
         missing=missing,
+        adjusted=adjusted,
     )
+
+
+def _box(values: Sequence[float]) -> str:
+    return "(" + ", ".join(f"{float(v):g}" for v in values) + ")"
+
+
+def record_mismatch(record: Mapping[str, Any], sequence: TrackingSequence, results_file: Path) -> list[str]:
+    """What differs between a results record and the sequence it is scored on (empty when they fit)."""
+    problems = []
+    if record.get("frames") != len(sequence):
+        problems.append(f"it was tracked on {record.get('frames')} frames, the dataset has {len(sequence)}")
+    try:
+        recorded_box = np.asarray(record.get("first_box") or [np.nan] * 4, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        recorded_box = np.full(4, np.nan)
+    if recorded_box.shape != (4,) or not np.allclose(recorded_box, sequence.gt_boxes[0]):
+        problems.append(f"its first box was {_box(recorded_box)}, the dataset's is {_box(sequence.gt_boxes[0])}")
+    expected = record.get("results_sha256")
+    if expected and hashlib.sha256(results_file.read_bytes()).hexdigest() != expected:
+        problems.append(f"{results_file.name} was changed after the run (its SHA-256 differs from the record's)")
+    return problems
+
+
+def _made_on(record: Mapping[str, Any]) -> str:
+    root, split = record.get("dataset_root"), record.get("split")
+    where = root or record.get("sequence_path") or "an unrecorded dataset"
+    return f"{where}" + (f" split {split}" if split else "")
+
+
+def _checked_results(
+    name: str, folder: Path, sequences: list[TrackingSequence], *, force: bool, pad: bool
+) -> tuple[dict[str, np.ndarray], list[str]]:
+    """Read a result set's files and check them against the sequences; refuse mismatches unless allowed."""
+    boxes: dict[str, np.ndarray] = {}
+    notes: list[str] = []
+    refused: list[tuple[str, str]] = []  # (message, fix)
+    for sequence in sequences:
+        path = results_path(folder, sequence.name)
+        pred = read_results(path)
+        boxes[sequence.name] = pred
+        record = read_record(folder, sequence.name)
+        if record is not None:
+            problems = record_mismatch(record, sequence, path)
+            if not problems:
+                continue
+            what = f"sequence {sequence.name}: " + "; ".join(problems) + f" (tracked on {_made_on(record)})"
+            if force:
+                notes.append(what + "; scored anyway (force)")
+            else:
+                fix = (
+                    "score them on the benchmark they were made on, rerun the tracker on this one, or pass "
+                    f"force=True (--force) to score them anyway; {record_path(folder, sequence.name).name} "
+                    "holds the record"
+                )
+                refused.append((f"{path} does not fit the benchmark: {what}", fix))
+        elif len(pred) != len(sequence.gt_boxes):
+            what = f"sequence {sequence.name}: {len(pred)} result rows for {len(sequence.gt_boxes)} ground-truth frames"
+            if pad or force:
+                notes.append(what + "; padded with zero boxes or cut by the convention's rule (pad)")
+            else:
+                fix = (
+                    "these results carry no record of what they were made on; rerun the tracker on this benchmark, "
+                    "or pass pad=True (--pad-results) to pad them with zero boxes (failures) or cut them to the "
+                    "ground truth's length, as pytracking does"
+                )
+                refused.append((f"{path} does not fit the benchmark: {what}", fix))
+    if refused:
+        message, fix = refused[0]
+        more = f" ({len(refused) - 1} more sequence(s) of this result set do not fit either)" * (len(refused) > 1)
+        raise ResultsMismatchError(f"result set {name!r}: {message}{more}; {fix}")
+    return boxes, notes

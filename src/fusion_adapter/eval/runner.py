@@ -1,23 +1,30 @@
 """Run a tracker over a dataset and write pytracking-format results, resumably and in parallel.
 
 Each finished sequence leaves ``<results_dir>/<name>.txt`` (one ``x<TAB>y<TAB>w<TAB>h`` row per frame,
-integer pixels as pytracking writes them; the first row is the initial box) and ``<name>_time.txt``
-(seconds per frame, the first being ``initialize``). Files are written to a temporary name and moved
-into place, so a present results file is a complete one and an interrupted run resumes where it
-stopped. Sequences are sharded over worker processes and over torchrun ranks (RANK / WORLD_SIZE: rank
-r takes sequences r::world_size).
+integer pixels as pytracking writes them; the first row is the initial box), ``<name>_time.txt``
+(seconds per frame, the first being ``initialize``) and ``<name>_record.json`` (what the results were
+made on: dataset root and split, the sequence's frame count and first box, tracker, adapter checksum,
+precision, and the results file's SHA-256), which ``evaluate`` checks against the benchmark it scores
+on. Files are written to a temporary name and moved into place, the record before the results, so a
+present results file is a complete one and an interrupted run resumes where it stopped. Sequences are
+sharded over worker processes and over torchrun ranks (RANK / WORLD_SIZE: rank r takes sequences
+r::world_size).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import math
 import multiprocessing
 import os
 import queue as queue_module
 import re
 import time
 import traceback
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +39,15 @@ from .protocol import Box, Tracker
 
 TrackerOrFactory = Tracker | Callable[[], Tracker]
 _PROGRESS_EVERY = 25
+RECORD_FORMAT = "fusion-adapter-results"
+RECORD_VERSION = 1
+#: The run settings that must agree before a resumed run may keep results already in the folder.
+IDENTITY_KEYS: tuple[str, ...] = ("tracker", "adapter_sha256", "precision")
+#: Record keys the runner fills per sequence; a caller's provenance may not use them.
+SEQUENCE_KEYS = frozenset(
+    {"format", "format_version", "library_version", "sequence", "frames", "first_box", "dataset", "dataset_name",
+     "dataset_root", "split", "sequence_path", "results_sha256", "written_at"}
+)  # fmt: skip
 
 
 @dataclass
@@ -69,21 +85,52 @@ def times_path(results_dir: str | Path, name: str) -> Path:
     return Path(results_dir) / f"{name}_time.txt"
 
 
-def write_results(results_dir: str | Path, name: str, boxes: np.ndarray, times: Iterable[float]) -> Path:
-    """Write one sequence's boxes (tab separated, truncated to int as pytracking does) and times, atomically."""
+def record_path(results_dir: str | Path, name: str) -> Path:
+    """Where the record of what sequence ``name``'s results were made on goes."""
+    return Path(results_dir) / f"{name}_record.json"
+
+
+def _format_rows(boxes: np.ndarray) -> str:
+    rows = np.asarray(boxes, dtype=np.float64).astype(np.int64)
+    return "".join("\t".join(str(v) for v in row) + "\n" for row in rows)
+
+
+def write_results(
+    results_dir: str | Path,
+    name: str,
+    boxes: np.ndarray,
+    times: Iterable[float],
+    record: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write one sequence's boxes (tab separated, truncated to int as pytracking does) and times, atomically.
+
+    With ``record`` (see :func:`sequence_record`) ``<name>_record.json`` is written too, with the results
+    file's SHA-256, before the results file; without one a stale record of an earlier run is removed.
+    """
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
-    rows = np.asarray(boxes, dtype=np.float64).astype(np.int64)
+    text = _format_rows(boxes)
     atomic_write_text(times_path(results_dir, name), "".join(f"{t:f}\n" for t in times))
-    atomic_write_text(results_path(results_dir, name), "".join("\t".join(str(v) for v in row) + "\n" for row in rows))
+    if record is None:
+        record_path(results_dir, name).unlink(missing_ok=True)
+    else:
+        full = {**record, "results_sha256": hashlib.sha256(text.encode("utf-8")).hexdigest()}
+        atomic_write_text(record_path(results_dir, name), json.dumps(full, indent=2) + "\n")
+    atomic_write_text(results_path(results_dir, name), text)
     return results_path(results_dir, name)
 
 
 def read_results(path: str | Path) -> np.ndarray:
     """Read a results file (tab-, comma- or space-separated x,y,w,h rows) into an N x 4 float array."""
     path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"not a results file: not text ({exc.reason} at byte {exc.start})", path) from None
+    except OSError as exc:
+        raise DatasetError(f"cannot read the results file ({exc.strerror or exc})", path) from None
     rows = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
         fields = [f for f in re.split(r"[,\s]+", line.strip()) if f]
@@ -95,6 +142,104 @@ def read_results(path: str | Path) -> np.ndarray:
             raise DatasetError(f"expected 4 numbers (x,y,w,h), found {len(values)}", path, number)
         rows.append(values)
     return np.array(rows, dtype=np.float64).reshape(-1, 4)
+
+
+def read_record(results_dir: str | Path, name: str) -> dict[str, Any] | None:
+    """The record of sequence ``name``'s results, or None for results without one (pytracking, got10k)."""
+    path = record_path(results_dir, name)
+    if not path.is_file():
+        return None
+    fix = f"delete it to score {results_path(results_dir, name).name} as foreign results, or rerun the sequence"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FusionAdapterError(f"{path} is not a readable results record ({exc}); {fix}") from None
+    if not isinstance(data, dict) or data.get("format") != RECORD_FORMAT:
+        raise FusionAdapterError(f"{path} is not a fusion-adapter results record; {fix}")
+    if not isinstance(data.get("format_version"), int) or data["format_version"] > RECORD_VERSION:
+        raise FusionAdapterError(
+            f"{path} has record format version {data.get('format_version')!r}; this fusion-adapter reads up to "
+            f"{RECORD_VERSION}: upgrade fusion-adapter, or {fix}"
+        )
+    return data
+
+
+def _tracker_name(tracker: object) -> str:
+    """A default name for what tracks: the class (or factory function) name."""
+    if isinstance(tracker, type) or callable(tracker) and not hasattr(tracker, "track"):
+        return getattr(tracker, "__qualname__", type(tracker).__qualname__)
+    return type(tracker).__qualname__
+
+
+def run_provenance(tracker: object, provenance: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The run-wide part of a results record: tracker, adapter and its checksum, precision, caller's extras.
+
+    Defaults: the tracker's class name, no adapter, precision ``"float32"``; ``provenance`` overrides them
+    and may add JSON-serialisable keys of its own (paths become strings).
+    """
+    run: dict[str, Any] = {"tracker": _tracker_name(tracker), "adapter": None, "adapter_sha256": None}
+    run["precision"] = "float32"
+    given = {k: os.fspath(v) if isinstance(v, os.PathLike) else v for k, v in (provenance or {}).items()}
+    clash = sorted(set(given) & SEQUENCE_KEYS)
+    if clash:
+        raise FusionAdapterError(f"provenance keys {clash} are filled in per sequence by the runner; use other names")
+    run.update(given)
+    try:
+        json.dumps(run)
+    except (TypeError, ValueError) as exc:
+        raise FusionAdapterError(f"provenance must be JSON data (strings, numbers, lists, dicts): {exc}") from None
+    return run
+
+
+def sequence_record(sequence: TrackingSequence, run: Mapping[str, Any], dataset: object = None) -> dict[str, Any]:
+    """What one sequence's results are made on: the benchmark's side (frames, first box, root, split) and ``run``."""
+    from .. import __version__
+
+    root = getattr(dataset, "root", None)
+    return {
+        "format": RECORD_FORMAT,
+        "format_version": RECORD_VERSION,
+        "library_version": __version__,
+        "sequence": sequence.name,
+        "frames": len(sequence),
+        "first_box": [float(v) for v in sequence.gt_boxes[0]],
+        "dataset": sequence.dataset or None,
+        "dataset_name": getattr(dataset, "name", None),
+        "dataset_root": None if root is None else str(Path(root).resolve()),
+        "split": getattr(dataset, "split", None),
+        "sequence_path": None if sequence.path is None else str(Path(sequence.path).resolve()),
+        **run,
+        "written_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def check_first_box(sequence: TrackingSequence) -> None:
+    """Refuse a sequence a tracker cannot start on (no frames, or a first box without area), naming its file."""
+    groundtruth = sequence.meta.get("groundtruth")
+    if len(sequence) == 0 or len(sequence.gt_boxes) == 0:
+        raise DatasetError(f"sequence {sequence.name} has no frames or no first box to track", groundtruth)
+    x, y, w, h = (float(v) for v in sequence.gt_boxes[0])
+    if not (all(math.isfinite(v) for v in (x, y, w, h)) and w > 0 and h > 0):
+        raise DatasetError(
+            f"sequence {sequence.name}: the first frame's box ({x:g}, {y:g}, {w:g}, {h:g}) has no area; a tracker "
+            "is initialised with it, so it needs finite values with w > 0 and h > 0: fix the annotation",
+            groundtruth,
+            None if groundtruth is None else 1,
+        )
+
+
+def _resume_conflict(record: Mapping[str, Any], expected: Mapping[str, Any]) -> str | None:
+    """What makes results already in the folder not those this run would write, or None."""
+    differences = [
+        f"{key} {record.get(key)!r} (this run: {expected.get(key)!r})"
+        for key in IDENTITY_KEYS
+        if record.get(key) != expected.get(key)
+    ]
+    if record.get("frames") != expected["frames"]:
+        differences.append(f"{record.get('frames')} frames (the dataset has {expected['frames']})")
+    elif not np.allclose(np.asarray(record.get("first_box", []), dtype=np.float64), expected["first_box"]):
+        differences.append(f"first box {record.get('first_box')} (the dataset's is {expected['first_box']})")
+    return "; ".join(differences) or None
 
 
 def is_finished(results_dir: str | Path, sequence: TrackingSequence) -> bool:
@@ -169,6 +314,7 @@ def _run_shard(
     results_dir: Path,
     on_error: str,
     report: Callable[[tuple[Any, ...]], None],
+    records: Mapping[str, Mapping[str, Any]],
 ) -> None:
     """Track each sequence of a shard; report ('frames', n), ('done', name, n, s) or ('skipped', name, why)."""
     for sequence in sequences:
@@ -180,13 +326,20 @@ def _run_shard(
                 raise
             report(("skipped", sequence.name, str(exc)))
             continue
-        write_results(results_dir, sequence.name, boxes, times)
+        write_results(results_dir, sequence.name, boxes, times, records[sequence.name])
         report(("done", sequence.name, len(boxes), float(times.sum())))
 
 
-def _worker(tracker: TrackerOrFactory, sequences: list[TrackingSequence], results_dir: Path, on_error: str, queue: Any) -> None:
+def _worker(
+    tracker: TrackerOrFactory,
+    sequences: list[TrackingSequence],
+    results_dir: Path,
+    on_error: str,
+    queue: Any,
+    records: Mapping[str, Mapping[str, Any]],
+) -> None:
     try:
-        _run_shard(tracker, sequences, results_dir, on_error, queue.put)
+        _run_shard(tracker, sequences, results_dir, on_error, queue.put, records)
     except BaseException as exc:  # the parent re-raises it with the worker's traceback
         queue.put(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
     finally:
@@ -214,12 +367,16 @@ def run_tracker(
     progress: bool = True,
     rank: int | None = None,
     world_size: int | None = None,
+    provenance: Mapping[str, Any] | None = None,
 ) -> RunSummary:
-    """Track every unfinished sequence of ``dataset`` and write its results into ``results_dir``.
+    """Track every unfinished sequence of ``dataset`` and write its results (and record) into ``results_dir``.
 
     ``tracker`` is a protocol object (re-initialised on every sequence) or a zero-argument factory
     called once per sequence. ``workers`` > 1 forks that many processes; ``rank``/``world_size``
-    default to torchrun's environment. ``on_error='skip'`` records bad frames instead of stopping.
+    default to torchrun's environment. ``on_error='skip'`` records bad frames and unusable first boxes
+    instead of stopping. ``provenance`` (``tracker``, ``adapter``, ``adapter_sha256``, ``precision``, any
+    JSON extras) goes into every ``<name>_record.json``; results already in the folder are kept only when
+    their record names the same tracker, adapter checksum, precision, frame count and first box.
     """
     if on_error not in ON_ERROR:
         raise FusionAdapterError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
@@ -230,12 +387,28 @@ def run_tracker(
     world_size = env_world if world_size is None else world_size
     if not 0 <= rank < world_size:
         raise FusionAdapterError(f"rank {rank} is not in range for world_size {world_size}")
+    run = run_provenance(tracker, provenance)
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
     summary = RunSummary(results_dir)
-    todo = []
+    todo, records = [], {}
     for sequence in list(dataset)[rank::world_size]:
+        try:
+            check_first_box(sequence)
+        except DatasetError as exc:
+            if on_error == "raise":
+                raise
+            summary.skipped.append(SkippedSequence(sequence.name, str(exc)))
+            continue
+        records[sequence.name] = sequence_record(sequence, run, dataset)
         if is_finished(results_dir, sequence):
+            existing = read_record(results_dir, sequence.name)
+            conflict = None if existing is None else _resume_conflict(existing, records[sequence.name])
+            if conflict:
+                raise FusionAdapterError(
+                    f"{results_path(results_dir, sequence.name)} is already there but was made with {conflict}; "
+                    "write into another results folder, or delete that sequence's files to track it again"
+                )
             summary.already_done.append(sequence.name)
         else:
             todo.append(sequence)
@@ -256,9 +429,9 @@ def run_tracker(
 
     try:
         if workers == 1 or len(todo) == 1:
-            _run_shard(tracker, todo, results_dir, on_error, handle)
+            _run_shard(tracker, todo, results_dir, on_error, handle, records)
         else:
-            _run_parallel(tracker, todo, results_dir, on_error, min(workers, len(todo)), handle)
+            _run_parallel(tracker, todo, results_dir, on_error, min(workers, len(todo)), handle, records)
     finally:
         bar.close()
     order = {s.name: i for i, s in enumerate(todo)}
@@ -273,12 +446,15 @@ def _run_parallel(
     on_error: str,
     workers: int,
     handle: Callable[[tuple[Any, ...]], None],
+    records: Mapping[str, Mapping[str, Any]],
 ) -> None:
     methods = multiprocessing.get_all_start_methods()
     context = multiprocessing.get_context("fork" if "fork" in methods else None)
     queue = context.Queue()
     processes = [
-        context.Process(target=_worker, args=(tracker, todo[w::workers], results_dir, on_error, queue), daemon=True)
+        context.Process(
+            target=_worker, args=(tracker, todo[w::workers], results_dir, on_error, queue, records), daemon=True
+        )
         for w in range(workers)
     ]
     for process in processes:

@@ -122,8 +122,10 @@ def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset 
     if manifest_path.exists():
         old = json.loads(manifest_path.read_text())
         if old.get("preset") != preset.to_dict() or old.get("seed") != seed:
-            raise FusionAdapterError(f"{root} already holds a benchmark of preset {old.get('preset', {}).get('name')!r} "
-                             f"seed {old.get('seed')}; rerun with those, or choose another --out (or delete it)")
+            raise FusionAdapterError(
+                f"{root} already holds a benchmark of preset {old.get('preset', {}).get('name')!r} "
+                f"seed {old.get('seed')}; rerun with those, or choose another --out (or delete it)"
+            )
         previous = {e["path"]: e for e in old.get("sequences", [])}
     manifest: dict[str, Any] = {"format": "totb", "preset": preset.to_dict(), "seed": seed,
                                 "library_version": __version__, "attributes_order": list(ATTRIBUTES),
