@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 import fusion_adapter as fa
+from fusion_adapter.errors import StateError
 from tests.tiny_models import TINY_SPEC, TinySide, TinyTracker, tiny_adapter
 
 
@@ -228,7 +229,8 @@ def test_frozen_parts_stay_frozen_and_only_adapter_tensors_change(tiny_parts, im
     fused.train()
     assert fused.adapter.training and not net.training and not net.feature_extractor.bn1.training and not side.training
     assert all(not p.requires_grad for p in list(net.parameters()) + list(side.parameters()))
-    frozen_before = {k: v.clone() for k, v in {**net.state_dict(), **{f"side.{k}": v for k, v in side.state_dict().items()}}.items()}
+    frozen = {**net.state_dict(), **{f"side.{k}": v for k, v in side.state_dict().items()}}
+    frozen_before = {k: v.clone() for k, v in frozen.items()}
     adapter_before = {k: v.clone() for k, v in adapter.state_dict().items()}
     optimizer = torch.optim.AdamW([p for _, p in fused.trainable_parameters()], lr=1e-2)
     loss = fused(images).square().mean()
@@ -255,7 +257,9 @@ def test_attribute_access_falls_through_to_the_network(tiny_parts):
     net, adapter, side = tiny_parts
     fused = fa.attach(net, adapter, side, spec=TINY_SPEC)
     assert fused.head is net.head and fused.feature_extractor is net.feature_extractor
-    fused.detach()
+    assert fused.detach() is net
+    with pytest.raises(StateError, match="detached"):  # nothing reached through a detached model runs unfused
+        fused.head
 
 
 class DictBackboneTracker(nn.Module):

@@ -61,8 +61,10 @@ def test_corrupted_weights_without_checksum_are_refused(saved):
     del description["weights_sha256"]
     (directory / CONFIG_FILE).write_text(json.dumps(description))
     (directory / WEIGHTS_FILE).write_bytes(b"\x00" * 64)
+    with pytest.raises(ValueError, match="records no weights_sha256.*verify=False"):
+        fa.load_adapter(directory)  # without a checksum nothing loads unless asked for explicitly
     with pytest.raises(ValueError, match="not a readable safetensors file"):
-        fa.load_adapter(directory)
+        fa.load_adapter(directory, verify=False)
 
 
 def test_newer_format_is_refused(saved):
@@ -81,7 +83,7 @@ def test_weights_that_do_not_fit_the_config_are_refused(saved):
     description.pop("weights_sha256")
     (directory / CONFIG_FILE).write_text(json.dumps(description))
     with pytest.raises(ValueError, match="missing"):
-        fa.load_adapter(directory)
+        fa.load_adapter(directory, verify=False)
 
 
 def test_missing_files_say_what_a_checkpoint_holds(tmp_path):

@@ -12,14 +12,21 @@ Two hooks, named by a HookSpec:
 Pairing by content, not by call order, is what keeps fusion right when a tracker stores backbone
 features and re-runs the head's feature extractor on copies of them later, in other batch sizes
 (pytracking's ToMP tracker does this with its memory frames every frame). The fingerprint is exact
-and batch-invariant: an XOR reduction of every element's bits plus the values at fixed positions.
+and batch-invariant: XOR reductions of every element's bits and of the elements weighted by position,
+plus the values at fixed positions.
 Both caches are LRU-bounded. In eval mode without autograd, a sample whose fused result is cached is
 not recomputed, so a tracker pays the adapter once per new frame.
+
+Once a FusedModel is detached, calling it, reaching the network through it (``fused.head``) or
+building an online tracker on it raises instead of quietly running the plain network; the library's
+online trackers check :func:`check_attached` before every frame, so a tracker built on a fused model
+never goes on unfused. The network ``detach()`` returns is the untouched module.
 """
 
 from __future__ import annotations
 
 import hashlib
+import sys
 import threading
 import weakref
 from collections import OrderedDict
@@ -39,27 +46,43 @@ from .spec import HookSpec, replace_output, resolve_submodule, select_output
 _SAMPLED_POSITIONS = 64
 _ATTACHED: weakref.WeakKeyDictionary[nn.Module, FusedModel] = weakref.WeakKeyDictionary()
 _ATTACH_LOCK = threading.Lock()
+_CALL_IMPL_CODE = nn.Module._call_impl.__code__
+DETACHED_MESSAGE = (
+    "this FusedModel was detached, so it (and every tracker built on it) would run the plain network; attach "
+    "again with fa.attach(...) to fuse, or use the network that detach() returned for the plain tracker"
+)
 
 
 def fingerprints(batch: torch.Tensor) -> list[bytes]:
-    """One exact, batch-invariant digest per sample of ``batch`` (copies of a sample get the same one)."""
+    """One exact, batch-invariant digest per sample of ``batch`` (copies of a sample get the same one).
+
+    Three parts, each computed per sample by elementwise operations and an XOR reduction, so that
+    neither batch size nor memory layout changes them: the XOR of every element's bits, the XOR of
+    every element times a fixed weight of its position (so that moved values, e.g. an object shifted on
+    a plain background, change the digest), and the values at fixed positions.
+    """
     flat = batch.detach().reshape(batch.shape[0], -1)
     numel = flat.shape[1]
     positions = _sample_positions(numel, flat.device)
-    xor_hash = torch.hash_tensor(flat, dim=1).cpu().numpy() if numel else None
+    hashes = None
+    if numel:
+        values = flat if flat.is_floating_point() else flat.to(torch.float64)
+        weighted = values * _position_weights(numel, values.device, values.dtype)
+        hashes = torch.stack([torch.hash_tensor(flat, dim=1), torch.hash_tensor(weighted, dim=1)], 1).cpu().numpy()
     sampled = flat[:, positions].float().cpu().numpy()
     header = f"{tuple(batch.shape[1:])}{batch.dtype}".encode()
     digests = []
     for i in range(flat.shape[0]):
         h = hashlib.blake2b(header, digest_size=16)
-        if xor_hash is not None:
-            h.update(xor_hash[i].tobytes())
+        if hashes is not None:
+            h.update(hashes[i].tobytes())
         h.update(sampled[i].tobytes())
         digests.append(h.digest())
     return digests
 
 
 _POSITIONS_CACHE: dict[tuple[int, str], torch.Tensor] = {}
+_WEIGHTS_CACHE: dict[tuple[int, str, torch.dtype], torch.Tensor] = {}
 
 
 def _sample_positions(numel: int, device: torch.device) -> torch.Tensor:
@@ -71,6 +94,38 @@ def _sample_positions(numel: int, device: torch.device) -> torch.Tensor:
         positions = torch.randperm(numel, generator=generator)[:count].to(device)
         _POSITIONS_CACHE[key] = positions
     return positions
+
+
+def _position_weights(numel: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """Fixed weights in [1, 2), one per position, in a shuffled order (a function of ``numel`` only); distinct,
+    so that one value at two positions gives two products (for float32 up to 2**23 positions)."""
+    key = (numel, str(device), dtype)
+    weights = _WEIGHTS_CACHE.get(key)
+    if weights is None:
+        generator = torch.Generator().manual_seed(numel + 1)
+        steps = torch.randperm(numel, generator=generator).to(torch.float64)
+        weights = (1.0 + steps / numel).to(device=device, dtype=dtype)
+        if len(_WEIGHTS_CACHE) > 64:  # a few sizes per tracker; keep the cache bounded all the same
+            _WEIGHTS_CACHE.clear()
+        _WEIGHTS_CACHE[key] = weights
+    return weights
+
+
+def _is_running(module: nn.Module) -> bool:
+    """Whether ``module``'s forward is on this thread's call stack (for the diagnosis of a failed lookup)."""
+    frame = sys._getframe(1)
+    while frame is not None:
+        if frame.f_code is _CALL_IMPL_CODE and frame.f_locals.get("self") is module:
+            return True
+        frame = frame.f_back
+    return False
+
+
+def check_attached(net: nn.Module) -> None:
+    """Raise :class:`StateError` when ``net`` is a detached FusedModel; online trackers call it before each frame,
+    so that a tracker built on a fused model never goes on with the plain network."""
+    if getattr(net, "attached", True) is False:
+        raise StateError(DETACHED_MESSAGE)
 
 
 class _LRU:
@@ -136,8 +191,17 @@ class _FusionHooks:
         self.fused_reused = 0
         self.fused_computed = 0
         self._local = threading.local()
-        image_module = resolve_submodule(net, spec.image_module, "HookSpec.image_module")
+        image_module = self.image_module = resolve_submodule(net, spec.image_module, "HookSpec.image_module")
         self.feature_module = resolve_submodule(net, spec.feature_module, "HookSpec.feature_module")
+        if self.feature_module is not image_module and any(m is self.feature_module for m in image_module.modules()):
+            raise ContractError(
+                f"HookSpec.feature_module {spec.feature_module!r} is inside HookSpec.image_module "
+                f"{spec.image_module or '(the whole network)'!r}: it runs while the image module is still running, "
+                "before the image hook has read the images and made their side features. Point image_module at the "
+                f"module that takes the images and returns before {spec.feature_module!r} runs (e.g. the backbone), "
+                "and feature_module at a module the network calls on that output; or fuse the image module's own "
+                "output (feature_module equal to image_module, with feature_key for one entry of it)"
+            )
         self._watched = [*adapter.parameters(), *self.feature_module.parameters()]
         self.handles = [
             image_module.register_forward_hook(self._on_images),
@@ -221,13 +285,7 @@ class _FusionHooks:
         for i in todo:
             sample = self.side_cache.get(digests[i])
             if sample is None:
-                raise ContractError(
-                    f"{self.spec.feature_module!r} received features whose image never passed "
-                    f"{self.spec.image_module!r} while the adapter was attached (or whose side features were "
-                    f"evicted from the cache of {self.side_cache.capacity} samples). Its first input must be "
-                    "(a copy of) a tensor the image module returned; raise cache_size in fa.attach() if a tracker "
-                    "keeps more memory frames than that."
-                )
+                raise ContractError(self._unpaired_message())
             sides.append(sample)
         side_batches = [torch.stack([s[k] for s in sides]) for k in range(len(sides[0]))]
         index = torch.tensor(todo, device=main.device)
@@ -235,7 +293,9 @@ class _FusionHooks:
         self.fused_computed += len(todo)
         if self.check_finite and not torch.isfinite(computed).all():
             where = "main features" if not torch.isfinite(main).all() else (
-                "side features" if not all(torch.isfinite(s).all() for s in side_batches) else "adapter weights or output"
+                "side features"
+                if not all(torch.isfinite(s).all() for s in side_batches)
+                else "adapter weights or output"
             )
             raise FloatingPointError(
                 f"the fused output at {self.spec.feature_module!r} holds NaN/Inf (first non-finite input: {where}); "
@@ -244,11 +304,36 @@ class _FusionHooks:
         if len(todo) == len(keys):
             result = computed
         else:
-            result = torch.stack([hit if hit is not None else computed[first_of[key]] for key, hit in zip(keys, cached)])
+            result = torch.stack(
+                [hit if hit is not None else computed[first_of[key]] for key, hit in zip(keys, cached)]
+            )
         if reuse:
             for j, i in enumerate(todo):
                 self.fused_cache.put(keys[i], computed[j].clone())
         return result
+
+    def _unpaired_message(self) -> str:
+        """Why the feature module's input has no side features, as far as this thread's calls tell."""
+        feature, image = self.spec.feature_module, self.spec.image_module
+        if _is_running(self.image_module):
+            return (
+                f"{feature!r} ran while {image!r} was still running (the image module calls it), so the images' side "
+                f"features did not exist yet: the image hook reads them when {image!r} returns. Point "
+                f"HookSpec.image_module at a module that returns before {feature!r} runs (e.g. the backbone)"
+            )
+        if self.calls()[0] == 0:
+            return (
+                f"{feature!r} received features whose image never passed {image!r} while the adapter was attached "
+                f"(it never ran in this thread), so no side features were made; run the network (or its {image!r}) "
+                "on the images first, or point HookSpec.image_module at the module that takes the images"
+            )
+        return (
+            f"{feature!r} received features that are not (a copy of) a tensor {image!r} returned while the adapter "
+            "was attached (the network changes that output before passing it on, or the images went through with "
+            f"fusion disabled), or whose side features were evicted from the cache of {self.side_cache.capacity} "
+            f"samples. Point HookSpec.image_module at the module whose output {feature!r} takes, or raise cache_size "
+            "in fa.attach() if a tracker keeps more memory frames than that."
+        )
 
     def _state_token(self) -> bytes:
         """Changes whenever adapter or feature-module weights change (in-place updates bump _version)."""
@@ -284,7 +369,8 @@ class FusedModel(nn.Module):
     Attribute access falls through to the network (``fused.extract_backbone(...)``), ``fused(...)``
     calls it, ``train()`` trains only the adapter (frozen parts stay in eval mode), ``disabled()``
     gives back the original tracker inside a ``with`` block (in the calling thread), and ``detach()``
-    removes every hook and restores the network's flags.
+    removes every hook, restores the network's flags and returns the network; after it, calling ``fused``,
+    attribute access that falls through to the network and ``online_tracker()`` raise :class:`StateError`.
     """
 
     def __init__(
@@ -322,6 +408,8 @@ class FusedModel(nn.Module):
         except AttributeError:
             modules = self.__dict__.get("_modules", {})
             if "net" in modules:
+                if self.__dict__.get("_hooks") is None:
+                    raise StateError(DETACHED_MESSAGE) from None
                 return getattr(modules["net"], name)
             raise
 
@@ -332,7 +420,7 @@ class FusedModel(nn.Module):
     @property
     def hooks(self) -> _FusionHooks:
         if self._hooks is None:
-            raise StateError("this FusedModel was detached; call fa.attach() again to fuse")
+            raise StateError(DETACHED_MESSAGE)
         return self._hooks
 
     def forward(self, *args: Any, **kwargs: Any) -> Any:
@@ -364,22 +452,25 @@ class FusedModel(nn.Module):
 
     def detach(self) -> nn.Module:
         """Remove every hook, restore requires_grad and train/eval flags, and return the network."""
+        net = self.net
         if self._hooks is None:
-            return self.net
+            return net
         self._hooks.remove()
         self._hooks = None
-        for root in (self.net, *self.side):
+        for root in (net, *self.side):
             for p in root.parameters():
                 p.requires_grad_(self._saved_flags["requires_grad"].get(id(p), p.requires_grad))
             for m in root.modules():
                 m.training = self._saved_flags["training"].get(id(m), m.training)
         with _ATTACH_LOCK:
-            if _ATTACHED.get(self.net) is self:
-                del _ATTACHED[self.net]
-        return self.net
+            if _ATTACHED.get(net) is self:
+                del _ATTACHED[net]
+        return net
 
     def online_tracker(self, **params: Any) -> Any:
         """The binding's online tracker running on this fused network, in eval mode (fused results reused)."""
+        if self._hooks is None:  # a detached model refuses, as every tracker built on it does
+            raise StateError(DETACHED_MESSAGE)
         if self.binding is None or self.binding.tracker_factory is None:
             raise StateError("this network's binding has no online tracker; attach with tracker=NAME of one that has")
         return self.binding.tracker_factory(self.eval(), **params)
@@ -392,7 +483,8 @@ class FusedModel(nn.Module):
         """PEFT-style one-liner: trainable / all parameters."""
         trainable = sum(p.numel() for _, p in self.trainable_parameters())
         total = sum(p.numel() for p in self.parameters())
-        return f"trainable params: {trainable:,} || all params: {total:,} || trainable%: {100.0 * trainable / max(total, 1):.4f}"
+        share = 100.0 * trainable / max(total, 1)
+        return f"trainable params: {trainable:,} || all params: {total:,} || trainable%: {share:.4f}"
 
     def print_trainable_parameters(self) -> None:
         print(self.trainable_parameters_report())
@@ -417,6 +509,8 @@ def attach(
         raise FusionAdapterError("give exactly one of tracker=NAME (a registered binding) or spec=fa.HookSpec(...)")
     if not isinstance(net, nn.Module):
         raise TypeError(f"net must be an nn.Module, got {type(net).__name__}")
+    if isinstance(net, FusedModel):
+        raise StateError("net is already a FusedModel; attach to the network itself (fused.detach() returns it)")
     if hasattr(net, "_orig_mod"):
         raise TypeError("net is a torch.compile'd module: attach the adapter first, then compile the FusedModel")
     if not isinstance(adapter, FeatureFusionAdapter):

@@ -2,9 +2,11 @@
 
 The JSON records the library version, the adapter's config, the tracker binding and hook spec it was
 made for, the side branch, and free-form training information, plus the weights' SHA-256 so that a
-truncated or corrupted weight file is refused. Both files are written atomically (temporary file,
-then rename), the JSON last, so a directory never holds a half-written checkpoint. Nothing is ever
-unpickled.
+truncated or corrupted weight file is refused (a description without it loads only with
+``verify=False``); weights holding NaN or Inf are refused whatever the checksum says. Both files are
+written to temporary files first and then renamed into place, the JSON last, so a full disk never
+leaves a half-written file and a directory never pairs a description with weights it does not
+describe. Nothing is ever unpickled.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from torch import nn
 from . import __version__
 from .adapter import AdapterConfig, FeatureFusionAdapter
 from .errors import FusionAdapterError, MissingFileError
-from .fileio import atomic_write_bytes
+from .fileio import atomic_write_files
 from .registry import TrackerBinding, resolve_binding
 from .spec import HookSpec
 
@@ -123,8 +125,7 @@ def save_adapter(
         text = json.dumps(description, indent=2, sort_keys=True)
     except TypeError as exc:
         raise TypeError(f"save_adapter: extra information must be JSON-serialisable ({exc})") from None
-    atomic_write_bytes(directory / WEIGHTS_FILE, weights)
-    atomic_write_bytes(directory / CONFIG_FILE, (text + "\n").encode())
+    atomic_write_files([(directory / WEIGHTS_FILE, weights), (directory / CONFIG_FILE, (text + "\n").encode())])
     return directory
 
 
@@ -133,12 +134,15 @@ def load_adapter(
     *,
     tracker: str | None = None,
     map_location: str | torch.device = "cpu",
+    verify: bool = True,
 ) -> tuple[FeatureFusionAdapter, AdapterInfo]:
     """Rebuild an adapter from ``directory`` and load its weights strictly.
 
-    Refuses a missing, truncated or corrupted weight file, a description from a newer format, weights
-    that do not match the recorded architecture, and (when ``tracker`` is given) an adapter made for
-    another tracker. The returned adapter carries ``checkpoint_info`` so that ``fa.attach`` can check it.
+    Refuses a missing, truncated or corrupted weight file, a description without the weights' checksum
+    (unless ``verify=False``, which skips the checksum), weights holding NaN/Inf, a description from a
+    newer format, weights that do not match the recorded architecture, and (when ``tracker`` is given)
+    an adapter made for another tracker. The returned adapter carries ``checkpoint_info`` so that
+    ``fa.attach`` can check it.
     """
     directory = Path(directory)
     config_path, weights_path = directory / CONFIG_FILE, directory / WEIGHTS_FILE
@@ -163,15 +167,29 @@ def load_adapter(
         )
     weights = weights_path.read_bytes()
     expected = description.get("weights_sha256")
-    if expected and hashlib.sha256(weights).hexdigest() != expected:
-        raise FusionAdapterError(
-            f"{weights_path} does not match the checksum recorded in {CONFIG_FILE}: the file is truncated or "
-            "corrupted; copy it again"
-        )
+    if verify:
+        if not expected:
+            raise FusionAdapterError(
+                f"{config_path} records no weights_sha256, so {WEIGHTS_FILE} cannot be checked for truncation or "
+                "corruption; save the adapter again with fa.save_adapter, or load it unchecked with "
+                "fa.load_adapter(..., verify=False) if you trust the files"
+            )
+        if hashlib.sha256(weights).hexdigest() != expected:
+            raise FusionAdapterError(
+                f"{weights_path} does not match the checksum recorded in {CONFIG_FILE}: the file is truncated or "
+                "corrupted, or the two files come from different saves; copy (or save) the adapter again"
+            )
     try:
         state = load_safetensors_bytes(weights)
     except (SafetensorError, ValueError) as exc:
         raise FusionAdapterError(f"{weights_path} is not a readable safetensors file ({exc}); copy it again") from None
+    broken = sorted(k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all()))
+    if broken:
+        raise FusionAdapterError(
+            f"{weights_path} holds NaN/Inf values in {', '.join(broken[:5])}{' ...' if len(broken) > 5 else ''}: "
+            "an adapter trained into non-finite weights (or a damaged file) would fuse garbage; use an earlier "
+            "checkpoint, or train again with a lower learning rate"
+        )
     config = AdapterConfig.from_dict(description["adapter"])
     adapter = FeatureFusionAdapter.from_config(config)
     missing, unexpected = _compare_keys(adapter.state_dict(), state)
@@ -205,18 +223,19 @@ def load_fused(
     *,
     net: torch.nn.Module | None = None,
     side: torch.nn.Module | list[torch.nn.Module] | None = None,
+    verify: bool = True,
     **network_kwargs: Any,
 ) -> FusedModel:
     """Rebuild a whole fused tracker from an adapter directory: network, side branch, adapter, hooks.
 
     The network comes from the recorded tracker binding (``network_kwargs``, e.g. ``checkpoint=`` or
     ``pretrained=True``, go to its builder) unless ``net`` is given; the side branch is recreated from
-    its recorded registry name and config unless ``side`` is given.
+    its recorded registry name and config unless ``side`` is given. ``verify`` goes to :func:`load_adapter`.
     """
     from .attach import attach
     from .registry import TRACKERS
 
-    adapter, info = load_adapter(directory)
+    adapter, info = load_adapter(directory, verify=verify)
     if net is None:
         if info.tracker is None:
             raise FusionAdapterError(

@@ -49,7 +49,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "fusion_adapter.export_cli",
         "export a saved adapter (directory from save_adapter / train) to ONNX, checked against onnxruntime",
     ),
-    "synth": ("fusion_adapter.data.synthetic.cli", "render a synthetic TOTB-layout benchmark of transparent and opaque objects"),
+    "synth": (
+        "fusion_adapter.data.synthetic.cli",
+        "render a synthetic TOTB-layout benchmark of transparent and opaque objects",
+    ),
     "list": ("fusion_adapter.list_cli", "list registered trackers and side branches (wildcards allowed)"),
 }
 
@@ -104,6 +107,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         parser = build_parser(_chosen_command(argv))
         args = parser.parse_args(argv)
+        args.command_line = argv  # what a command that prints how to rerun itself repeats (train's --resume)
         if args.command is None:
             parser.print_help()
             return EXIT_USAGE

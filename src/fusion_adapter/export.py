@@ -5,6 +5,9 @@
 (side maps are resampled to the main grid inside the graph). ``FusedFeaturePath`` bakes a network's
 backbone -> head feature module -> adapter into one explicit module that calls the modules'
 ``forward`` directly, so the hooks of an attached model are never traced or exported.
+
+Both write to a temporary file beside the target, check it there and only then rename it into place:
+an export that fails (the exporter, the parity check, a full disk) leaves a previous file untouched.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from torch import nn
 
 from .adapter import FeatureFusionAdapter
 from .errors import FusionAdapterError
+from .fileio import atomic_output
 from .registry import TrackerBinding, resolve_binding
 from .side.base import declared_side_dims, run_sides
 from .spec import HookSpec, resolve_submodule, select_entry, select_output
@@ -92,7 +96,9 @@ class FusedFeaturePath(nn.Module):
         self.spec = spec
         self.backbone = resolve_submodule(network, spec.image_module, "HookSpec.image_module")
         same = spec.feature_module == spec.image_module
-        self.feature_module = None if same else resolve_submodule(network, spec.feature_module, "HookSpec.feature_module")
+        self.feature_module = (
+            None if same else resolve_submodule(network, spec.feature_module, "HookSpec.feature_module")
+        )
         self.backbone_key = backbone_key
         self.adapter = adapter
         branches = [] if sides is None else ([sides] if isinstance(sides, nn.Module) else list(sides))
@@ -166,7 +172,6 @@ def _export(
     verbose: bool,
 ) -> None:
     """torch.onnx.export (torch.export-based) of ``module(first, *rest)`` with per-input dynamic axes."""
-    path.parent.mkdir(parents=True, exist_ok=True)
     sink = io.StringIO()
     redirect = contextlib.nullcontext() if verbose else contextlib.redirect_stdout(sink)
     # torch.export wants the shapes nested like the arguments: (first, (rest...)) for forward(first, *rest).
@@ -216,6 +221,8 @@ def export_onnx(
     """
     if not isinstance(adapter, FeatureFusionAdapter):
         raise TypeError(f"export_onnx exports a fa.FeatureFusionAdapter, got {type(adapter).__name__}")
+    _check_sizes("feature_size", feature_size, "the feature-map height and width of the example inputs")
+    _check_sizes("batch", (batch,), "the example batch size")
     path = Path(path)
     cfg = adapter.config
     names = [MAIN_INPUT, *side_input_names(len(cfg.side_dims))]
@@ -229,11 +236,12 @@ def export_onnx(
     }
     for name in names[1:]:
         dynamic[name] = {0: dynamic[MAIN_INPUT][0], 2: dim(f"{name}_height"), 3: dim(f"{name}_width")}
-    _export(graph, inputs, path, names, dynamic, opset, verbose)
-    if check:
-        other = [(batch + 1, s[1], height + 3, width + 5) for s in shapes]
-        for trial in (inputs, _example_inputs(graph, other, seed=1)):
-            check_onnx_parity(graph, path, trial, atol=atol)
+    with atomic_output(path) as staged:
+        _export(graph, inputs, staged, names, dynamic, opset, verbose)
+        if check:
+            other = [(batch + 1, s[1], height + 3, width + 5) for s in shapes]
+            for trial in (inputs, _example_inputs(graph, other, seed=1)):
+                _checked(graph, staged, path, trial, atol)
     return path
 
 
@@ -254,6 +262,8 @@ def export_fused_path_onnx(
     The spatial size is fixed to ``image_size`` (tracker crops have one size). ``side_shapes`` gives the
     (C, h, w) of each side map input when the side branches are not inside the module.
     """
+    _check_sizes("image_size", image_size, "the image height and width")
+    _check_sizes("batch", (batch,), "the example batch size")
     path = Path(path)
     count = path_module.num_side_inputs
     if count and (side_shapes is None or len(side_shapes) != count):
@@ -265,10 +275,30 @@ def export_fused_path_onnx(
     inputs = _example_inputs(path_module, shapes)
     batch_dim = torch.export.Dim("batch")
     dynamic = {name: {0: batch_dim} for name in names}
-    _export(path_module, inputs, path, names, dynamic, opset, verbose)
-    if check:
-        check_onnx_parity(path_module, path, inputs, atol=atol)
+    with atomic_output(path) as staged:
+        _export(path_module, inputs, staged, names, dynamic, opset, verbose)
+        if check:
+            _checked(path_module, staged, path, inputs, atol)
     return path
+
+
+def _check_sizes(name: str, values: Sequence[int], what: str) -> None:
+    """Refuse sizes that are not positive integers (a zero size would fail deep inside the exporter)."""
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in values):
+        shown = values[0] if len(values) == 1 else tuple(values)
+        raise FusionAdapterError(f"{name}={shown!r}: {what} must be positive integers (>= 1)")
+
+
+def _checked(module: nn.Module, staged: Path, path: Path, inputs: Sequence[torch.Tensor], atol: float) -> None:
+    """The parity check of the staged file, its error naming the file that was not written."""
+    try:
+        check_onnx_parity(module, staged, inputs, atol=atol)
+    except ParityError as exc:
+        kept = "the previous file there is unchanged" if path.exists() else "nothing was written"
+        raise ParityError(
+            f"{str(exc).replace(str(staged), str(path))}; {path} was not written ({kept}). Export with a larger "
+            "atol if the difference is acceptable, or with check=False (--no-check) to skip the check"
+        ) from None
 
 
 def onnx_session(path: str | Path, device: str = "cpu") -> Any:

@@ -23,7 +23,7 @@ from .errors import FusionAdapterError, UnknownNameError
 class HookSpec:
     """Dotted module paths of the two hook points of a tracker network.
 
-    ``image_module``: a forward pre-hook reads its first positional argument, the images (B,3,H,W).
+    ``image_module``: a forward hook reads its first positional argument, the images (B,3,H,W).
     ``feature_module``: a forward hook replaces its output by the fused features; ``feature_key``
     selects the entry when that output is a dict (a key) or a tuple/list (an index).
     """

@@ -50,13 +50,46 @@ class InertObject:
 def _stand_in(full_name: str) -> tuple[type, str]:
     """A fresh InertObject subclass that claims ``full_name`` (module + qualname), for safe_globals."""
     module, _, qualname = full_name.rpartition(".")
-    cls = type(qualname.rpartition(".")[2] or "Foreign", (InertObject,), {"__module__": module or "__main__", "__qualname__": qualname})
+    namespace = {"__module__": module or "__main__", "__qualname__": qualname}
+    cls = type(qualname.rpartition(".")[2] or "Foreign", (InertObject,), namespace)
     return cls, full_name
 
 
-def _is_zip_checkpoint(path: str) -> bool:
+_REFUSED_GLOBAL = re.compile(r"GLOBAL (\S+)")
+_UNPICKLER_DETAIL = re.compile(r"WeightsUnpickler error: ([^\n]*)")
+_WEIGHTS_ONLY_REFUSAL = "Weights only load failed"
+
+
+def _file_kind(path: str) -> str:
+    """'zip' (torch.save's format), 'pickle' (the legacy format, a pickle stream) or 'other'."""
     with open(path, "rb") as f:
-        return f.read(4) == b"PK\x03\x04"
+        head = f.read(4)
+    if head == b"PK\x03\x04":
+        return "zip"
+    return "pickle" if head[:1] == b"\x80" else "other"
+
+
+def _not_a_checkpoint(path: str, detail: str) -> CheckpointError:
+    return CheckpointError(
+        f"{path} is not a torch checkpoint ({detail}); pass the tracker's weights: a pytracking .pth.tar "
+        "(torch.save) or a .safetensors file"
+    )
+
+
+def _holds_code(path: str, exc: BaseException) -> CheckpointError:
+    """The error for a pickle that needs more than inert stand-ins: torch's own advice to load it with
+    ``weights_only=False`` (which runs the file's code) is deliberately not passed on."""
+    text = str(exc)
+    named = _REFUSED_GLOBAL.search(text)
+    detail = f"it calls or builds {named.group(1)}" if named else None
+    if detail is None:
+        found = _UNPICKLER_DETAIL.search(text)
+        detail = found.group(1).strip() if found else "pickled objects that are not plain data"
+    return CheckpointError(
+        f"{path} holds code, not only data ({detail}): fusion-adapter never runs code from a checkpoint and will "
+        "not load it. Get the weights as a .safetensors file or as a plain state dict saved with "
+        "torch.save(net.state_dict()) from a source you trust"
+    )
 
 
 def load_pytracking_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> Any:
@@ -64,30 +97,46 @@ def load_pytracking_checkpoint(path: str | os.PathLike[str], map_location: str |
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise MissingFileError(f"checkpoint {path!r} does not exist")
+    kind = _file_kind(path)
+    if kind == "other":
+        raise _not_a_checkpoint(path, "neither a torch.save zip archive nor a pickle: perhaps a text or HTML file")
     names: list[str] = []
-    if _is_zip_checkpoint(path):
+    if kind == "zip":
         try:
             names = sorted(torch.serialization.get_unsafe_globals_in_checkpoint(path))
         except Exception as exc:
-            raise CheckpointError(f"{path}: not a readable torch.save checkpoint ({exc})") from exc
+            raise CheckpointError(
+                f"{path} is not a readable torch.save checkpoint ({exc}); it is truncated or damaged: copy it again"
+            ) from None
     for _ in range(64):  # legacy (non-zip) files name their foreign globals one load attempt at a time
         with torch.serialization.safe_globals([_stand_in(n) for n in names]):
             try:
                 return torch.load(path, map_location=map_location, weights_only=True)
             except Exception as exc:
-                match = _UNSAFE_GLOBAL.search(str(exc))
-                if match is None or match.group(1) in names:
-                    raise CheckpointError(f"{path}: cannot be loaded as a weights-only checkpoint: {exc}") from exc
-                names.append(match.group(1))
+                text = str(exc)
+                match = _UNSAFE_GLOBAL.search(text)
+                if match is not None and match.group(1) not in names:
+                    names.append(match.group(1))
+                    continue
+                if _WEIGHTS_ONLY_REFUSAL in text:
+                    raise _holds_code(path, exc) from None
+                raise CheckpointError(
+                    f"{path} is not a readable torch checkpoint ({type(exc).__name__}: {text or 'no details'}); "
+                    "it is truncated or damaged: copy it again"
+                ) from None
     raise CheckpointError(f"{path}: too many foreign classes pickled in the checkpoint ({len(names)})")
 
 
-def load_pytracking_state_dict(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+def load_pytracking_state_dict(
+    path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
+) -> dict[str, torch.Tensor]:
     """The network weights of a pytracking checkpoint (its ``'net'`` entry; a bare state dict also works)."""
     checkpoint = load_pytracking_checkpoint(path, map_location)
     if isinstance(checkpoint, Mapping) and "net" in checkpoint:
         weights = checkpoint["net"]
-    elif isinstance(checkpoint, Mapping) and checkpoint and all(isinstance(v, torch.Tensor) for v in checkpoint.values()):
+    elif (
+        isinstance(checkpoint, Mapping) and checkpoint and all(isinstance(v, torch.Tensor) for v in checkpoint.values())
+    ):
         weights = checkpoint
     else:
         keys = sorted(checkpoint)[:10] if isinstance(checkpoint, Mapping) else type(checkpoint).__name__

@@ -9,7 +9,10 @@ checkpoint must hold); :class:`TrainingLoop` does what every run needs:
 - Ctrl-C (SIGINT) finishes the current step, writes ``checkpoints/interrupted.safetensors`` (the
   position inside the epoch included) and stops with one line; a second Ctrl-C stops at once;
 - a NaN/Inf loss on any rank stops the run, naming the batch and the last good checkpoint;
-- one checkpoint format: safetensors tensors plus JSON metadata, written atomically, never pickled;
+- one checkpoint format: safetensors tensors plus JSON metadata, written atomically, never pickled; a
+  resume skips an unreadable (truncated) checkpoint, with a warning naming it, for the newest readable one;
+- one run per folder: ``train.lock`` (holding the pid) refuses a second run on the same folder while
+  the first runs; it is removed on exit, and a lock left by a killed run is taken over;
 - ``train.log``, ``metrics.jsonl`` (one line per step and per epoch), optional TensorBoard, a tqdm bar;
 - under torchrun, gradients are averaged over the ranks and only rank 0 writes files.
 """
@@ -19,8 +22,10 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import re
 import signal
+import socket
 import sys
 import threading
 import time
@@ -38,16 +43,34 @@ from torch import nn
 from tqdm import tqdm
 
 from ..binding import total_loss
-from ..errors import ExistingRunError, FusionAdapterError, MissingFileError
+from ..errors import ExistingRunError, FusionAdapterError, MissingFileError, StateError
 from ..fileio import atomic_write_bytes
 from . import distributed as ddp
 from .state import capture_rng, restore_rng
 
 logger = logging.getLogger("fusion_adapter.train")
 
+try:
+    import fcntl
+except ImportError:  # pragma: no cover (not POSIX: the lock relies on the pid alone)
+    fcntl = None
+
 CHECKPOINT_FORMAT = "fusion-adapter-train/2"
 INTERRUPTED = "interrupted.safetensors"
+LOCK_FILE = "train.lock"
 _EPOCH_FILE = re.compile(r"^epoch-(\d+)\.safetensors$")
+
+
+class UnreadableCheckpointError(FusionAdapterError):
+    """A training checkpoint that cannot be read (truncated, damaged); a resume falls back to an older one."""
+
+
+class RunLockedError(StateError):
+    """Another process is training in the same run folder."""
+
+
+class ResumeWarning(UserWarning):
+    """A resume skipped an unreadable checkpoint and continued from an older one."""
 
 
 class NonFiniteLossError(FusionAdapterError, FloatingPointError):
@@ -212,8 +235,10 @@ def load_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]
         with safe_open(str(path), framework="pt") as handle:
             raw = handle.metadata() or {}
             tensors = {k: handle.get_tensor(k) for k in handle.keys()}  # noqa: SIM118 (safe_open has no iterator)
+        if raw.get("format") == CHECKPOINT_FORMAT:
+            metadata = {k: json.loads(v) for k, v in raw.items() if k != "format"}
     except Exception as exc:  # every unreadable file gets the same actionable message
-        raise FusionAdapterError(
+        raise UnreadableCheckpointError(
             f"{path} is not a readable training checkpoint ({exc}); delete it to resume from an earlier one"
         ) from None
     if raw.get("format") != CHECKPOINT_FORMAT:
@@ -221,7 +246,114 @@ def load_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]
             f"{path} is not a fusion-adapter training checkpoint (format {raw.get('format')!r}); "
             "start a new run in another folder"
         )
-    return tensors, {k: json.loads(v) for k, v in raw.items() if k != "format"}
+    return tensors, metadata
+
+
+def checkpoint_candidates(directory: Path) -> list[Path]:
+    """The checkpoints a resume may continue, in the order it tries them: an interruption's, then the
+    end-of-epoch ones, newest first."""
+    interrupted = directory / INTERRUPTED
+    epochs = [path for _, path in reversed(list_checkpoints(directory))]
+    return ([interrupted] if interrupted.is_file() else []) + epochs
+
+
+class RunLock:
+    """``train.lock`` in a run folder: one training per folder at a time (see the module docstring).
+
+    The file holds the owner's pid and host; on POSIX it is also ``flock``ed, so a killed owner's lock is
+    released by the system and a new run takes it over (naming the dead pid). Without flock a lock whose pid
+    is not running on this host counts as stale.
+    """
+
+    def __init__(self, run_dir: str | Path) -> None:
+        self.path = Path(run_dir) / LOCK_FILE
+        self.stale_owner: str | None = None
+        self._fd: int | None = None
+        self._created_dir = False
+
+    def acquire(self) -> RunLock:
+        """Take the lock or raise :class:`RunLockedError` naming the process that holds it."""
+        if not self.path.parent.exists():
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._created_dir = True
+        for _ in range(10):  # another process may remove or replace the file between our open and lock
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            owner = _read_owner(fd)
+            if not self._lock(fd, owner):
+                os.close(fd)
+                raise RunLockedError(
+                    f"{self.path.parent} is in use by another training ({owner or 'owner unknown'}); wait for it to "
+                    f"finish or train into another folder. If no training runs there, delete {self.path}"
+                )
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if not same:
+                os.close(fd)
+                continue
+            if owner and owner.split()[0] != str(os.getpid()):
+                self.stale_owner = owner
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()} {socket.gethostname()}\n".encode())
+            os.fsync(fd)
+            self._fd = fd
+            return self
+        raise RunLockedError(
+            f"could not take {self.path}: other processes keep replacing it; train into another folder"
+        )
+
+    @staticmethod
+    def _lock(fd: int, owner: str) -> bool:
+        if fcntl is not None:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                return False
+            return True
+        return not _owner_alive(owner)  # pragma: no cover (not POSIX)
+
+    def release(self) -> None:
+        """Remove the lock file (and the run folder, when the lock made it and nothing else was written)."""
+        if self._fd is None:
+            return
+        try:
+            self.path.unlink(missing_ok=True)
+        finally:
+            os.close(self._fd)
+            self._fd = None
+        if self._created_dir:
+            with contextlib.suppress(OSError):
+                self.path.parent.rmdir()  # only when empty
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+def _read_owner(fd: int) -> str:
+    try:
+        return os.pread(fd, 256, 0).decode(errors="replace").strip()
+    except OSError:
+        return ""
+
+
+def _owner_alive(owner: str) -> bool:
+    """Whether the pid of a lock's ``"PID HOST"`` is a running process on this host (unknown hosts count as alive)."""
+    parts = owner.split()
+    if not parts or not parts[0].isdigit():
+        return False
+    if len(parts) > 1 and parts[1] != socket.gethostname():
+        return True
+    try:
+        os.kill(int(parts[0]), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _split(tensors: Mapping[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
@@ -301,15 +433,13 @@ class TrainingLoop:
         self.autocast = autocast
         self.main = ddp.rank() == 0
         self.last_good: Path | None = None
+        self._notes: list[tuple[str, bool]] = []  # (warning, already shown) from before the log was open
 
     # ------------------------------------------------------------------------------ checkpoints
     def newest_checkpoint(self) -> Path | None:
-        """The checkpoint a resume continues: an interruption's, else the newest end-of-epoch one."""
-        interrupted = self.checkpoint_dir / INTERRUPTED
-        if interrupted.is_file():
-            return interrupted
-        found = list_checkpoints(self.checkpoint_dir)
-        return found[-1][1] if found else None
+        """The checkpoint a resume tries first: an interruption's, else the newest end-of-epoch one."""
+        candidates = checkpoint_candidates(self.checkpoint_dir)
+        return candidates[0] if candidates else None
 
     def clear(self) -> None:
         """Delete the run's checkpoints (to start over in the same folder)."""
@@ -318,20 +448,36 @@ class TrainingLoop:
         (self.checkpoint_dir / INTERRUPTED).unlink(missing_ok=True)
 
     def _resume_state(self, resume: bool) -> tuple[dict[str, torch.Tensor], dict[str, Any], Path] | None:
-        path = self.newest_checkpoint()
+        candidates = checkpoint_candidates(self.checkpoint_dir)
         if not resume:
-            if path is not None:
+            if candidates:
                 raise ExistingRunError(
                     f"{self.run_dir} already holds a training run; continue it with --resume "
                     "(resume=True) or choose another output folder"
                 )
             return None
-        if path is None:
+        if not candidates:
             raise MissingFileError(
                 f"resume: no checkpoint in {self.checkpoint_dir}; start without --resume or point the output "
                 "folder at the run"
             )
-        tensors, metadata = load_checkpoint(path)
+        skipped: list[str] = []
+        for path in candidates:
+            try:
+                tensors, metadata = load_checkpoint(path)
+            except UnreadableCheckpointError as exc:
+                skipped.append(str(exc))
+                continue
+            break
+        else:
+            raise UnreadableCheckpointError(
+                f"resume: no checkpoint in {self.checkpoint_dir} is readable ({'; '.join(skipped)}); "
+                "start a new run (without --resume, in another folder)"
+            )
+        for reason in skipped:
+            note = f"resume: skipped an unreadable checkpoint, {reason.split(';')[0]}; resuming from {path} instead"
+            warnings.warn(note, ResumeWarning, stacklevel=3)
+            self._notes.append((note, True))
         self.job.check_resume(metadata["settings"], path)
         ranks = len(_split(tensors, "rng.").keys())
         if ranks != ddp.world_size():
@@ -389,6 +535,7 @@ class TrainingLoop:
         if self.progress:
             stream = logging.StreamHandler(sys.stderr)
             stream.setFormatter(logging.Formatter("%(message)s"))
+            stream.addFilter(lambda record: not getattr(record, "log_file_only", False))
             self._handlers.append(stream)
         for handler in self._handlers:
             logger.addHandler(handler)
@@ -408,7 +555,9 @@ class TrainingLoop:
             try:
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError:
-                logger.warning("the run asks for TensorBoard but it is not installed (pip install tensorboard); skipping it")
+                logger.warning(
+                    "the run asks for TensorBoard but it is not installed (pip install tensorboard); skipping it"
+                )
             else:
                 self._writer = SummaryWriter(self.run_dir / "tensorboard")
 
@@ -436,10 +585,21 @@ class TrainingLoop:
         checkpoint exactly. Returns the progress (``epoch < job.num_epochs`` when stopped early)."""
         if stop_after is not None and stop_after < 1:
             raise FusionAdapterError(f"stop_after must be >= 1 (or None), got {stop_after}")
+        lock = RunLock(self.run_dir) if self.main else contextlib.nullcontext()
+        with lock:
+            return self._run(resume, stop_after, lock if isinstance(lock, RunLock) else None)
+
+    def _run(self, resume: bool, stop_after: int | None, lock: RunLock | None) -> Progress:
+        self._notes = []
+        if lock is not None and lock.stale_owner:
+            owner = lock.stale_owner
+            self._notes.append((f"took over {lock.path}, left by a run that is no longer running ({owner})", False))
         restored = self._resume_state(resume)
         progress = Progress() if restored is None else Progress(**restored[1]["progress"])
         self._open_outputs(None if restored is None else progress.step)
         try:
+            for note, shown in self._notes:  # a note Python's warnings already showed goes to train.log only
+                logger.warning(note, extra={"log_file_only": shown})
             if restored is not None:
                 tensors, metadata, path = restored
                 self.job.load_state_tensors(_split(tensors, "state."))
@@ -477,7 +637,9 @@ class TrainingLoop:
                 if restored is not None and epoch == progress.epoch:
                     saved = restored[1]["optimization"]
                     if saved["key"] == optimization.key:
-                        _load_optimizer(optimization.optimizer, _split(restored[0], "optimizer."), saved["param_groups"])
+                        _load_optimizer(
+                            optimization.optimizer, _split(restored[0], "optimizer."), saved["param_groups"]
+                        )
                         if optimization.scheduler is not None and saved["scheduler"] is not None:
                             optimization.scheduler.load_state_dict(saved["scheduler"])
                         if scaler is not None and saved["scaler"]:

@@ -40,6 +40,12 @@ class ModelSpec:
     checkpoint: str | None = None
     options: dict[str, Any] = field(default_factory=dict)
 
+    def use_checkpoint(self, checkpoint: str) -> None:
+        """Load the weights from ``checkpoint`` instead of what the recipe says (its ``checkpoint`` and its
+        ``pretrained`` option, the bundled weights, both give way)."""
+        self.checkpoint = checkpoint
+        self.options.pop("pretrained", None)
+
     def factory_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for the registry's ``create``: the options plus ``checkpoint`` when set."""
         kwargs = dict(self.options)

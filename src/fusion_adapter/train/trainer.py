@@ -58,6 +58,8 @@ _RESUME_IGNORED = (
     "data.num_workers",
     "tracker.checkpoint",
     "side.checkpoint",
+    "tracker.options.pretrained",  # --tracker-checkpoint drops it; the frozen weights' checksum is compared anyway
+    "side.options.pretrained",
 )
 
 __all__ = ["FINETUNED_FILE", "NonFiniteLossError", "TrainResult", "TwoStepTrainer", "build_datasets", "build_fused"]

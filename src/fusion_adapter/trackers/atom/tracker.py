@@ -77,6 +77,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ...attach import check_attached
 from ...binding import IMAGENET
 from ...errors import FusionAdapterError, StateError
 from ..common.augmentation import ATOM_AUGMENTATION, AugmentationParams, augment_initial_patch, expanded_patch_size
@@ -459,6 +460,7 @@ class ATOMTracker:
     # ------------------------------------------------------------------ protocol
     def initialize(self, image: np.ndarray, box: Sequence[float]) -> None:
         """Start tracking the object in ``box`` (x, y, w, h) of the first frame."""
+        check_attached(self.net)
         _refuse_inference_mode("initialize")
         p = self.params
         tensor = frame_to_tensor(image, self.device)
@@ -521,6 +523,7 @@ class ATOMTracker:
 
     def track(self, image: np.ndarray) -> tuple[list[float], float]:
         """Locate the target in the next frame; returns (box x, y, w, h, peak score)."""
+        check_attached(self.net)
         if self.frame_num == 0:
             raise StateError("call initialize(image, box) before track(image)")
         _refuse_inference_mode("track")

@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ...attach import check_attached
 from ...binding import IMAGENET
 from ...errors import FusionAdapterError, StateError
 from ..common.augmentation import DIMP_AUGMENTATION, AugmentationParams, augment_initial_patch, expanded_patch_size
@@ -245,6 +246,7 @@ class DiMPTracker:
     # ------------------------------------------------------------------ protocol
     def initialize(self, image: np.ndarray, box: Sequence[float]) -> None:
         """Start tracking the object in ``box`` (x, y, w, h) of the first frame."""
+        check_attached(self.net)
         p = self.params
         tensor = frame_to_tensor(image, self.device)
         self.image_hw = (int(tensor.shape[-2]), int(tensor.shape[-1]))
@@ -304,6 +306,7 @@ class DiMPTracker:
 
     def track(self, image: np.ndarray) -> tuple[list[float], float]:
         """Locate the target in the next frame; returns (box x, y, w, h, peak score)."""
+        check_attached(self.net)
         if self.frame_num == 0:
             raise StateError("call initialize(image, box) before track(image)")
         p = self.params

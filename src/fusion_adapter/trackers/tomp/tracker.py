@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ...attach import check_attached
 from ...binding import IMAGENET, label_sigma
 from ...errors import FusionAdapterError, StateError
 from ..common.frames import check_box, check_frame_size, frame_to_tensor
@@ -146,6 +147,7 @@ class ToMPTracker:
     # ------------------------------------------------------------------ protocol
     def initialize(self, image: np.ndarray, box: Sequence[float]) -> None:
         """Start tracking the object in ``box`` (x, y, w, h) of the first frame."""
+        check_attached(self.net)
         tensor = self._to_tensor(image)
         self.image_hw = tuple(tensor.shape[-2:])
         box = self._check_box(box, self.image_hw[1], self.image_hw[0])
@@ -185,6 +187,7 @@ class ToMPTracker:
 
     def track(self, image: np.ndarray) -> tuple[list[float], float]:
         """Locate the target in the next frame; returns (box x, y, w, h, peak score)."""
+        check_attached(self.net)
         if self.frame_num == 0:
             raise StateError("call initialize(image, box) before track(image)")
         tensor = self._to_tensor(image)
