@@ -259,7 +259,7 @@ def test_attribute_access_falls_through_to_the_network(tiny_parts):
     assert fused.head is net.head and fused.feature_extractor is net.feature_extractor
     assert fused.detach() is net
     with pytest.raises(StateError, match="detached"):  # nothing reached through a detached model runs unfused
-        fused.head
+        fused.head  # noqa: B018 (the attribute access is what raises)
 
 
 class DictBackboneTracker(nn.Module):
