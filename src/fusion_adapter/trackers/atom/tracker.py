@@ -84,17 +84,16 @@ from ..common.augmentation import ATOM_AUGMENTATION, AugmentationParams, augment
 from ..common.augmentation import feature_dropout as dropout_copies
 from ..common.frames import check_box, check_frame_size, frame_to_tensor
 from ..common.iou_refine import (
-    BOX_REFINEMENT_SPACES,
-    BoxRefinementParams,
     IoUPredictor,
     iounet_modulation,
     iounet_predictor,
     refine_box,
 )
-from ..common.localization import Localization, LocalizationParams, localize, peak
+from ..common.localization import Localization, localize, peak
 from ..common.memory import SampleMemory
 from ..common.optimization import ConjugateGradient, GaussNewtonCG
-from ..common.patches import BORDER_MODES, Patch, place_patch, sample_patch
+from ..common.params import OnlineTrackerParams
+from ..common.patches import Patch, place_patch, sample_patch
 from .network import CLASSIFICATION_LAYER
 
 __all__ = [
@@ -114,17 +113,17 @@ _UPSAMPLE_PAD = 2  # cells of periodic extension around the score map (bicubic s
 
 
 @dataclass
-class ATOMTrackerParams:
+class ATOMTrackerParams(OnlineTrackerParams):
     """Online-tracking settings (defaults = pytracking's ATOM ``default`` parameter file; see the module docstring).
 
+    The sampling, memory, localisation and IoU-Net settings are :class:`..common.params.OnlineTrackerParams`;
     ``image_sample_size`` None means the network's crop size (288 for atom, 160 for atom_tiny).
     ``response_activation`` is 'none', 'relu', 'elu' or ('mlu', min value) as in pytracking.
     """
 
-    image_sample_size: int | None = None
-    search_area_scale: float = 5.0
-    border_mode: str = "replicate"
-    patch_max_scale_change: float | None = None
+    augmentation: AugmentationParams = ATOM_AUGMENTATION
+    train_skipping: int = 10
+    sample_memory_size: int = 250
     # Features and the online classifier.
     normalize_power: float | None = 2.0
     compressed_dim: int = 64
@@ -134,10 +133,6 @@ class ATOMTrackerParams:
     output_sigma_factor: float = 0.25
     response_activation: str | tuple[str, float] = ("mlu", 0.05)
     update_projection_matrix: bool = True
-    # First-frame augmentation and online learning.
-    use_augmentation: bool = True
-    augmentation: AugmentationParams = ATOM_AUGMENTATION
-    update_classifier: bool = True
     init_CG_iter: int = 60
     init_GN_iter: int = 6
     post_init_CG_iter: int = 0
@@ -146,49 +141,10 @@ class ATOMTrackerParams:
     fletcher_reeves: bool = False
     standard_alpha: bool = True
     CG_forgetting_rate: float | None = None
-    train_skipping: int = 10
-    sample_memory_size: int = 250
-    learning_rate: float = 0.01
-    init_samples_minimum_weight: float | None = 0.25
-    # Localisation.
-    advanced_localization: bool = True
-    target_not_found_threshold: float = 0.25
-    distractor_threshold: float = 0.8
-    hard_negative_threshold: float = 0.5
-    target_neighborhood_scale: float = 2.2
-    displacement_scale: float = 0.8
-    hard_negative_learning_rate: float = 0.02
-    update_scale_when_uncertain: bool = True
-    target_inside_ratio: float = 0.2
-    # IoU-Net box refinement.
-    use_iou_net: bool = True
-    iounet_augmentation: bool = False
-    iounet_k: int = 3
-    num_init_random_boxes: int = 9
-    box_jitter_pos: float = 0.1
-    box_jitter_sz: float = 0.5
-    maximal_aspect_ratio: float = 6.0
-    box_refinement_iter: int = 5
-    box_refinement_step_length: float | tuple[float, float] = 1.0
-    box_refinement_step_decay: float = 1.0
-    box_refinement_space: str = "default"
-    seed: int = 0
-    device: str | None = None
 
     def __post_init__(self) -> None:
-        if self.border_mode not in BORDER_MODES:
-            raise FusionAdapterError(f"border_mode must be one of {BORDER_MODES}, got {self.border_mode!r}")
-        if self.box_refinement_space not in BOX_REFINEMENT_SPACES:
-            raise FusionAdapterError(
-                f"box_refinement_space must be one of {BOX_REFINEMENT_SPACES}, got {self.box_refinement_space!r}"
-            )
-        if not isinstance(self.augmentation, AugmentationParams):
-            raise TypeError("augmentation must be a trackers.common.AugmentationParams, e.g. ATOM_AUGMENTATION")
+        super().__post_init__()
         _activation(self.response_activation)  # validates
-        if self.search_area_scale <= 0:
-            raise FusionAdapterError(f"search_area_scale must be > 0, got {self.search_area_scale}")
-        if self.patch_max_scale_change is not None and self.patch_max_scale_change < 1:
-            raise FusionAdapterError(f"patch_max_scale_change must be >= 1 or None, got {self.patch_max_scale_change}")
         if self.normalize_power is not None and not self.normalize_power > 0:
             raise FusionAdapterError(f"normalize_power must be > 0 or None, got {self.normalize_power}")
         if self.compressed_dim < 1 or self.filter_size < 1:
@@ -197,20 +153,11 @@ class ATOMTrackerParams:
             )
         if not (self.filter_reg > 0 and self.projection_reg > 0 and self.output_sigma_factor > 0):
             raise FusionAdapterError("filter_reg, projection_reg and output_sigma_factor must be > 0")
-        if self.train_skipping < 1:
-            raise FusionAdapterError(f"train_skipping must be >= 1, got {self.train_skipping}")
         counts = (self.init_CG_iter, self.post_init_CG_iter, self.CG_iter, self.hard_negative_CG_iter)
         if min(counts) < 0 or self.init_GN_iter < 1:
             raise FusionAdapterError("CG iteration counts must be >= 0 and init_GN_iter >= 1")
         if self.CG_forgetting_rate is not None and not self.CG_forgetting_rate > 0:
             raise FusionAdapterError(f"CG_forgetting_rate must be > 0 or None, got {self.CG_forgetting_rate}")
-        if not 0.0 <= self.target_inside_ratio <= 0.5:
-            raise FusionAdapterError(f"target_inside_ratio must be in [0, 0.5], got {self.target_inside_ratio}")
-        samples = self.augmentation.num_samples if self.use_augmentation else 1
-        if self.update_classifier and self.sample_memory_size < samples + 1:
-            raise FusionAdapterError(
-                f"sample_memory_size {self.sample_memory_size} cannot hold the {samples} initial samples and a new one"
-            )
 
     @property
     def direction_forget_factor(self) -> float:
@@ -219,24 +166,6 @@ class ATOMTrackerParams:
         if self.CG_forgetting_rate is None or self.learning_rate >= 1:
             return 0.0
         return (1.0 - self.learning_rate) ** self.CG_forgetting_rate
-
-    @property
-    def localization(self) -> LocalizationParams:
-        """The thresholds of :func:`..common.localization.localize`."""
-        return LocalizationParams(self.target_not_found_threshold, self.distractor_threshold,
-                                  self.hard_negative_threshold, self.target_neighborhood_scale,
-                                  self.displacement_scale)
-
-    @property
-    def box_refinement(self) -> BoxRefinementParams:
-        """The settings of :func:`..common.iou_refine.refine_box`."""
-        return BoxRefinementParams(
-            num_init_random_boxes=self.num_init_random_boxes, box_jitter_pos=self.box_jitter_pos,
-            box_jitter_sz=self.box_jitter_sz, maximal_aspect_ratio=self.maximal_aspect_ratio,
-            box_refinement_iter=self.box_refinement_iter, box_refinement_step_length=self.box_refinement_step_length,
-            box_refinement_step_decay=self.box_refinement_step_decay,
-            box_refinement_space=self.box_refinement_space, iounet_k=self.iounet_k,
-        )
 
 
 # ---------------------------------------------------------------------------------------------------- pieces

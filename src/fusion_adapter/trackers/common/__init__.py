@@ -36,6 +36,7 @@ from .iou_refine import (
 from .localization import FLAGS, Localization, LocalizationParams, localize, peak
 from .memory import SampleMemory
 from .optimization import ConjugateGradient, GaussNewtonCG, Preconditioner, ResidualFn, axpy, inner
+from .params import OnlineTrackerParams
 from .patches import BORDER_MODES, Patch, place_patch, sample_patch
 from .proposals import (
     PROPOSAL_MIN_IOU,
@@ -59,6 +60,7 @@ __all__ = [
     "GaussNewtonCG",
     "IoUPredictor",
     "Localization",
+    "OnlineTrackerParams",
     "LocalizationParams",
     "Patch",
     "Preconditioner",

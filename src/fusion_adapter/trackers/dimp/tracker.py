@@ -48,16 +48,15 @@ from ..common.augmentation import DIMP_AUGMENTATION, AugmentationParams, augment
 from ..common.augmentation import feature_dropout as dropout_copies
 from ..common.frames import check_box, check_frame_size, frame_to_tensor
 from ..common.iou_refine import (
-    BOX_REFINEMENT_SPACES,
-    BoxRefinementParams,
     IoUPredictor,
     iounet_modulation,
     iounet_predictor,
     refine_box,
 )
-from ..common.localization import Localization, LocalizationParams, localize, peak
+from ..common.localization import Localization, localize, peak
 from ..common.memory import SampleMemory
-from ..common.patches import BORDER_MODES, Patch, place_patch, sample_patch
+from ..common.params import OnlineTrackerParams
+from ..common.patches import Patch, place_patch, sample_patch
 
 __all__ = ["DiMPTracker", "DiMPTrackerParams", "create_dimp_tracker"]
 
@@ -65,99 +64,28 @@ _IOU_AUGMENTATION_KINDS = ("identity", "shift", "fliplr", "blur")  # samples who
 
 
 @dataclass
-class DiMPTrackerParams:
+class DiMPTrackerParams(OnlineTrackerParams):
     """Online-tracking settings (defaults = pytracking's ``dimp50`` parameter file).
 
-    ``image_sample_size`` None means the network's crop size (18 * 16 = 288 for DiMP-50/18). pytracking's dimp50
-    file sets no border mode, i.e. 'replicate'; super-DiMP uses ``border_mode='inside_major'`` with
-    ``patch_max_scale_change=1.5``.
+    The sampling, memory, localisation and IoU-Net settings are :class:`..common.params.OnlineTrackerParams`;
+    ``image_sample_size`` None means the network's crop size (18 * 16 = 288 for DiMP-50/18). super-DiMP uses
+    ``border_mode='inside_major'`` with ``patch_max_scale_change=1.5``.
     """
 
-    image_sample_size: int | None = None
-    search_area_scale: float = 5.0
-    border_mode: str = "replicate"
-    patch_max_scale_change: float | None = None
-    # First-frame augmentation and online learning.
-    use_augmentation: bool = True
     augmentation: AugmentationParams = DIMP_AUGMENTATION
-    update_classifier: bool = True
+    train_skipping: int = 20
+    sample_memory_size: int = 50
     net_opt_iter: int = 10
     net_opt_update_iter: int = 2
     net_opt_hn_iter: int = 1
-    train_skipping: int = 20
-    sample_memory_size: int = 50
-    learning_rate: float = 0.01
-    init_samples_minimum_weight: float | None = 0.25
-    # Localisation.
     score_preprocess: str = "none"
-    advanced_localization: bool = True
-    target_not_found_threshold: float = 0.25
-    distractor_threshold: float = 0.8
-    hard_negative_threshold: float = 0.5
-    target_neighborhood_scale: float = 2.2
-    displacement_scale: float = 0.8
-    hard_negative_learning_rate: float = 0.02
-    update_scale_when_uncertain: bool = True
-    target_inside_ratio: float = 0.2
-    # IoU-Net box refinement.
-    use_iou_net: bool = True
-    iounet_augmentation: bool = False
-    iounet_k: int = 3
-    num_init_random_boxes: int = 9
-    box_jitter_pos: float = 0.1
-    box_jitter_sz: float = 0.5
-    maximal_aspect_ratio: float = 6.0
-    box_refinement_iter: int = 5
-    box_refinement_step_length: float | tuple[float, float] = 1.0
-    box_refinement_step_decay: float = 1.0
-    box_refinement_space: str = "default"
-    seed: int = 0
-    device: str | None = None
 
     def __post_init__(self) -> None:
-        if self.border_mode not in BORDER_MODES:
-            raise FusionAdapterError(f"border_mode must be one of {BORDER_MODES}, got {self.border_mode!r}")
+        super().__post_init__()
         if self.score_preprocess not in ("none", "exp"):
             raise FusionAdapterError(f"score_preprocess must be 'none' or 'exp', got {self.score_preprocess!r}")
-        if self.box_refinement_space not in BOX_REFINEMENT_SPACES:
-            raise FusionAdapterError(
-                f"box_refinement_space must be one of {BOX_REFINEMENT_SPACES}, got {self.box_refinement_space!r}"
-            )
-        if not isinstance(self.augmentation, AugmentationParams):
-            raise TypeError("augmentation must be a trackers.common.AugmentationParams (e.g. DIMP_AUGMENTATION)")
-        if self.search_area_scale <= 0:
-            raise FusionAdapterError(f"search_area_scale must be > 0, got {self.search_area_scale}")
-        if self.patch_max_scale_change is not None and self.patch_max_scale_change < 1:
-            raise FusionAdapterError(f"patch_max_scale_change must be >= 1 or None, got {self.patch_max_scale_change}")
-        if self.train_skipping < 1:
-            raise FusionAdapterError(f"train_skipping must be >= 1, got {self.train_skipping}")
         if min(self.net_opt_iter, self.net_opt_update_iter, self.net_opt_hn_iter) < 0:
             raise FusionAdapterError("net_opt_iter, net_opt_update_iter and net_opt_hn_iter must be >= 0")
-        if not 0.0 <= self.target_inside_ratio <= 0.5:
-            raise FusionAdapterError(f"target_inside_ratio must be in [0, 0.5], got {self.target_inside_ratio}")
-        samples = self.augmentation.num_samples if self.use_augmentation else 1
-        if self.update_classifier and self.sample_memory_size < samples + 1:
-            raise FusionAdapterError(
-                f"sample_memory_size {self.sample_memory_size} cannot hold the {samples} initial samples and a new one"
-            )
-
-    @property
-    def localization(self) -> LocalizationParams:
-        """The thresholds of :func:`..common.localization.localize`."""
-        return LocalizationParams(self.target_not_found_threshold, self.distractor_threshold,
-                                  self.hard_negative_threshold, self.target_neighborhood_scale,
-                                  self.displacement_scale)
-
-    @property
-    def box_refinement(self) -> BoxRefinementParams:
-        """The settings of :func:`..common.iou_refine.refine_box`."""
-        return BoxRefinementParams(
-            num_init_random_boxes=self.num_init_random_boxes, box_jitter_pos=self.box_jitter_pos,
-            box_jitter_sz=self.box_jitter_sz, maximal_aspect_ratio=self.maximal_aspect_ratio,
-            box_refinement_iter=self.box_refinement_iter, box_refinement_step_length=self.box_refinement_step_length,
-            box_refinement_step_decay=self.box_refinement_step_decay,
-            box_refinement_space=self.box_refinement_space, iounet_k=self.iounet_k,
-        )
 
 
 def _dimp_network(net: nn.Module) -> nn.Module:
