@@ -146,3 +146,18 @@ def save_pytracking_checkpoint(
     finally:
         for name in names:
             sys.modules.pop(name, None)
+
+
+#: The small adapter options the integration tests use (tomp_tiny + trans2seg_tiny: 8,000 weights).
+TINY_ADAPTER_OPTIONS = dict(d_model=16, num_layers=1, nhead=2, dim_feedforward=32, projection_dim=32)
+
+
+def save_tiny_fused_adapter(directory: Path, seed: int = 0) -> Path:
+    """A seeded, untrained tomp_tiny + bundled trans2seg_tiny adapter saved with fa.save_adapter (load_fused
+    with pretrained=True rebuilds the whole fused tracker from it)."""
+    import fusion_adapter as fa
+
+    torch.manual_seed(seed)
+    side = fa.side_branches.create("trans2seg_tiny", pretrained=True)
+    adapter = fa.FeatureFusionAdapter.for_tracker("tomp_tiny", side, **TINY_ADAPTER_OPTIONS)
+    return fa.save_adapter(directory, adapter, tracker="tomp_tiny", side=side)

@@ -34,7 +34,7 @@ _LAZY_ATTRIBUTES = {
     "export_onnx": ("fusion_adapter.export", "export_onnx"),
     "TwoStepTrainer": ("fusion_adapter.train", "TwoStepTrainer"),
 }
-_LAZY_MODULES = ("data", "eval", "train", "side", "export")
+_LAZY_MODULES = ("data", "eval", "train", "side", "export", "integrations")
 
 __all__ = [
     "IMAGENET",

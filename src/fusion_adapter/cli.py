@@ -1,4 +1,4 @@
-"""The ``fusion-adapter`` command: demo | train | train-side | pretrain-tracker | eval | track | export | synth | list.
+"""The ``fusion-adapter`` command: demo | train | train-side | pretrain-tracker | eval | track | export | synth | list | vot.
 
 Each sub-command lives beside the code it drives, in a module with ``add_arguments(parser)`` and
 ``run(args) -> int``; this file holds the table of commands and their one-line help, and imports only
@@ -54,6 +54,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "render a synthetic TOTB-layout benchmark of transparent and opaque objects",
     ),
     "list": ("fusion_adapter.list_cli", "list registered trackers and side branches (wildcards allowed)"),
+    "vot": (
+        "fusion_adapter.integrations.vot_cli",
+        "serve a fused tracker to the VOT toolkit as a TraX tracker (rectangles and a confidence per frame)",
+    ),
 }
 
 EXIT_ERROR = 1

@@ -1,0 +1,67 @@
+"""``fusion-adapter vot``: a TraX tracker for the VOT toolkit, serving a fused tracker's rectangles and confidence.
+
+trackers.ini of a VOT workspace::
+
+    [fused]
+    label = ToMP-50 + adapter
+    protocol = trax
+    command = fusion-adapter vot --adapter runs/tomp50-trans2seg/adapter --checkpoint ToMP50.pth.tar
+
+The command speaks TraX on stdin/stdout (or TRAX_SOCKET), so it prints nothing there: messages go to
+stderr, and file descriptor 1 is pointed at stderr once the protocol stream is set aside.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--adapter", required=True, type=Path, help="adapter directory (from fa.save_adapter / train)")
+    weights = parser.add_mutually_exclusive_group()
+    weights.add_argument("--checkpoint", type=Path, help="tracker network weights (pytracking .pth.tar or safetensors)")
+    weights.add_argument("--pretrained", action="store_true", help="use the weights bundled with the package")
+    parser.add_argument(
+        "--channels",
+        default="color",
+        help="comma-separated TraX channels to read (default color; depth and ir wait for second-sensor support)",
+    )
+    parser.add_argument("--device", default=None, help="torch device for the fused network, e.g. cuda (default: cpu)")
+    parser.add_argument("--name", default=None, help="tracker name announced to the client (default: from the adapter)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..cli import usage_error
+    from ..errors import FusionAdapterError
+    from . import fused_for_tracking
+    from .vot import check_channels, protect_protocol_stream, serve
+
+    try:
+        channels = check_channels(args.channels.split(","))
+    except FusionAdapterError as exc:
+        usage_error(str(exc))
+    protect_protocol_stream()  # before anything can print: the protocol owns stdout from here on
+    network_kwargs: dict[str, object] = {}
+    if args.checkpoint is not None:
+        network_kwargs["checkpoint"] = args.checkpoint
+    if args.pretrained:
+        network_kwargs["pretrained"] = True
+    fused = fused_for_tracking(args.adapter, device=args.device, **network_kwargs)
+    tracker = fused.online_tracker()
+    name = args.name or f"{fused.tracker_name}+{args.adapter.resolve().name}"
+
+    def log(message: str) -> None:
+        print(f"fusion-adapter vot: {message}", file=sys.stderr, flush=True)
+
+    frames = serve(
+        tracker,
+        channels=channels,
+        name=name,
+        description=f"{fused.tracker_name} fused with the adapter in {args.adapter.resolve()}",
+        metadata={"adapter": str(args.adapter.resolve())},
+        log=log,
+    )
+    log(f"done: {frames} frame(s) tracked")
+    return 0
