@@ -1,19 +1,26 @@
-"""Cost of one training step with tomp_tiny + trans2seg_tiny: the frozen setup against everything trainable.
+"""Cost of one training step (tomp_tiny + trans2seg_tiny by default): frozen vs all trainable, fp32 vs bf16.
 
-    python benchmarks/train.py --batch 8 --steps 6 --threads 2
+    python benchmarks/train.py --batch 8 --steps 6 --threads 2 [--precisions fp32 bf16] [--setups frozen full]
+    python benchmarks/train.py --recipe adapters/tomp50-trans2seg.toml --batch 2 --steps 3   # the paper's sizes
 
 "frozen" is what the trainer does (only the adapter has gradients and optimizer state); "full" leaves
 every parameter of tracker, side branch and adapter trainable (the naive setup), with the same
 modules in the same modes, so the difference is the cost of gradients and optimizer state alone.
-Each setup runs in its own process, so that its peak memory (resident set size on CPU,
-``torch.cuda.max_memory_allocated`` on CUDA) is its own. Data are random crops of the objective's
-shape: the step, not data loading, is measured. Reports triplets per second (median step).
+A precision is what the trainer's ``precision`` does: bf16 runs the adapter and the side branch under
+autocast with float32 master weights and optimizer state, the frozen tracker in float32; bf16-whole is
+``autocast_tracker = true`` (the whole step under autocast, the frozen tracker's weights cast once). Each
+setup x precision runs in its own process, so that its peak memory (resident set size on CPU,
+``torch.cuda.max_memory_allocated`` on CUDA) is its own; ``--rounds`` repeats the sequence of processes.
+Data are random crops of the objective's shape: the step, not data loading, is measured. Reports
+triplets per second (median step). Networks without a checkpoint in the recipe have random weights.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import resource
 import statistics
 import subprocess
@@ -31,15 +38,20 @@ def _rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def measure(setup: str, batch: int, steps: int, device: str) -> dict:
+def measure(setup: str, precision: str, batch: int, steps: int, device: str, recipe_path: Path) -> dict:
     """Time ``steps`` optimizer steps (after one warm-up step) and record the peak memory of the setup."""
     import torch
 
     import fusion_adapter as fa
+    from fusion_adapter.precision import LowPrecisionWeights
     from fusion_adapter.train import build_fused, load_recipe
 
-    recipe = load_recipe(RECIPE)
+    recipe = load_recipe(recipe_path)
     fused = build_fused(recipe, device)
+    whole = precision.endswith("-whole")
+    fused.precision = precision.removesuffix("-whole")
+    dtype = fused.precision.dtype
+    weights = LowPrecisionWeights(fused.net, dtype, frozen_only=True, channels_last=True) if whole else None
     objective = fa.trackers.get(recipe.tracker.name).objective
     if setup == "full":
         for p in fused.parameters():
@@ -61,7 +73,9 @@ def measure(setup: str, batch: int, steps: int, device: str) -> dict:
     fused.train()
 
     def step() -> None:
-        loss = objective.loss(fused, data)["total"]
+        with torch.autocast(fused.precision.device_type, dtype=dtype, enabled=whole):
+            with weights.installed() if weights is not None else contextlib.nullcontext():
+                loss = objective.loss(fused, data)["total"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -87,6 +101,7 @@ def measure(setup: str, batch: int, steps: int, device: str) -> dict:
     median = statistics.median(times)
     return {
         "setup": setup,
+        "precision": fused.precision.name + ("-whole" if whole else ""),
         "trainable_params": sum(p.numel() for p in params),
         "step_s": median,
         "triplets_per_s": batch / median,
@@ -101,48 +116,52 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=6, help="timed steps per setup (default 6)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    parser.add_argument("--worker", choices=("frozen", "full"), help=argparse.SUPPRESS)
+    parser.add_argument("--recipe", type=Path, default=RECIPE, help=f"recipe to build (default {RECIPE.name})")
+    parser.add_argument("--setups", nargs="+", default=["frozen", "full"], choices=("frozen", "full"))
+    parser.add_argument("--precisions", nargs="+", default=["fp32"],
+                        choices=("fp32", "bf16", "fp16", "auto", "bf16-whole", "fp16-whole"))  # fmt: skip
+    parser.add_argument("--rounds", type=int, default=1, help="times the sequence of processes runs (default 1)")
+    parser.add_argument("--worker", nargs=2, metavar=("SETUP", "PRECISION"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         import torch
 
         torch.set_num_threads(args.threads)
-        print(json.dumps(measure(args.worker, args.batch, args.steps, args.device)))
+        setup, precision = args.worker
+        print(json.dumps(measure(setup, precision, args.batch, args.steps, args.device, args.recipe)))
         return 0
     rows = []
-    for setup in ("frozen", "full"):
-        command = [
-            sys.executable,
-            __file__,
-            "--worker",
-            setup,
-            "--batch",
-            str(args.batch),
-            "--steps",
-            str(args.steps),
-            "--threads",
-            str(args.threads),
-            "--device",
-            args.device,
-        ]
-        done = subprocess.run(command, capture_output=True, text=True, check=True)
-        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
-    print(
-        f"tomp_tiny + trans2seg_tiny, adapter of {RECIPE.name}, batch {args.batch}, {args.device}, "
-        f"{args.threads} thread(s), median of {args.steps} steps"
-    )
-    print(f"{'setup':<8} {'trainable':>10} {'step s':>8} {'triplets/s':>11} {'peak MiB':>9} {'step MiB':>9}")
+    for round_ in range(1, args.rounds + 1):
+        for setup in args.setups:
+            for precision in args.precisions:
+                command = [sys.executable, __file__, "--worker", setup, precision, "--batch", str(args.batch),
+                           "--steps", str(args.steps), "--threads", str(args.threads), "--device", args.device,
+                           "--recipe", str(args.recipe)]  # fmt: skip
+                load = os.getloadavg()[0]
+                done = subprocess.run(command, capture_output=True, text=True, check=True)
+                rows.append({"round": round_, "load": load, **json.loads(done.stdout.strip().splitlines()[-1])})
+    print(f"{args.recipe.name}, batch {args.batch}, {args.device}, {args.threads} thread(s), median of "
+          f"{args.steps} steps")  # fmt: skip
+    print("| round | setup | precision | trainable params | step s | triplets/s | peak MiB | step MiB | load |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(
-            f"{r['setup']:<8} {r['trainable_params']:>10,} {r['step_s']:>8.3f} {r['triplets_per_s']:>11.2f} "
-            f"{r['peak_mib']:>9.0f} {r['step_mib']:>9.0f}"
-        )
-    frozen, full = rows
-    print(
-        f"frozen vs full: {full['step_s'] / frozen['step_s']:.2f}x faster, "
-        f"{full['step_mib'] / max(frozen['step_mib'], 1e-9):.2f}x less step memory, "
-        f"{full['peak_mib'] - frozen['peak_mib']:.0f} MiB lower peak"
-    )
+        print(f"| {r['round']} | {r['setup']} | {r['precision']} | {r['trainable_params']:,} | {r['step_s']:.3f} | "
+              f"{r['triplets_per_s']:.2f} | {r['peak_mib']:.0f} | {r['step_mib']:.0f} | {r['load']:.1f} |")
+    for round_ in range(1, args.rounds + 1):
+        mine = {(r["setup"], r["precision"]): r for r in rows if r["round"] == round_}
+        for setup in args.setups:
+            fp32 = mine.get((setup, "fp32"))
+            for other in ("bf16", "bf16-whole"):
+                if fp32 and (row := mine.get((setup, other))):
+                    speedup = fp32["step_s"] / row["step_s"]
+                    print(f"round {round_}, {setup}: {other} step {speedup:.2f}x faster than fp32")
+        frozen, full = mine.get(("frozen", "fp32")), mine.get(("full", "fp32"))
+        if frozen and full:
+            print(
+                f"round {round_}, fp32: frozen vs full: {full['step_s'] / frozen['step_s']:.2f}x faster, "
+                f"{full['step_mib'] / max(frozen['step_mib'], 1e-9):.2f}x less step memory, "
+                f"{full['peak_mib'] - frozen['peak_mib']:.0f} MiB lower peak"
+            )
     return 0
 
 

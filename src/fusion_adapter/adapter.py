@@ -10,6 +10,13 @@ All pixels of all images form one batch of sequences of length K+2. Tokens are k
 (T, N, d) block so every projection is one large matrix multiply, attention over T=3 tokens is a
 few broadcast products instead of a fused kernel made for long sequences, and the last layer
 computes only the token that is read out.
+
+In bfloat16/float16 (under autocast, or with weights in that dtype) the layers take another path, measured
+per op in docs/benchmarks.md: separate contiguous q/k/v projections, the per-head sums of the 3x3
+attention as matrix multiplies with a 0/1 head indicator (elementwise reductions over 32 channels are
+slow in bf16), and on a CPU without autograd oneDNN's linear kernels with the ReLU fused. LayerNorm and
+softmax accumulate in float32 inside their kernels, and the output normalisation runs in float32; the
+output has the dtype of ``main``.
 """
 
 from __future__ import annotations
@@ -27,12 +34,22 @@ from torch import nn
 
 from .binding import TrackerBinding
 from .errors import FusionAdapterError
+from .nn.linear import linear
 from .nn.normalization import InstanceL2Norm
+from .precision import compute_dtype
 
 CONFIG_VERSION = 1
 FUSIONS = ("transformer", "ffn")
 PROJECTIONS = ("mlp", "none")
 OUT_NORMS = ("l2", "instance", "none")
+def head_indicators(d_model: int, nhead: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(d, h) and (h, d) 0/1 matrices mapping channels to their attention head: per-head sums as matmuls.
+
+    Built per call (microseconds), never cached: a cache would keep tensors made while tracing an export.
+    """
+    head = torch.arange(d_model, device=like.device) // (d_model // nhead)
+    down = (head[:, None] == torch.arange(nhead, device=like.device)[None]).to(like.dtype)
+    return down, down.t().contiguous()
 
 
 @dataclass
@@ -146,6 +163,8 @@ class FusionEncoderLayer(nn.Module):
 
     def forward(self, tokens: torch.Tensor, read_only: int | None = None) -> torch.Tensor:
         """(T, N, d) -> (T, N, d), or (N, d) for token ``read_only`` when given."""
+        if tokens.dtype in (torch.bfloat16, torch.float16):
+            return self._forward_low_precision(tokens, read_only)
         num_tokens, num_pixels, d_model = tokens.shape
         head_dim = d_model // self.nhead
         drop = self.dropout if self.training else 0.0
@@ -175,6 +194,37 @@ class FusionEncoderLayer(nn.Module):
         x = self.norm2(F.dropout(self.linear2(hidden), drop, self.training).add_(x))
         return x.view(shape)
 
+    def _forward_low_precision(self, tokens: torch.Tensor, read_only: int | None) -> torch.Tensor:
+        """The same function for bf16/fp16 tokens, shaped for the kernels that are fast in those dtypes."""
+        num_tokens, num_pixels, d_model = tokens.shape
+        drop = self.dropout if self.training else 0.0
+        down, up = head_indicators(d_model, self.nhead, tokens)
+        weight, bias = self.in_proj.weight, self.in_proj.bias
+        flat = tokens.reshape(-1, d_model)
+        residual = tokens if read_only is None else tokens[read_only : read_only + 1]
+        queries = residual.shape[0]
+        q = linear(residual.reshape(-1, d_model), weight[:d_model], bias[:d_model])
+        k = linear(flat, weight[d_model : 2 * d_model], bias[d_model : 2 * d_model])
+        v = linear(flat, weight[2 * d_model :], bias[2 * d_model :]).view(num_tokens, num_pixels, d_model)
+        products = q.view(queries, 1, num_pixels, d_model) * k.view(1, num_tokens, num_pixels, d_model)
+        scores = torch.matmul(products, down).mul_((d_model // self.nhead) ** -0.5)  # (Tq, T, N, heads)
+        weights = torch.matmul(F.dropout(scores.softmax(dim=1), drop, self.training), up)  # per channel
+        mixed = weights[:, 0] * v[0]
+        for s in range(1, num_tokens):  # in place is safe: the products' backward needs their inputs only
+            mixed.addcmul_(weights[:, s], v[s])
+        out_proj, linear1, linear2 = self.out_proj, self.linear1, self.linear2
+        mixed, residual_rows = mixed.reshape(-1, d_model), residual.reshape(-1, d_model)
+        if drop:  # dropout comes between each projection and its residual add
+            attended = F.dropout(linear(mixed, out_proj.weight, out_proj.bias), drop, self.training)
+            x = self.norm1(attended.add_(residual_rows))
+            hidden = F.dropout(linear(x, linear1.weight, linear1.bias, relu=True), drop, self.training)
+            x = self.norm2(F.dropout(linear(hidden, linear2.weight, linear2.bias), drop, self.training).add_(x))
+        else:
+            x = self.norm1(linear(mixed, out_proj.weight, out_proj.bias, residual=residual_rows))
+            hidden = linear(x, linear1.weight, linear1.bias, relu=True)
+            x = self.norm2(linear(hidden, linear2.weight, linear2.bias, residual=x))
+        return x.view(residual.shape) if read_only is None else x.view(num_pixels, d_model)
+
     def to_standard(self) -> nn.TransformerEncoderLayer:
         """The same layer as a stock seq-first nn.TransformerEncoderLayer (for checks and benchmarks)."""
         d_model = self.in_proj.in_features
@@ -200,16 +250,21 @@ class FusionMLP(nn.Module):
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """(T, N, d) -> (N, out_dim)."""
         x = tokens.permute(1, 0, 2).reshape(tokens.shape[1], -1)
+        last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            x = layer(x)
-            if i < len(self.layers) - 1:
-                x = F.dropout(F.relu(x), self.dropout, self.training)
+            if i < last and x.dtype == torch.bfloat16:
+                x = F.dropout(linear(x, layer.weight, layer.bias, relu=True), self.dropout, self.training)
+            else:
+                x = layer(x)
+                if i < last:
+                    x = F.dropout(F.relu(x), self.dropout, self.training)
         return x
 
 
 def encoder_parameter_count(d_model: int, num_layers: int, dim_feedforward: int, use_query: bool = True) -> int:
     """Parameters of the transformer fusion (layers plus query token), the FFN ablation's budget."""
-    per_layer = 4 * d_model * d_model + 4 * d_model + 2 * d_model * dim_feedforward + dim_feedforward + d_model + 4 * d_model
+    attention = 4 * d_model * d_model + 4 * d_model
+    per_layer = attention + 2 * d_model * dim_feedforward + dim_feedforward + d_model + 4 * d_model
     return num_layers * per_layer + (d_model if use_query else 0)
 
 
@@ -273,7 +328,9 @@ class FeatureFusionAdapter(nn.Module):
             self.ffn = FusionMLP(in_dim, width, d_model, cfg.ffn_layers, cfg.dropout)
         if cfg.projection == "mlp":
             self.phi = nn.Sequential(
-                nn.Linear(d_model, cfg.projection_dim), nn.ReLU(inplace=True), nn.Linear(cfg.projection_dim, cfg.main_dim)
+                nn.Linear(d_model, cfg.projection_dim),
+                nn.ReLU(inplace=True),
+                nn.Linear(cfg.projection_dim, cfg.main_dim),
             )
         else:
             self.phi = None
@@ -344,18 +401,21 @@ class FeatureFusionAdapter(nn.Module):
         self._check_inputs(main, sides)
         batch, _, height, width = main.shape
         num_pixels = batch * height * width
+        # Tokens in the dtype the layers compute in: autocast's when it is on, else the weights'.
+        dtype = compute_dtype(self._weight())
         side_tokens = [
-            proj(self._to_tokens(self._resample(side, height, width))) for side, proj in zip(sides, self.side_in)
+            proj(self._to_tokens(self._resample(side, height, width)).to(dtype)).to(dtype)
+            for side, proj in zip(sides, self.side_in)
         ]
         if cfg.side_only:
             main_tokens = side_tokens[0]
         else:
-            main_tokens = self._to_tokens(main)
+            main_tokens = self._to_tokens(main).to(dtype)
             if self.main_in is not None:
-                main_tokens = self.main_in(main_tokens)
+                main_tokens = self.main_in(main_tokens).to(dtype)
         tokens = [main_tokens, *side_tokens]
         if self.query is not None:
-            tokens.append(self.query.expand(num_pixels, -1))
+            tokens.append(self.query.to(dtype).expand(num_pixels, -1))
         block = torch.stack(tokens)
         read_index = block.shape[0] - 1 if self.query is not None else 0
         if self.encoder is not None:
@@ -365,9 +425,19 @@ class FeatureFusionAdapter(nn.Module):
         else:
             out = self.ffn(block)
         if self.phi is not None:
-            out = self.phi(out)
-        fused = out.view(batch, height, width, cfg.main_dim).permute(0, 3, 1, 2).contiguous()
-        return self.out_norm(fused)
+            if out.dtype == torch.bfloat16:
+                first, last = self.phi[0], self.phi[2]
+                out = linear(linear(out, first.weight, first.bias, relu=True), last.weight, last.bias)
+            else:
+                out = self.phi(out)
+        fused = out.view(batch, height, width, cfg.main_dim).permute(0, 3, 1, 2)
+        # The output norm sums over a whole map: float32 (or main's wider dtype) at least, then main's dtype.
+        wide = torch.promote_types(main.dtype, torch.float32)
+        return self.out_norm(fused.to(wide).contiguous()).to(main.dtype)
+
+    def _weight(self) -> torch.Tensor:
+        """A matrix-multiply weight: its dtype is the one the adapter computes in outside autocast."""
+        return next(m.weight for m in self.modules() if isinstance(m, nn.Linear))
 
     @staticmethod
     def _to_tokens(feature_map: torch.Tensor) -> torch.Tensor:

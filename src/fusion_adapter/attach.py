@@ -17,6 +17,13 @@ plus the values at fixed positions.
 Both caches are LRU-bounded. In eval mode without autograd, a sample whose fused result is cached is
 not recomputed, so a tracker pays the adapter once per new frame.
 
+``precision`` (``"fp32"`` by default, ``"bf16"``, ``"fp16"`` or ``"auto"``) is what the adapter and the side
+branches compute in: the side branches under autocast, the adapter with cached low-precision weights and
+bf16 kernels in inference (autocast over float32 weights while it trains); the fused features go back to
+the tracker in its own dtype, and the frozen tracker itself stays as it is unless ``autocast_tracker``
+runs all of it (backbone and head too) under autocast. Cache entries carry the precision they were
+computed in, so entries of two precisions never mix.
+
 Once a FusedModel is detached, calling it, reaching the network through it (``fused.head``) or
 building an online tracker on it raises instead of quietly running the plain network; the library's
 online trackers check :func:`check_attached` before every frame, so a tracker built on a fused model
@@ -25,6 +32,7 @@ never goes on unfused. The network ``detach()`` returns is the untouched module.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import sys
 import threading
@@ -37,8 +45,10 @@ from typing import Any
 import torch
 from torch import nn
 
+from . import precision as precisions
 from .adapter import FeatureFusionAdapter
 from .errors import ContractError, FusionAdapterError, StateError
+from .precision import LowPrecisionWeights, Precision
 from .registry import TrackerBinding, resolve_binding
 from .side.base import declared_side_dims, run_sides
 from .spec import HookSpec, replace_output, resolve_submodule, select_output
@@ -180,12 +190,17 @@ class _FusionHooks:
         spec: HookSpec,
         cache_size: int,
         check_finite: bool,
+        precision: Precision = precisions.FP32,
     ) -> None:
         self.net = net
         self.adapter = adapter
         self.side = side
         self.spec = spec
         self.check_finite = check_finite
+        self._precision = precision
+        self._precision_switched = False
+        self._low_weights: LowPrecisionWeights | None = None
+        self._side_low: list[LowPrecisionWeights] = []
         self.side_cache = _LRU(cache_size)
         self.fused_cache = _LRU(cache_size)
         self.fused_reused = 0
@@ -207,6 +222,19 @@ class _FusionHooks:
             image_module.register_forward_hook(self._on_images),
             self.feature_module.register_forward_hook(self._on_features),
         ]
+
+    @property
+    def precision(self) -> Precision:
+        return self._precision
+
+    @precision.setter
+    def precision(self, value: Precision) -> None:
+        """Switch precision: both caches are emptied, so no entry of the old precision is ever used again."""
+        if value != self._precision:
+            self.side_cache.clear()
+            self.fused_cache.clear()
+            self._precision_switched = True
+        self._precision = value
 
     # --- per-thread switches -------------------------------------------------------------------
     @property
@@ -238,19 +266,61 @@ class _FusionHooks:
             )
         images = args[0]
         batch = images.shape[0]
+        self._precision_switched = False
+        if images.device.type != self.precision.device_type:  # the network moved (e.g. to CUDA) after attach
+            self.precision = precisions.resolve(self.precision.requested, images.device)
         side_features = self._run_side(images)
         self.side_cache.reserve(batch * (2 + _count_tensors(output)))
         self.fused_cache.reserve(batch)
         samples = [tuple(f[i].clone() for f in side_features) for i in range(batch)]
+        tag = self._precision_tag()
         for tensor in [images, *_iter_tensors(output)]:
             if tensor.dim() >= 1 and tensor.shape[0] == batch:
                 for digest, sample in zip(fingerprints(tensor), samples):
-                    self.side_cache.put(digest, sample)
+                    self.side_cache.put(digest + tag, sample)
+
+    def _precision_tag(self) -> bytes:
+        """Part of every cache key: entries computed in one precision are never found in another."""
+        return f"|{self.precision.name}".encode()
 
     def _run_side(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """The side features of ``images``, computed (and kept) in the fused model's precision.
+
+        In bf16/fp16 the branches run under autocast with their frozen linear and convolution weights cast
+        once (convolutions channels-last, 2-3x faster in oneDNN's bf16 kernels than casting per call).
+        """
         trainable = any(p.requires_grad for branch in self.side for p in branch.parameters())
-        with torch.set_grad_enabled(trainable and torch.is_grad_enabled()):
-            return run_sides(self.side, images)
+        with torch.set_grad_enabled(trainable and torch.is_grad_enabled()), self.precision.autocast():
+            if not self.precision.reduced:
+                return run_sides(self.side, images)
+            with contextlib.ExitStack() as stack:
+                for weights in self._side_weights():
+                    stack.enter_context(weights.installed())
+                return run_sides(self.side, images)
+
+    def _side_weights(self) -> list[LowPrecisionWeights]:
+        """One cache of cast weights per side branch, in the current precision."""
+        dtype = self.precision.dtype
+        if [w.dtype for w in self._side_low] != [dtype] * len(self.side):
+            self._side_low = [LowPrecisionWeights(b, dtype, frozen_only=True, channels_last=True) for b in self.side]
+        return self._side_low
+
+    def _run_adapter(self, main: torch.Tensor, sides: list[torch.Tensor]) -> torch.Tensor:
+        """The adapter in the fused model's precision; its output in the dtype of ``main`` (the tracker's).
+
+        In inference (no autograd) a reduced precision runs with the adapter's weights cast once and cached
+        (recast when they change), which saves casting them on every call; with autograd it runs under
+        autocast, so float32 weights (the optimizer's master copy) receive the gradients.
+        """
+        precision = self.precision
+        if not precision.reduced:
+            return self.adapter(main, sides)
+        if torch.is_grad_enabled() and any(p.requires_grad for p in self.adapter.parameters()):
+            with precision.autocast():
+                return self.adapter(main, sides)
+        if self._low_weights is None or self._low_weights.dtype != precision.dtype:
+            self._low_weights = LowPrecisionWeights(self.adapter, precision.dtype)
+        return self._low_weights(main, sides)
 
     def _on_features(self, module: nn.Module, args: tuple, output: Any) -> Any:
         if not self.enabled:
@@ -271,6 +341,7 @@ class _FusionHooks:
         state = self._state_token() if reuse else b""
         keys = [digest + state for digest in digests]
         cached = [self.fused_cache.get(key) for key in keys] if reuse else [None] * len(keys)
+        tag = self._precision_tag()
         # Without reuse every sample is computed; with it, each missing key once (a batch may repeat a frame).
         first_of: dict[bytes, int] = {}
         todo = []
@@ -283,13 +354,13 @@ class _FusionHooks:
             return torch.stack(cached)
         sides = []
         for i in todo:
-            sample = self.side_cache.get(digests[i])
+            sample = self.side_cache.get(digests[i] + tag)
             if sample is None:
                 raise ContractError(self._unpaired_message())
             sides.append(sample)
         side_batches = [torch.stack([s[k] for s in sides]) for k in range(len(sides[0]))]
         index = torch.tensor(todo, device=main.device)
-        computed = self.adapter(main.index_select(0, index), side_batches)
+        computed = self._run_adapter(main.index_select(0, index), side_batches)
         self.fused_computed += len(todo)
         if self.check_finite and not torch.isfinite(computed).all():
             where = "main features" if not torch.isfinite(main).all() else (
@@ -315,6 +386,12 @@ class _FusionHooks:
     def _unpaired_message(self) -> str:
         """Why the feature module's input has no side features, as far as this thread's calls tell."""
         feature, image = self.spec.feature_module, self.spec.image_module
+        if self._precision_switched:
+            return (
+                f"the precision changed (to {self.precision.name}) after these features' images passed {image!r}, "
+                "and side features of another precision are never reused; run the network on the images again "
+                "(initialize an online tracker again after changing the precision)"
+            )
         if _is_running(self.image_module):
             return (
                 f"{feature!r} ran while {image!r} was still running (the image module calls it), so the images' side "
@@ -338,7 +415,7 @@ class _FusionHooks:
     def _state_token(self) -> bytes:
         """Changes whenever adapter or feature-module weights change (in-place updates bump _version)."""
         parts = [(p._version, p.data_ptr()) for p in self._watched]
-        return repr((parts, self.adapter.side_only)).encode()
+        return repr((parts, self.adapter.side_only, self.precision.name)).encode()
 
     def remove(self) -> None:
         for handle in self.handles:
@@ -371,6 +448,8 @@ class FusedModel(nn.Module):
     gives back the original tracker inside a ``with`` block (in the calling thread), and ``detach()``
     removes every hook, restores the network's flags and returns the network; after it, calling ``fused``,
     attribute access that falls through to the network and ``online_tracker()`` raise :class:`StateError`.
+    ``precision`` (settable) is what the adapter and side branches compute in; with ``autocast_tracker``
+    calling ``fused`` and its online trackers run the whole network under autocast in that precision.
     """
 
     def __init__(
@@ -383,6 +462,8 @@ class FusedModel(nn.Module):
         tracker_name: str | None,
         cache_size: int,
         check_finite: bool,
+        precision: Precision = precisions.FP32,
+        autocast_tracker: bool = False,
     ) -> None:
         super().__init__()
         self.net = net
@@ -399,7 +480,10 @@ class FusedModel(nn.Module):
             module.requires_grad_(False)
             module.eval()
         adapter.requires_grad_(True)
-        self._hooks: _FusionHooks | None = _FusionHooks(net, adapter, side, spec, cache_size, check_finite)
+        self._hooks: _FusionHooks | None = _FusionHooks(
+            net, adapter, side, spec, cache_size, check_finite, precision
+        )
+        self.autocast_tracker = autocast_tracker
         self.train(adapter.training)
 
     def __getattr__(self, name: str) -> Any:
@@ -423,11 +507,54 @@ class FusedModel(nn.Module):
             raise StateError(DETACHED_MESSAGE)
         return self._hooks
 
+    @property
+    def precision(self) -> Precision:
+        """What the adapter and side branches compute in (resolved: ``auto`` has become bf16 or fp32)."""
+        return self.hooks.precision
+
+    @precision.setter
+    def precision(self, value: str | Precision) -> None:
+        """Switch precision; cached side features and fused results of the other precision are never reused."""
+        self.hooks.precision = precisions.resolve(value, _device_of(self.net, self.adapter))
+
+    @property
+    def autocast_tracker(self) -> bool:
+        """Whether the whole network (backbone and head too) runs under autocast in :attr:`precision`."""
+        return self.__dict__["_autocast_tracker"]
+
+    @autocast_tracker.setter
+    def autocast_tracker(self, value: bool) -> None:
+        if not isinstance(value, bool):
+            raise FusionAdapterError(f"autocast_tracker must be True or False, got {value!r}")
+        self.__dict__["_autocast_tracker"] = value
+
+    @contextmanager
+    def autocast(self) -> Iterator[None]:
+        """The context the whole tracker runs in: with ``autocast_tracker`` (outside ``disabled()``) autocast in
+        :attr:`precision`, the network's frozen linear and convolution weights cast once and put in place;
+        else nothing. ``fused(...)`` and :meth:`online_tracker` trackers enter it."""
+        precision = self.precision
+        if not (self.autocast_tracker and precision.reduced and self.hooks.enabled):
+            yield
+            return
+        weights = self.__dict__.get("_net_weights")
+        if weights is None or weights.dtype != precision.dtype:
+            weights = self.__dict__["_net_weights"] = LowPrecisionWeights(
+                self.net, precision.dtype, frozen_only=True, channels_last=True
+            )
+        with precision.autocast(), weights.installed():
+            yield
+
+    def precision_record(self) -> dict[str, str]:
+        """What results made with this model computed in, for their records (see ``fa.eval.run_tracker``)."""
+        return precisions.record(self.precision, self.autocast_tracker)
+
     def forward(self, *args: Any, **kwargs: Any) -> Any:
         """Call the network; raises if its image module ran but its feature module did not."""
         hooks = self.hooks
         images_before, features_before = hooks.calls()
-        output = self.net(*args, **kwargs)
+        with self.autocast():
+            output = self.net(*args, **kwargs)
         images_after, features_after = hooks.calls()
         if hooks.enabled and images_after > images_before and features_after == features_before:
             raise ContractError(
@@ -473,7 +600,11 @@ class FusedModel(nn.Module):
             raise StateError(DETACHED_MESSAGE)
         if self.binding is None or self.binding.tracker_factory is None:
             raise StateError("this network's binding has no online tracker; attach with tracker=NAME of one that has")
-        return self.binding.tracker_factory(self.eval(), **params)
+        tracker = self.binding.tracker_factory(self.eval(), **params)
+        if self.autocast_tracker and self.precision.reduced:
+            tracker = precisions.AutocastTracker(tracker, self.precision, context=self.autocast)
+        tracker.precision_record = self.precision_record()
+        return tracker
 
     def trainable_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
         """(name, parameter) of everything that would train."""
@@ -499,12 +630,20 @@ def attach(
     spec: HookSpec | None = None,
     cache_size: int = 64,
     check_finite: bool = True,
+    precision: str = "fp32",
+    autocast_tracker: bool = False,
 ) -> FusedModel:
     """Fuse ``side``'s features into ``net`` with ``adapter``; the hook points come from ``tracker`` or ``spec``.
 
     The network and side branches are frozen (requires_grad False, eval mode) and the adapter moves
     to the network's device. ``cache_size`` bounds the per-sample side-feature and fused-result caches.
+    ``precision`` (``"fp32"``, ``"bf16"``, ``"fp16"`` or ``"auto"``: bf16 where the device runs it fast) is
+    what the adapter and side branches compute in; the tracker gets the fused features in its own dtype
+    and is otherwise untouched, unless ``autocast_tracker=True`` runs all of it under autocast too.
     """
+    if not isinstance(autocast_tracker, bool):
+        raise FusionAdapterError(f"autocast_tracker must be True or False, got {autocast_tracker!r}")
+    precisions.check_precision(precision)
     if (tracker is None) == (spec is None):
         raise FusionAdapterError("give exactly one of tracker=NAME (a registered binding) or spec=fa.HookSpec(...)")
     if not isinstance(net, nn.Module):
@@ -563,6 +702,18 @@ def attach(
         reference = next(net.parameters(), None)
         if reference is not None:
             adapter.to(device=reference.device)
-        fused = FusedModel(net, adapter, branches, spec, binding, tracker_name, cache_size, check_finite)
+        resolved = precisions.resolve(precision, _device_of(net, adapter))
+        fused = FusedModel(
+            net, adapter, branches, spec, binding, tracker_name, cache_size, check_finite, resolved, autocast_tracker
+        )
         _ATTACHED[net] = fused
     return fused
+
+
+def _device_of(net: nn.Module, adapter: nn.Module) -> torch.device:
+    """The device the fused model computes on: the network's, else the adapter's (CPU without parameters)."""
+    for module in (net, adapter):
+        reference = next(module.parameters(), None)
+        if reference is not None:
+            return reference.device
+    return torch.device("cpu")

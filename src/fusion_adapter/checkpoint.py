@@ -224,17 +224,22 @@ def load_fused(
     net: torch.nn.Module | None = None,
     side: torch.nn.Module | list[torch.nn.Module] | None = None,
     verify: bool = True,
+    precision: str = "fp32",
+    autocast_tracker: bool = False,
     **network_kwargs: Any,
 ) -> FusedModel:
     """Rebuild a whole fused tracker from an adapter directory: network, side branch, adapter, hooks.
 
     The network comes from the recorded tracker binding (``network_kwargs``, e.g. ``checkpoint=`` or
     ``pretrained=True``, go to its builder) unless ``net`` is given; the side branch is recreated from
-    its recorded registry name and config unless ``side`` is given. ``verify`` goes to :func:`load_adapter`.
+    its recorded registry name and config unless ``side`` is given. ``verify`` goes to :func:`load_adapter`;
+    ``precision`` and ``autocast_tracker`` to :func:`fa.attach <fusion_adapter.attach.attach>`.
     """
     from .attach import attach
+    from .precision import check_precision
     from .registry import TRACKERS
 
+    check_precision(precision)  # before anything is loaded
     adapter, info = load_adapter(directory, verify=verify)
     if net is None:
         if info.tracker is None:
@@ -248,13 +253,14 @@ def load_fused(
                 f"{directory} records no side branch; pass side= (the module the adapter was trained with)"
             )
         side = [_rebuild_side(record, directory) for record in info.sides]
+    options = {"precision": precision, "autocast_tracker": autocast_tracker}
     if info.tracker is not None:
-        return attach(net, adapter, side, tracker=info.tracker)
+        return attach(net, adapter, side, tracker=info.tracker, **options)
     if info.hook_spec is None:
         raise FusionAdapterError(
             f"{directory} records neither a tracker nor a hook spec; attach it yourself with fa.attach"
         )
-    return attach(net, adapter, side, spec=info.hook_spec)
+    return attach(net, adapter, side, spec=info.hook_spec, **options)
 
 
 def _rebuild_side(record: dict[str, Any], directory: str | os.PathLike) -> nn.Module:

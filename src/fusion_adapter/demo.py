@@ -12,6 +12,9 @@
 
 Every stage resumes: a second run reuses the rendered frames, finished result files and the adapter.
 The stages are functions so that ``benchmarks/results.py`` can repeat them over seeds and ablations.
+``--precision`` trains the adapter and runs the fused tracker's adapter and side branch in that precision
+(``--autocast-tracker``: the frozen tracker too, in the baseline and the fused run); runs in another
+precision than fp32 get folders of their own (``adapter-seed0-bf16``, ``results/fused-seed0-bf16``).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import argparse
 import json
 from pathlib import Path
 
+from . import precision as precisions
 from .errors import FusionAdapterError
 
 DEFAULT_RECIPE = Path(__file__).resolve().parents[2] / "adapters" / "tomp_tiny-synthetic.toml"
@@ -46,6 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--recipe", type=Path, default=DEFAULT_RECIPE, help="adapter recipe (default: the repository's)"
     )
     parser.add_argument("--workers", type=int, default=2, help="tracking worker processes (default: 2)")
+    precisions.add_arguments(parser, "the adapter (training and tracking; overrides the recipe's) and side branch")
 
 
 def demo_splits(benchmark: Path, preset: str = "totb-mini", render_seed: int = 0) -> dict[str, list]:
@@ -61,14 +66,22 @@ def demo_splits(benchmark: Path, preset: str = "totb-mini", render_seed: int = 0
     }
 
 
-def track_baseline(recipe_path: Path, splits: dict[str, list], results: Path, workers: int) -> None:
-    """Track every test sequence with the recipe's frozen tracker (finished sequences are kept)."""
+def track_baseline(
+    recipe_path: Path, splits: dict[str, list], results: Path, workers: int, precision: str = "fp32"
+) -> None:
+    """Track every test sequence with the recipe's frozen tracker (finished sequences are kept); a reduced
+    ``precision`` runs the whole tracker under autocast in it."""
     import fusion_adapter as fa
     from fusion_adapter.train import load_recipe
 
     spec = load_recipe(recipe_path).tracker
     tracker = fa.trackers.create_tracker(spec.name, **spec.factory_kwargs())
-    fa.eval.run_tracker(tracker, [s for split in splits.values() for s in split], results, workers=workers)
+    resolved = precisions.resolve(precision)
+    provenance = precisions.record(resolved, autocast_tracker=True)
+    if resolved.reduced:
+        tracker = precisions.AutocastTracker(tracker, resolved)
+    sequences = [s for split in splits.values() for s in split]
+    fa.eval.run_tracker(tracker, sequences, results, workers=workers, provenance=provenance)
 
 
 def data_roots(
@@ -92,8 +105,11 @@ def data_roots(
     return {key: root for key, root in roots.items() if key in sources}
 
 
-def train_adapter(recipe_path: Path, roots: dict[str, str], seed: int, run_dir: Path) -> Path:
-    """Train the recipe's adapter on ``roots`` with ``seed`` (resuming a stopped run); its folder."""
+def train_adapter(
+    recipe_path: Path, roots: dict[str, str], seed: int, run_dir: Path, precision: str | None = None
+) -> Path:
+    """Train the recipe's adapter on ``roots`` with ``seed`` (resuming a stopped run); its folder.
+    ``precision`` overrides the recipe's."""
     from fusion_adapter.train import TwoStepTrainer, build_fused, load_recipe
 
     adapter = run_dir / "adapter"
@@ -102,18 +118,30 @@ def train_adapter(recipe_path: Path, roots: dict[str, str], seed: int, run_dir: 
         return adapter
     recipe = load_recipe(recipe_path, roots)
     recipe.seed = seed
+    if precision is not None:
+        recipe.precision = precisions.check_precision(precision)
     resume = any((run_dir / "checkpoints").glob("*"))
     trained = TwoStepTrainer(build_fused(recipe), recipe, out_dir=run_dir).fit(resume=resume)
     print(f"      final losses: {', '.join(f'{k} {v:.4g}' for k, v in sorted(trained.final_losses.items()))}")
     return adapter
 
 
-def track_fused(recipe_path: Path, adapter: Path, splits: dict[str, list], results: Path, workers: int) -> None:
-    """Track every test sequence with the recipe's tracker fused with a trained adapter."""
+def track_fused(
+    recipe_path: Path,
+    adapter: Path,
+    splits: dict[str, list],
+    results: Path,
+    workers: int,
+    precision: str = "fp32",
+    autocast_tracker: bool = False,
+) -> None:
+    """Track every test sequence with the recipe's tracker fused with a trained adapter, the adapter and side
+    branch in ``precision`` (``autocast_tracker``: the whole tracker); the records name the precision."""
     import fusion_adapter as fa
     from fusion_adapter.train import load_recipe
 
-    fused = fa.load_fused(adapter, **load_recipe(recipe_path).tracker.factory_kwargs())
+    network_kwargs = load_recipe(recipe_path).tracker.factory_kwargs()
+    fused = fa.load_fused(adapter, precision=precision, autocast_tracker=autocast_tracker, **network_kwargs)
     fused.print_trainable_parameters()
     sequences = [s for split in splits.values() for s in split]
     fa.eval.run_tracker(fused.online_tracker(), sequences, results, workers=workers)
@@ -159,15 +187,21 @@ def run(args: argparse.Namespace) -> int:
     except FusionAdapterError as exc:
         usage_error(str(exc))
     splits = demo_splits(benchmark, args.preset, args.render_seed)
-    results = {"baseline": out / "results" / "baseline", "fused": out / "results" / f"fused-seed{args.seed}"}
+    precision = precisions.resolve(args.precision)
+    whole = args.autocast_tracker and precision.reduced
+    suffix = "" if not precision.reduced else f"-{precision.name}" + ("-whole" if whole else "")
+    baseline = "baseline" + (f"-{precision.name}-whole" if whole else "")
+    results = {"baseline": out / "results" / baseline, "fused": out / "results" / f"fused-seed{args.seed}{suffix}"}
     tracker_name = load_recipe(args.recipe).tracker.name
+    print(f"      precision: {precision.describe()} for the adapter and side branch"
+          + (", and the whole tracker" if whole else ""))
     print(f"[2/5] frozen {tracker_name} on {sum(map(len, splits.values()))} test sequences")
-    track_baseline(args.recipe, splits, results["baseline"], args.workers)
-    run_dir = out / f"adapter-seed{args.seed}"
+    track_baseline(args.recipe, splits, results["baseline"], args.workers, precision.name if whole else "fp32")
+    run_dir = out / (f"adapter-seed{args.seed}" + (f"-{precision.name}" if precision.reduced else ""))
     print(f"[3/5] training the adapter ({args.recipe.name}, seed {args.seed}) into {run_dir}")
-    adapter = train_adapter(args.recipe, roots, args.seed, run_dir)
+    adapter = train_adapter(args.recipe, roots, args.seed, run_dir, precision.name)
     print("[4/5] fused tracker on the same sequences")
-    track_fused(args.recipe, adapter, splits, results["fused"], args.workers)
+    track_fused(args.recipe, adapter, splits, results["fused"], args.workers, precision.name, args.autocast_tracker)
 
     print("[5/5] report")
     report_dir = out / "report"

@@ -8,11 +8,16 @@ backbone -> head feature module -> adapter into one explicit module that calls t
 
 Both write to a temporary file beside the target, check it there and only then rename it into place:
 an export that fails (the exporter, the parity check, a full disk) leaves a previous file untouched.
+
+``export_onnx(..., precision="fp16")`` stores the weights and computes in float16 behind float32 inputs and
+output (onnxruntime's CPU provider runs float16 Gemm, LayerNorm and Softmax); bfloat16 is refused, because
+onnxruntime's CPU provider has no bfloat16 kernels for them (``NOT_IMPLEMENTED`` for Gemm in 1.32).
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import logging
 import warnings
@@ -28,6 +33,7 @@ from torch import nn
 from .adapter import FeatureFusionAdapter
 from .errors import FusionAdapterError
 from .fileio import atomic_output
+from .precision import check_precision
 from .registry import TrackerBinding, resolve_binding
 from .side.base import declared_side_dims, run_sides
 from .spec import HookSpec, resolve_submodule, select_entry, select_output
@@ -36,6 +42,9 @@ MAIN_INPUT = "main"
 IMAGES_INPUT = "images"
 OUTPUT_NAME = "fused"
 DEFAULT_ATOL = 1e-4
+#: The parity tolerance of each export precision (fused features are L2-normalised to about 0.06 per value).
+PRECISION_ATOL = {"fp32": DEFAULT_ATOL, "fp16": 2e-3}
+EXPORT_PRECISIONS = tuple(PRECISION_ATOL)
 
 
 class ExportError(FusionAdapterError, RuntimeError):
@@ -211,23 +220,29 @@ def export_onnx(
     batch: int = 2,
     opset: int | None = None,
     check: bool = True,
-    atol: float = DEFAULT_ATOL,
+    atol: float | None = None,
     verbose: bool = False,
+    precision: str = "fp32",
 ) -> Path:
     """Write ``adapter`` as ONNX (inputs main, side0.., output fused; dynamic batch and spatial size).
 
     ``feature_size``/``batch`` shape the example inputs the graph is traced with; ``check`` runs the
-    file in onnxruntime at two input sizes and raises if it differs from PyTorch by more than ``atol``.
+    file in onnxruntime at two input sizes and raises if it differs from PyTorch (the adapter in the same
+    precision) by more than ``atol`` (default: 1e-4 for fp32, 2e-3 for fp16). ``precision`` is ``"fp32"`` or
+    ``"fp16"`` (weights and compute; inputs and output stay float32); ``"auto"`` exports fp32, since the file
+    runs on machines this one cannot see.
     """
     if not isinstance(adapter, FeatureFusionAdapter):
         raise TypeError(f"export_onnx exports a fa.FeatureFusionAdapter, got {type(adapter).__name__}")
+    name = export_precision(precision)
+    atol = PRECISION_ATOL[name] if atol is None else atol
     _check_sizes("feature_size", feature_size, "the feature-map height and width of the example inputs")
     _check_sizes("batch", (batch,), "the example batch size")
     path = Path(path)
     cfg = adapter.config
     names = [MAIN_INPUT, *side_input_names(len(cfg.side_dims))]
     height, width = feature_size
-    graph = AdapterGraph(adapter)
+    graph = AdapterGraph(adapter if name == "fp32" else copy.deepcopy(adapter).half())
     shapes = [(batch, cfg.main_dim, height, width)] + [(batch, c, height, width) for c in cfg.side_dims]
     inputs = _example_inputs(graph, shapes)
     dim = torch.export.Dim
@@ -280,6 +295,18 @@ def export_fused_path_onnx(
         if check:
             _checked(path_module, staged, path, inputs, atol)
     return path
+
+
+def export_precision(precision: str) -> str:
+    """The precision an export runs in: fp32 or fp16 (``auto`` is fp32); bf16 is refused, naming why."""
+    name = check_precision(precision)
+    if name == "bf16":
+        raise ExportError(
+            "precision='bf16' cannot be exported: onnxruntime's CPU provider has no bfloat16 kernels for the "
+            "adapter's Gemm, LayerNorm and Softmax; export with precision 'fp16' or 'fp32' "
+            f"(choose one of {EXPORT_PRECISIONS + ('auto',)})"
+        )
+    return "fp32" if name == "auto" else name
 
 
 def _check_sizes(name: str, values: Sequence[int], what: str) -> None:

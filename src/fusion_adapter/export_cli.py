@@ -15,15 +15,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="feature-map size of the example inputs the graph is traced with (sizes stay dynamic)",
     )
     parser.add_argument("--opset", type=int, default=None, help="ONNX opset (default: the exporter's)")
-    parser.add_argument("--atol", type=float, default=1e-4, help="largest onnxruntime-vs-PyTorch difference accepted")
+    parser.add_argument(
+        "--atol", type=float, default=None,
+        help="largest onnxruntime-vs-PyTorch difference accepted (default 1e-4 for fp32, 2e-3 for fp16)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--precision", default="fp32", choices=("fp32", "fp16", "auto", "bf16"),
+        help="weights and compute of the file (inputs and output stay float32); auto exports fp32; bf16 is "
+        "refused (onnxruntime's CPU provider has no bfloat16 kernels)",
+    )
     parser.add_argument("--no-check", action="store_true", help="skip the onnxruntime parity check")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the command; returns the exit status."""
     from .checkpoint import load_adapter
-    from .export import export_onnx
+    from .export import PRECISION_ATOL, export_onnx, export_precision
 
+    precision = export_precision(args.precision)  # a refusal comes before anything is loaded
+    atol = PRECISION_ATOL[precision] if args.atol is None else args.atol
     adapter, info = load_adapter(args.adapter_dir)
     out = args.out if args.out is not None else Path(args.adapter_dir) / "adapter.onnx"
     export_onnx(
@@ -32,10 +42,12 @@ def run(args: argparse.Namespace) -> int:
         feature_size=tuple(args.feature_size),
         opset=args.opset,
         check=not args.no_check,
-        atol=args.atol,
+        atol=atol,
+        precision=precision,
     )
     cfg = adapter.config
     sides = ", ".join(f"side{k} (B,{c},h{k},w{k})" for k, c in enumerate(cfg.side_dims))
-    checked = "" if args.no_check else f"; matches PyTorch within {args.atol:g} in onnxruntime"
-    print(f"wrote {out}: inputs main (B,{cfg.main_dim},h,w), {sides} -> fused (B,{cfg.main_dim},h,w){checked}")
+    checked = "" if args.no_check else f"; matches PyTorch within {atol:g} in onnxruntime"
+    print(f"wrote {out} ({precision}): inputs main (B,{cfg.main_dim},h,w), {sides} -> fused "
+          f"(B,{cfg.main_dim},h,w){checked}")
     return 0

@@ -4,7 +4,9 @@ Each finished sequence leaves ``<results_dir>/<name>.txt`` (one ``x<TAB>y<TAB>w<
 integer pixels as pytracking writes them; the first row is the initial box), ``<name>_time.txt``
 (seconds per frame, the first being ``initialize``) and ``<name>_record.json`` (what the results were
 made on: dataset root and split, the sequence's frame count and first box, tracker, adapter checksum,
-precision, and the results file's SHA-256), which ``evaluate`` checks against the benchmark it scores
+precision (``precision``: what the adapter and side branches computed in; ``tracker_precision``: the frozen
+tracker's, float32 unless it ran under autocast), and the results file's SHA-256), which ``evaluate`` checks
+against the benchmark it scores
 on. Files are written to a temporary name and moved into place, the record before the results, so a
 present results file is a complete one and an interrupted run resumes where it stopped. Sequences are
 sharded over worker processes and over torchrun ranks (RANK / WORLD_SIZE: rank r takes sequences
@@ -42,7 +44,9 @@ _PROGRESS_EVERY = 25
 RECORD_FORMAT = "fusion-adapter-results"
 RECORD_VERSION = 1
 #: The run settings that must agree before a resumed run may keep results already in the folder.
-IDENTITY_KEYS: tuple[str, ...] = ("tracker", "adapter_sha256", "precision")
+IDENTITY_KEYS: tuple[str, ...] = ("tracker", "adapter_sha256", "precision", "tracker_precision")
+#: What an identity key means when a record (of an older release) lacks it.
+IDENTITY_DEFAULTS: dict[str, Any] = {"precision": "float32", "tracker_precision": "float32"}
 #: Record keys the runner fills per sequence; a caller's provenance may not use them.
 SEQUENCE_KEYS = frozenset(
     {"format", "format_version", "library_version", "sequence", "frames", "first_box", "dataset", "dataset_name",
@@ -174,11 +178,16 @@ def _tracker_name(tracker: object) -> str:
 def run_provenance(tracker: object, provenance: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The run-wide part of a results record: tracker, adapter and its checksum, precision, caller's extras.
 
-    Defaults: the tracker's class name, no adapter, precision ``"float32"``; ``provenance`` overrides them
-    and may add JSON-serialisable keys of its own (paths become strings).
+    Defaults: the tracker's class name, no adapter, precision and tracker precision ``"float32"`` or, for a
+    tracker made by ``FusedModel.online_tracker()``, the precision its fused model computes in (its
+    ``precision_record``); ``provenance`` overrides them and may add JSON-serialisable keys of its own
+    (paths become strings).
     """
     run: dict[str, Any] = {"tracker": _tracker_name(tracker), "adapter": None, "adapter_sha256": None}
-    run["precision"] = "float32"
+    run.update(IDENTITY_DEFAULTS)
+    recorded = getattr(tracker, "precision_record", None)
+    if isinstance(recorded, Mapping):
+        run.update(recorded)
     given = {k: os.fspath(v) if isinstance(v, os.PathLike) else v for k, v in (provenance or {}).items()}
     clash = sorted(set(given) & SEQUENCE_KEYS)
     if clash:
@@ -230,10 +239,13 @@ def check_first_box(sequence: TrackingSequence) -> None:
 
 def _resume_conflict(record: Mapping[str, Any], expected: Mapping[str, Any]) -> str | None:
     """What makes results already in the folder not those this run would write, or None."""
+    def value(data: Mapping[str, Any], key: str) -> Any:
+        return data.get(key, IDENTITY_DEFAULTS.get(key))
+
     differences = [
-        f"{key} {record.get(key)!r} (this run: {expected.get(key)!r})"
+        f"{key} {value(record, key)!r} (this run: {value(expected, key)!r})"
         for key in IDENTITY_KEYS
-        if record.get(key) != expected.get(key)
+        if value(record, key) != value(expected, key)
     ]
     if record.get("frames") != expected["frames"]:
         differences.append(f"{record.get('frames')} frames (the dataset has {expected['frames']})")
@@ -374,9 +386,10 @@ def run_tracker(
     ``tracker`` is a protocol object (re-initialised on every sequence) or a zero-argument factory
     called once per sequence. ``workers`` > 1 forks that many processes; ``rank``/``world_size``
     default to torchrun's environment. ``on_error='skip'`` records bad frames and unusable first boxes
-    instead of stopping. ``provenance`` (``tracker``, ``adapter``, ``adapter_sha256``, ``precision``, any
-    JSON extras) goes into every ``<name>_record.json``; results already in the folder are kept only when
-    their record names the same tracker, adapter checksum, precision, frame count and first box.
+    instead of stopping. ``provenance`` (``tracker``, ``adapter``, ``adapter_sha256``, ``precision``,
+    ``tracker_precision``, any JSON extras) goes into every ``<name>_record.json``; results already in the
+    folder are kept only when their record names the same tracker, adapter checksum, precisions, frame
+    count and first box.
     """
     if on_error not in ON_ERROR:
         raise FusionAdapterError(f"on_error must be 'raise' or 'skip', got {on_error!r}")

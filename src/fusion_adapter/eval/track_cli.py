@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from .. import precision as precisions
 from .cli import add_dataset_arguments, load_dataset_from_args
 
 
@@ -19,6 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     weights.add_argument("--pretrained", action="store_true", help="use the weights bundled with the package")
     parser.add_argument("--out", required=True, type=Path, help="results folder (<sequence>.txt, <sequence>_time.txt)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (sequences are sharded)")
+    precisions.add_arguments(parser)
 
 
 def _adapter_sha256(directory: Path) -> str | None:
@@ -47,19 +49,33 @@ def run(args: argparse.Namespace) -> int:
     provenance: dict[str, object] = {
         "checkpoint": None if args.checkpoint is None else str(args.checkpoint.resolve()),
         "pretrained": bool(args.pretrained),
-        "precision": "float32",
     }
     if args.adapter is not None:
-        fused = fa.load_fused(args.adapter, **network_kwargs)
+        fused = fa.load_fused(
+            args.adapter, precision=args.precision, autocast_tracker=args.autocast_tracker, **network_kwargs
+        )
         tracker = fused.online_tracker()
         name = f"{fused.tracker_name} + {args.adapter}"
         provenance["tracker"] = fused.tracker_name
         provenance["adapter"] = str(args.adapter.resolve())
         provenance["adapter_sha256"] = _adapter_sha256(args.adapter)
+        precision = fused.precision
+        whole = fused.autocast_tracker and precision.reduced
+        scope = "the whole fused tracker" if whole else "the adapter and side branch"
+        provenance.update(fused.precision_record())
     else:
         tracker = fa.trackers.create_tracker(args.tracker, **network_kwargs)
         name = args.tracker
         provenance["tracker"] = args.tracker
+        precision, scope = precisions.resolve(args.precision, _device(tracker)), "the tracker"
+        if args.autocast_tracker and precision.reduced:
+            tracker = precisions.AutocastTracker(tracker, precision)
+        elif precision.reduced:  # no adapter or side branch to put in low precision
+            print(f"note: a plain tracker has no adapter or side branch, so --precision {args.precision} changes "
+                  "nothing without --autocast-tracker; tracking in fp32")
+            precision = precisions.Precision("fp32", precision.device_type, args.precision, "no adapter to run in it")
+        provenance.update(precisions.record(precision, args.autocast_tracker))
+    print(f"precision: {precision.describe()} for {scope}")
     summary = run_tracker(
         tracker, dataset, args.out, workers=args.workers, on_error=args.on_error, provenance=provenance
     )
@@ -67,3 +83,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"results in {args.out}; score them with: fusion-adapter eval --dataset-root {args.dataset_root} "
           f"--results {args.out}")
     return 0
+
+
+def _device(tracker: object) -> str:
+    """The device of an online tracker's network (CPU when it cannot be told)."""
+    import torch
+
+    net = getattr(tracker, "net", None)
+    reference = next(net.parameters(), None) if isinstance(net, torch.nn.Module) else None
+    return "cpu" if reference is None else str(reference.device)

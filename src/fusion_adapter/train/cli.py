@@ -13,6 +13,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from ..precision import PRECISIONS
+
 
 def _data_root(text: str) -> tuple[str, str]:
     name, sep, path = text.partition("=")
@@ -40,6 +42,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="side-branch weights (safetensors or state dict); overrides the recipe's checkpoint and pretrained",
     )
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), help="override the recipe's device")
+    parser.add_argument(
+        "--precision", choices=PRECISIONS,
+        help="override the recipe's precision (what the adapter and side branch train in; auto: bf16 where fast)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--autocast-tracker", action="store_true", default=None,
+        help="the whole step under autocast in the precision, the frozen tracker too (recipe key autocast_tracker)",
+    )  # fmt: skip
     parser.add_argument(
         "--quiet", action="store_true", help="no progress bars or console log (the files are still written)"
     )
@@ -105,6 +115,10 @@ def run(args: argparse.Namespace) -> int:
         recipe = load_recipe(args.recipe, dict(args.data))
         if args.device:
             recipe.device = args.device
+        if args.precision:
+            recipe.precision = args.precision
+        if args.autocast_tracker:
+            recipe.autocast_tracker = True
         if args.tracker_checkpoint:
             recipe.tracker.use_checkpoint(args.tracker_checkpoint)
         if args.side_checkpoint:

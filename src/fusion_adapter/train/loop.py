@@ -406,8 +406,10 @@ class _Interrupts:
 class TrainingLoop:
     """Runs a :class:`Job` in ``run_dir`` (checkpoints/, train.log, metrics.jsonl); see the module docstring.
 
-    ``keep`` end-of-epoch checkpoints are kept; ``autocast`` (a dtype) runs the losses under
-    ``torch.autocast`` on ``device`` (float16 on CUDA adds a gradient scaler).
+    ``keep`` end-of-epoch checkpoints are kept; ``autocast`` (a dtype) runs the whole of the losses under
+    ``torch.autocast`` on ``device`` (float16 on CUDA adds a gradient scaler); jobs that run only some modules
+    in low precision (the adapter trainer) do so themselves and ask for ``grad_scaler`` when that is float16.
+    The scaler's state is part of every checkpoint, so a resume stays exact.
     """
 
     def __init__(
@@ -421,6 +423,7 @@ class TrainingLoop:
         log_every: int = 1,
         tensorboard: bool = False,
         autocast: torch.dtype | None = None,
+        grad_scaler: bool = False,
     ) -> None:
         self.job = job
         self.run_dir = Path(run_dir)
@@ -431,6 +434,7 @@ class TrainingLoop:
         self.log_every = log_every
         self.tensorboard = tensorboard
         self.autocast = autocast
+        self.grad_scaler = grad_scaler or (autocast == torch.float16 and self.device.type == "cuda")
         self.main = ddp.rank() == 0
         self.last_good: Path | None = None
         self._notes: list[tuple[str, bool]] = []  # (warning, already shown) from before the log was open
@@ -624,11 +628,7 @@ class TrainingLoop:
         return progress
 
     def _epochs(self, progress: Progress, end: int, restored: Any, interrupts: _Interrupts) -> None:
-        scaler = (
-            torch.amp.GradScaler("cuda")
-            if self.autocast == torch.float16 and self.device.type == "cuda"
-            else None
-        )
+        scaler = torch.amp.GradScaler(self.device.type) if self.grad_scaler else None
         optimization: Optimization | None = None
         for epoch in range(progress.epoch, end):
             wanted = self.job.optimization(epoch)

@@ -23,9 +23,9 @@ from ..binding import TrackerBinding
 from ..data.processing import Augmentation
 from ..data.readers import DATASETS
 from ..errors import FusionAdapterError, MissingFileError
+from ..precision import PRECISIONS, PrecisionError, check_precision
 
 SCHEDULERS = ("constant", "step", "cosine")
-PRECISIONS = ("fp32", "bf16", "fp16")
 
 
 class RecipeError(FusionAdapterError):
@@ -161,15 +161,20 @@ class Recipe:
     adapter: dict[str, Any] = field(default_factory=dict)
     augment: Augmentation = field(default_factory=Augmentation)
     steps: list[StepSpec] = field(default_factory=paper_steps)
+    #: what the adapter and side branch train in: fp32 (default) | bf16 | fp16 | auto (bf16 where fast)
     precision: str = "fp32"
+    #: the whole step under autocast in ``precision``, the frozen tracker too (faster; its features then bf16)
+    autocast_tracker: bool = False
     device: str = "auto"
     keep_checkpoints: int = 2
     tensorboard: bool = False
     log_every: int = 1
 
     def __post_init__(self) -> None:
-        if self.precision not in PRECISIONS:
-            raise RecipeError(f"precision={self.precision!r} is unknown; choose one of {PRECISIONS}")
+        try:
+            self.precision = check_precision(self.precision)
+        except PrecisionError:
+            raise RecipeError(f"precision={self.precision!r} is unknown; choose one of {PRECISIONS}") from None
         if not self.steps:
             raise RecipeError("a recipe needs at least one [[steps]] table (or none at all for the paper's two steps)")
         names = [s.name for s in self.steps]

@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from safetensors.torch import save as save_safetensors_bytes
 from torch import nn
 
+from .. import precision as precisions
 from ..attach import FusedModel
 from ..checkpoint import save_adapter
 from ..data.dataset import Dataset
@@ -50,6 +51,8 @@ from .state import combined_digest, frozen_checksums
 logger = logging.getLogger("fusion_adapter.train")
 
 FINETUNED_FILE = "finetuned.safetensors"
+#: Recipe keys a checkpoint of an older release may lack, and the value that means.
+_RESUME_DEFAULTS = {"autocast_tracker": False}
 _RESUME_IGNORED = (
     "device",
     "tensorboard",
@@ -180,6 +183,17 @@ class TwoStepTrainer(Job):
         self.frozen_exclude = [f"net.{p}" for p in finetuned]
         self._samplers: dict[int, TripletSampler] = {}
         self._frozen_before: dict[str, str] = {}
+        # The adapter (and side branch) train in the recipe's precision: autocast over float32 master weights
+        # and optimizer state; the frozen tracker computes in float32, as it does when the adapter is used.
+        self.precision = precisions.resolve(recipe.precision, self.device)
+        fused.precision = self.precision
+        whole = recipe.autocast_tracker and self.precision.reduced
+        # The whole step under autocast: the frozen tracker's weights cast once (not on every call) for it.
+        self._tracker_weights = (
+            precisions.LowPrecisionWeights(fused.net, self.precision.dtype, frozen_only=True, channels_last=True)
+            if whole
+            else None
+        )
         self.loop = TrainingLoop(
             self,
             self.out_dir,
@@ -188,7 +202,8 @@ class TwoStepTrainer(Job):
             keep=recipe.keep_checkpoints,
             log_every=recipe.log_every,
             tensorboard=recipe.tensorboard,
-            autocast=self._autocast(),
+            autocast=self.precision.dtype if whole else None,
+            grad_scaler=self.precision.name == "fp16",
         )
 
     # ------------------------------------------------------------------------------- the job
@@ -197,7 +212,11 @@ class TwoStepTrainer(Job):
         return len(self.plan)
 
     def settings(self) -> dict[str, Any]:
-        return {"recipe": self.recipe.to_dict(), "frozen_sha256": self._frozen_digest()}
+        return {
+            "recipe": self.recipe.to_dict(),
+            "frozen_sha256": self._frozen_digest(),
+            "precision": self.precision.name,
+        }
 
     def check_resume(self, saved: dict[str, Any], path: Path) -> None:
         differences = _recipe_differences(saved["recipe"], self.recipe.to_dict())
@@ -205,6 +224,12 @@ class TwoStepTrainer(Job):
             raise RecipeError(
                 f"{path} was written by a different recipe ({'; '.join(differences[:5])}); resume with the recipe the "
                 "run was started with or start a new --out"
+            )
+        if saved.get("precision", self.precision.name) != self.precision.name:
+            raise RecipeError(
+                f"{path} was trained in precision {saved['precision']!r} but precision={self.recipe.precision!r} gives "
+                f"{self.precision.name!r} on this machine ({self.precision.describe()}); resume where it resolves the "
+                f"same, or set precision = {saved['precision']!r} in the recipe"
             )
         if saved["frozen_sha256"] != self._frozen_digest():
             raise StateError(
@@ -304,7 +329,8 @@ class TwoStepTrainer(Job):
             yield {k: v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
     def losses(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
-        with _anchoring(self.fused.adapter, self._step_spec.anchor_weight) as anchor:
+        weights = self._tracker_weights.installed() if self._tracker_weights is not None else contextlib.nullcontext()
+        with _anchoring(self.fused.adapter, self._step_spec.anchor_weight) as anchor, weights:
             losses = self.objective.loss(self.fused, batch)
         return anchor.add_to(losses) if anchor.terms else losses
 
@@ -351,6 +377,11 @@ class TwoStepTrainer(Job):
             digest,
             self.fused.trainable_parameters_report(),
         )
+        logger.info(
+            "precision: %s for the adapter and side branch (float32 master weights); the frozen tracker in %s",
+            self.precision.describe(),
+            f"{self.precision.name} (autocast_tracker)" if self._tracker_weights is not None else "float32",
+        )
 
     def _frozen_checksums(self) -> dict[str, str]:
         return frozen_checksums({"net": self.fused.net, "side": self.fused.side}, self.frozen_exclude)
@@ -379,15 +410,6 @@ class TwoStepTrainer(Job):
                 seed=self.recipe.seed,
             )
         return self._samplers[stage_index]
-
-    def _autocast(self) -> torch.dtype | None:
-        wanted = self.recipe.precision
-        if wanted == "fp32":
-            return None
-        if self.device.type != "cuda":
-            logger.info("precision=%s applies on CUDA only; training in fp32 on %s", wanted, self.device)
-            return None
-        return torch.bfloat16 if wanted == "bf16" else torch.float16
 
     def _finetuned_state(self) -> dict[str, torch.Tensor]:
         paths = sorted({p for step in self.recipe.steps for p in step.finetune})
@@ -450,7 +472,8 @@ def _recipe_differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
 
     a, b = flatten(old), flatten(new)
     keys = sorted(k for k in set(a) | set(b) if relevant(k))
-    return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in keys if not _same(a.get(k), b.get(k))]
+    a, b = ({k: d.get(k, _RESUME_DEFAULTS.get(k)) for k in keys} for d in (a, b))
+    return [f"{k}: {a[k]!r} -> {b[k]!r}" for k in keys if not _same(a[k], b[k])]
 
 
 def _same(a: Any, b: Any) -> bool:

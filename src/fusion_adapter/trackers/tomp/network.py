@@ -25,6 +25,7 @@ from torch import nn
 
 from ...errors import FusionAdapterError
 from ...nn.layout import flatten_frames
+from ...nn.linear import linear
 from ...nn.normalization import InstanceL2Norm
 from ...nn.position_encoding import LinearSinePositionEncoding
 from ...nn.resnet import ResNet, resnet18, resnet50, resnet101
@@ -46,7 +47,7 @@ class TransformerEncoderLayer(nn.Module):
         qk = src + pos
         attended = self.self_attn(qk, qk, src, key_padding_mask=key_padding_mask, need_weights=False)[0]
         src = self.norm1(src + F.dropout(attended, self.dropout, self.training))
-        hidden = F.dropout(F.relu(self.linear1(src)), self.dropout, self.training)
+        hidden = F.dropout(linear(src, self.linear1.weight, self.linear1.bias, relu=True), self.dropout, self.training)
         return self.norm2(src + F.dropout(self.linear2(hidden), self.dropout, self.training))
 
 
@@ -79,7 +80,7 @@ class TransformerDecoderLayer(nn.Module):
             tgt + query_pos, memory + pos, memory, key_padding_mask=key_padding_mask, need_weights=False
         )[0]
         tgt = self.norm2(tgt + F.dropout(attended, self.dropout, self.training))
-        hidden = F.dropout(F.relu(self.linear1(tgt)), self.dropout, self.training)
+        hidden = F.dropout(linear(tgt, self.linear1.weight, self.linear1.bias, relu=True), self.dropout, self.training)
         return self.norm3(tgt + F.dropout(self.linear2(hidden), self.dropout, self.training))
 
 
