@@ -69,7 +69,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -77,23 +77,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ...attach import check_attached
 from ...binding import IMAGENET
-from ...errors import FusionAdapterError, StateError
-from ..common.augmentation import ATOM_AUGMENTATION, AugmentationParams, augment_initial_patch, expanded_patch_size
-from ..common.augmentation import feature_dropout as dropout_copies
-from ..common.frames import check_box, check_frame_size, frame_to_tensor
-from ..common.iou_refine import (
-    IoUPredictor,
-    iounet_modulation,
-    iounet_predictor,
-    refine_box,
-)
-from ..common.localization import Localization, localize, peak
+from ...errors import FusionAdapterError
+from ..common.augmentation import ATOM_AUGMENTATION, AugmentationParams
 from ..common.memory import SampleMemory
+from ..common.online import OnlineTracker
 from ..common.optimization import ConjugateGradient, GaussNewtonCG
 from ..common.params import OnlineTrackerParams
-from ..common.patches import Patch, place_patch, sample_patch
+from ..common.patches import Patch
 from .network import CLASSIFICATION_LAYER
 
 __all__ = [
@@ -108,7 +99,6 @@ __all__ = [
 ]
 
 RESPONSE_ACTIVATIONS = ("none", "relu", "elu", "mlu")
-_IOU_AUGMENTATION_KINDS = ("identity", "shift", "fliplr", "blur")  # samples whose box is exact for the IoU-Net
 _UPSAMPLE_PAD = 2  # cells of periodic extension around the score map (bicubic support)
 
 
@@ -234,59 +224,20 @@ def upsample_scores(scores: Tensor, stride: int, offset: float, size: tuple[int,
     return F.grid_sample(padded, grid.to(padded.dtype), mode="bicubic", align_corners=True)[0, 0]
 
 
-def _atom_network(net: nn.Module) -> nn.Module:
-    """The ATOM network itself, also through a wrapper that keeps it as an attribute (e.g. a FusedModel's ``.net``)."""
-    for candidate in (*(getattr(net, n, None) for n in ("net", "model", "module")), net):
-        if isinstance(candidate, nn.Module) and all(
-            hasattr(candidate, a) for a in ("feature_extractor", "bb_regressor", "bb_regressor_layer")
-        ):
-            return candidate
-    raise TypeError(
-        f"{type(net).__name__} is not an ATOM network (it needs .feature_extractor, .bb_regressor and "
-        ".bb_regressor_layer; build one with fa.trackers.create('atom'))"
-    )
-
-
-def _refuse_inference_mode(who: str) -> None:
-    if torch.is_inference_mode_enabled():
-        raise StateError(
-            f"ATOMTracker.{who} learns its classifier with Gauss-Newton / conjugate gradient and refines boxes by "
-            "gradient ascent, which torch.inference_mode() forbids; run the tracker under torch.no_grad() (or "
-            "neither) instead"
-        )
-
-
 # ---------------------------------------------------------------------------------------------------- tracker
-class ATOMTracker:
+class ATOMTracker(OnlineTracker):
     """Single-object online tracker for a (plain or fused) ATOM network; see the module docstring."""
 
+    params_class = ATOMTrackerParams
+    family = "ATOM"
+    network_attributes = ("feature_extractor", "bb_regressor", "bb_regressor_layer")
+    gradient_steps = "learns its classifier with Gauss-Newton / conjugate gradient and refines boxes by gradient ascent"
+
     def __init__(self, net: nn.Module, params: ATOMTrackerParams | None = None, **overrides: Any) -> None:
-        valid = [f.name for f in fields(ATOMTrackerParams)]
-        unknown = sorted(set(overrides) - set(valid))
-        if unknown:
-            raise TypeError(f"unknown ATOM tracker parameter(s) {unknown}; valid: {valid}")
-        self.params = replace(params if params is not None else ATOMTrackerParams(), **overrides)
-        self.net = net
-        net.eval()  # tracking runs the network (and any attached adapter) in inference mode
-        self.inner = _atom_network(net)
-        self.bb_regressor = self.inner.bb_regressor
-        config = getattr(self.inner, "config", None)
-        if config is None:
-            raise TypeError("the ATOM network has no .config (build it with fa.trackers.create)")
-        self.stride = int(config.stride)
+        super().__init__(net, params, **overrides)
         self.layers = sorted({*self.inner.bb_regressor_layer, CLASSIFICATION_LAYER})
         self.filter_size = int(self.params.filter_size)
-        self.sample_size = int(self.params.image_sample_size or config.crop_size)
-        if self.sample_size % self.stride:
-            raise FusionAdapterError(
-                f"image_sample_size {self.sample_size} must be a multiple of the network's stride {self.stride}"
-            )
-        self.feature_sz = self.sample_size // self.stride
         self.activation = _activation(self.params.response_activation)
-        first = next(iter(net.parameters()), None)
-        default = first.device if first is not None else torch.device("cpu")
-        self.device = torch.device(self.params.device) if self.params.device else default
-        self.frame_num = 0
 
     # ------------------------------------------------------------------ network
     def _features(self, patches: Tensor) -> dict[str, Tensor]:
@@ -306,31 +257,17 @@ class ATOMTracker:
         """The filter's raw score map (h, w) on one projected sample."""
         return conv_same(test_x, self.filter)[0, 0]
 
-    def _iou_predictor(self, backbone: dict[str, Tensor]) -> IoUPredictor:
-        """Predicted IoU of proposals (1, P, 4) in this sample with the first frame's target."""
-        with torch.no_grad():
-            iou_feat = self.bb_regressor.get_iou_feat(self.inner.get_backbone_bbreg_feat(backbone))
-        return iounet_predictor(self.bb_regressor, self.iou_modulation, iou_feat)
-
     # ------------------------------------------------------------------ geometry
     def _cell_offset(self) -> float:
         """Score cell j is centred at sample coordinate (j + offset) * stride (the label convention)."""
         return (self.filter_size % 2) / 2
 
+    def _score_grid(self) -> tuple[float, float]:
+        return 1.0, 0.0  # localisation runs on the score map upsampled to one value per sample pixel
+
     def _sample_to_cells(self, xy: Tensor) -> Tensor:
         """Sample coordinates (..., 2) as score-cell coordinates."""
         return xy / self.stride - self._cell_offset()
-
-    def _target_box(self) -> Tensor:
-        """The current estimate x, y, w, h in image pixels (float64)."""
-        return torch.cat([self.pos - self.target_sz / 2, self.target_sz])
-
-    def _set_position(self, pos: Tensor) -> None:
-        """Move the target, keeping at least ``target_inside_ratio`` of it inside the image."""
-        offset = (self.params.target_inside_ratio - 0.5) * self.target_sz
-        height, width = self.image_hw
-        upper = torch.tensor([width, height], dtype=torch.float64) - offset
-        self.pos = torch.maximum(torch.minimum(pos, upper), offset)
 
     # ------------------------------------------------------------------ learning
     def _joint_residuals(self, x: Tensor, y: Tensor, weights: Tensor) -> Callable[[list[Tensor]], list[Tensor]]:
@@ -389,80 +326,23 @@ class ATOMTracker:
     # ------------------------------------------------------------------ protocol
     def initialize(self, image: np.ndarray, box: Sequence[float]) -> None:
         """Start tracking the object in ``box`` (x, y, w, h) of the first frame."""
-        check_attached(self.net)
-        _refuse_inference_mode("initialize")
-        p = self.params
-        tensor = frame_to_tensor(image, self.device)
-        self.image_hw = (int(tensor.shape[-2]), int(tensor.shape[-1]))
-        box_t = check_box(box, self.image_hw[1], self.image_hw[0])
-        self.pos = box_t[:2] + box_t[2:] / 2
-        self.target_sz = box_t[2:].clone()
-        size = self.sample_size
-        self.target_scale = math.sqrt(float((self.target_sz * p.search_area_scale).prod())) / size
-        self.base_target_sz = self.target_sz / self.target_scale
-        image_wh = torch.tensor([self.image_hw[1], self.image_hw[0]], dtype=torch.float64)
-        self.min_scale_factor = float((10 / self.base_target_sz).max())
-        self.max_scale_factor = float((image_wh / self.base_target_sz).min())
+        tensor = self._start(image, box)
         # Label sigma: output_sigma_factor times the square root of the target's area in feature cells.
-        self.sigma = p.output_sigma_factor * math.sqrt(float((self.base_target_sz / self.stride).prod()))
-        self.generator = torch.Generator().manual_seed(p.seed)
-        self.frame_num = 1
+        self.sigma = self.params.output_sigma_factor * math.sqrt(float((self.base_target_sz / self.stride).prod()))
         self.num_feature_extractions = 0
-        self.filter_update_frames: list[int] = []
-        self.last_flag = "normal"
-        self.last_localization: Localization | None = None
         self.last_scores: Tensor | None = None
-
-        # The sample the first frame would be tracked in (border handling included) fixes scale and offset.
-        tl, (side, _) = place_patch(self.pos, self.target_scale * size, self.image_hw, p.border_mode,
-                                    p.patch_max_scale_change)
-        self.search_area_box = [float(tl[0]), float(tl[1]), side, side]
-        scale = side / size
-        offset = (self.pos - (tl + side / 2)) / scale  # target centre relative to the sample centre (x, y)
-        global_shift = (round(float(offset[1])), round(float(offset[0])))
-        augmentation = p.augmentation if p.use_augmentation else AugmentationParams()
-        big_h, big_w = expanded_patch_size((size, size), augmentation.expansion_factor)
-        expanded = sample_patch(tensor, self.pos, (big_w * scale, big_h * scale), (big_w, big_h), "replicate")
-        samples, transforms = augment_initial_patch(expanded.image, (size, size), augmentation, self.generator,
-                                                    global_shift=global_shift)
-        box_sz = (self.target_sz / scale).float()
-        shifts = torch.tensor([[t.shift[1], t.shift[0]] for t in transforms], dtype=torch.float32)
-        centers = size / 2 + shifts  # target centres (x, y) in sample coordinates
-        boxes = torch.cat([centers - box_sz / 2, box_sz.expand(len(transforms), 2)], dim=1)
-
+        samples = self._initial_samples(tensor)
         with torch.no_grad():
-            backbone = self._features(samples)
-            x = self._classification_features(backbone)
-            if augmentation.dropout is not None and augmentation.dropout[0] > 0:
-                num, prob = augmentation.dropout
-                x = torch.cat([x, dropout_copies(x, num, prob, self.generator)])
-                boxes = torch.cat([boxes, boxes[:1].expand(num, 4)])
-                centers = torch.cat([centers, centers[:1].expand(num, 2)])
-        boxes = boxes.to(self.device)
-        labels = gaussian_labels(self._sample_to_cells(centers), (self.feature_sz, self.feature_sz), self.sigma)
+            backbone = self._features(samples.images)
+            x = samples.with_dropout(self._classification_features(backbone), self._augmentation(), self.generator)
+        boxes = samples.boxes.to(self.device)
+        labels = gaussian_labels(self._sample_to_cells(samples.centers), (self.feature_sz, self.feature_sz), self.sigma)
         self._learn_initial_classifier(x, labels.to(device=x.device, dtype=x.dtype), boxes)
-        if p.use_iou_net:
-            count = 1
-            if p.iounet_augmentation:
-                while count < len(transforms) and transforms[count].kind in _IOU_AUGMENTATION_KINDS:
-                    count += 1
-            self.iou_modulation = iounet_modulation(
-                self.bb_regressor, self.inner.get_backbone_bbreg_feat(backbone), boxes[:count]
-            )
+        self._learn_iou_modulation(backbone, samples)
 
     def track(self, image: np.ndarray) -> tuple[list[float], float]:
         """Locate the target in the next frame; returns (box x, y, w, h, peak score)."""
-        check_attached(self.net)
-        if self.frame_num == 0:
-            raise StateError("call initialize(image, box) before track(image)")
-        _refuse_inference_mode("track")
-        p = self.params
-        tensor = frame_to_tensor(image, self.device)
-        check_frame_size(tensor, self.image_hw)
-        self.frame_num += 1
-        patch = sample_patch(tensor, self.pos, self.target_scale * self.sample_size, self.sample_size,
-                             p.border_mode, p.patch_max_scale_change)
-        self.search_area_box = patch.region
+        patch = self._search_patch(image)
         with torch.no_grad():
             backbone = self._features(patch.image)
             test_x = self._project(self._classification_features(backbone))
@@ -470,47 +350,12 @@ class ATOMTracker:
             scores = upsample_scores(raw.float().cpu(), self.stride, self._cell_offset(),
                                      (self.sample_size, self.sample_size))
         self.last_scores = scores
-        result = self._localize(scores, patch)
-        self.last_localization = result
-        self.last_flag = result.flag
-
-        if result.flag != "not_found":
-            self._set_position(patch.tl + torch.tensor([result.peak[1], result.peak[0]], dtype=torch.float64)
-                               * patch.scale)
-            if p.use_iou_net:
-                update_scale = p.update_scale_when_uncertain or result.flag != "uncertain"
-                self._refine(backbone, patch, update_scale)
-
-        if p.update_classifier:
+        result = self._locate(scores, patch, backbone)
+        if self.params.update_classifier:
             self._update_classifier(test_x, patch, result.flag)
         return [float(v) for v in self._target_box()], result.max_score
 
     # ------------------------------------------------------------------ steps
-    def _localize(self, scores: Tensor, patch: Patch) -> Localization:
-        """Flag and peak of the upsampled score map (one cell per sample pixel)."""
-        if not self.params.advanced_localization:
-            max_score, cell = peak(scores)
-            return Localization("normal", cell, max_score)
-        previous = (self.pos - patch.tl) / patch.scale  # (x, y) in sample pixels
-        return localize(scores, self.target_sz / patch.scale, (float(previous[1]), float(previous[0])), 1.0,
-                        self.params.localization)
-
-    def _refine(self, backbone: dict[str, Tensor], patch: Patch, update_scale: bool) -> None:
-        """IoU-Net refinement of the box around the current estimate (position, size and, if asked, scale)."""
-        estimate = patch.box_to_patch(self._target_box())
-        predict = self._iou_predictor(backbone)
-        refined = refine_box(predict, estimate, self.params.box_refinement, self.generator, self.device)
-        if refined is None:
-            return
-        box = patch.box_to_image(refined.box)
-        height, width = self.image_hw
-        size = torch.minimum(box[2:], torch.tensor([width, height], dtype=torch.float64))
-        self.target_sz = size
-        self._set_position(box[:2] + box[2:] / 2)
-        if update_scale:
-            scale = math.sqrt(float(size.prod() / self.base_target_sz.prod()))
-            self.target_scale = min(max(scale, self.min_scale_factor), self.max_scale_factor)
-
     def _update_classifier(self, test_x: Tensor, patch: Patch, flag: str) -> None:
         """Store the frame's sample (normal and hard-negative frames) and run the filter CG when it is due."""
         p = self.params
@@ -522,12 +367,7 @@ class ATOMTracker:
             label = gaussian_labels(center, (self.feature_sz, self.feature_sz), self.sigma)
             self.memory.update(test_x, box.to(self.device), label.to(test_x),
                                learning_rate=p.hard_negative_learning_rate if hard_negative else None)
-        if hard_negative:
-            num_iter = p.hard_negative_CG_iter
-        elif (self.frame_num - 1) % p.train_skipping == 0:
-            num_iter = p.CG_iter
-        else:
-            num_iter = 0
+        num_iter = self._due_iterations(hard_negative, p.hard_negative_CG_iter, p.CG_iter)
         if num_iter > 0:
             self.filter_optimizer.run(num_iter)
             self.filter_update_frames.append(self.frame_num)

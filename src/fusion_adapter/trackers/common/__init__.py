@@ -8,6 +8,9 @@
 ``optimization``: Gauss-Newton / conjugate-gradient least squares over lists of tensors (ATOM's online classifier).
 ``augmentation``: the augmented first-frame samples and the feature-dropout copies (DiMP and ATOM).
 ``proposals``: IoU-Net training proposals, box IoU and batch-seeded sampling (DiMP and ATOM objectives).
+``params``: the tracker settings DiMP and ATOM share (sampling, memory, localisation, IoU-Net).
+``online``: ``OnlineTracker``, the skeleton of DiMP's and ATOM's trackers (start, initial samples, search
+patches, localisation, IoU-Net refinement, target state); each family adds its classifier.
 """
 
 from __future__ import annotations
