@@ -53,7 +53,10 @@ class ToyNet(nn.Module):
 
 
 def build_toy(checkpoint: str | None = None, pretrained: bool = False) -> ToyNet:
-    net = ToyNet().eval()
+    """The toy network, the same weights on every build (as a released tracker's are), the global RNG untouched."""
+    with torch.random.fork_rng():
+        torch.manual_seed(7)
+        net = ToyNet().eval()
     if checkpoint is not None:
         fa.state_dict.load_state_dict_strict(net, load_file(checkpoint), "toy checkpoint")
     return net

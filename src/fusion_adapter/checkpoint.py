@@ -233,7 +233,9 @@ def load_fused(
     The network comes from the recorded tracker binding (``network_kwargs``, e.g. ``checkpoint=`` or
     ``pretrained=True``, go to its builder) unless ``net`` is given; the side branch is recreated from
     its recorded registry name and config unless ``side`` is given. ``verify`` goes to :func:`load_adapter`;
-    ``precision`` and ``autocast_tracker`` to :func:`fa.attach <fusion_adapter.attach.attach>`.
+    ``precision`` and ``autocast_tracker`` to :func:`fa.attach <fusion_adapter.attach.attach>`. With ``verify``
+    the frozen network and side branches must be the very ones the adapter was trained with (the digest its
+    training recorded), so that a forgotten ``pretrained=True`` or a wrong checkpoint never fuses silently.
     """
     from .attach import attach
     from .precision import check_precision
@@ -241,6 +243,7 @@ def load_fused(
 
     check_precision(precision)  # before anything is loaded
     adapter, info = load_adapter(directory, verify=verify)
+    given_net = net
     if net is None:
         if info.tracker is None:
             raise FusionAdapterError(
@@ -253,6 +256,8 @@ def load_fused(
                 f"{directory} records no side branch; pass side= (the module the adapter was trained with)"
             )
         side = [_rebuild_side(record, directory) for record in info.sides]
+    if verify:
+        _check_frozen_parts(info, net, side, directory, net_given=given_net is not None)
     options = {"precision": precision, "autocast_tracker": autocast_tracker}
     if info.tracker is not None:
         return attach(net, adapter, side, tracker=info.tracker, **options)
@@ -261,6 +266,29 @@ def load_fused(
             f"{directory} records neither a tracker nor a hook spec; attach it yourself with fa.attach"
         )
     return attach(net, adapter, side, spec=info.hook_spec, **options)
+
+
+def _check_frozen_parts(
+    info: AdapterInfo, net: nn.Module, side: nn.Module | list[nn.Module], directory: str | os.PathLike, net_given: bool,
+) -> None:
+    """Refuse a network or side branches whose frozen weights differ from those the adapter was trained on."""
+    from .train.state import combined_digest, frozen_checksums
+
+    recorded = info.extra.get("frozen_sha256")
+    if not recorded:
+        return  # adapters saved outside the trainer record no digest
+    steps = (info.extra.get("recipe") or {}).get("steps") or []
+    finetuned = sorted({path for step in steps for path in step.get("finetune", [])})
+    branches = nn.ModuleList([side] if isinstance(side, nn.Module) else list(side))
+    found = combined_digest(frozen_checksums({"net": net, "side": branches}, [f"net.{p}" for p in finetuned]))
+    if found != recorded:
+        source = "the net= you passed" if net_given else f"the {info.tracker} network built from the arguments given"
+        raise FusionAdapterError(
+            f"{directory}: the frozen tracker and side branch weights (digest {found[:12]}) are not the ones this "
+            f"adapter was trained with (digest {recorded[:12]}); {source} differs. Build the network the run used "
+            "(pretrained=True for the bundled tiny trackers, or checkpoint=PATH), pass net=/side= with those weights, "
+            "or verify=False to fuse anyway"
+        )
 
 
 def _rebuild_side(record: dict[str, Any], directory: str | os.PathLike) -> nn.Module:
