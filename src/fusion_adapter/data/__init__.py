@@ -1,4 +1,5 @@
-"""Sequence datasets: TOTB, LaSOT, GOT-10k, image folders and video files, with named splits.
+"""Sequence datasets: TOTB, LaSOT, GOT-10k, image folders and video files, with named splits; RGB-D and
+RGB-T benchmarks (DepthTrack, VOT-RGBD, LasHeR, RGBT234) as stacked H x W x (3 + C) frames.
 
 ds = fa.data.load_totb("TOTB", split="totem-test", on_error="skip")
 print(ds.summary())
@@ -21,6 +22,17 @@ from .dataset import (
     apply_split,
     get_split,
     video_index,
+)
+from .multimodal import (
+    DepthPreprocessing,
+    StackedFrames,
+    ThermalPreprocessing,
+    aux_channels,
+    load_depthtrack,
+    load_lasher,
+    load_rgbt234,
+    load_vot_rgbd,
+    prepare_depth,
 )
 from .processing import (
     Augmentation,
@@ -86,6 +98,15 @@ __all__ = [
     "TOTEM_TRAIN_CLASSES",
     "DataWarning",
     "Dataset",
+    "DepthPreprocessing",
+    "StackedFrames",
+    "ThermalPreprocessing",
+    "aux_channels",
+    "load_depthtrack",
+    "load_lasher",
+    "load_rgbt234",
+    "load_vot_rgbd",
+    "prepare_depth",
     "DatasetError",
     "FrameReadError",
     "FrameSource",

@@ -36,7 +36,7 @@ from .sequence import (
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"})
 FRAME_FOLDERS = ("img", "color")
 GROUNDTRUTH_FILES = ("groundtruth.txt", "groundtruth_rect.txt")
-DATASETS = ("totb", "lasot", "got10k", "folder", "video")
+DATASETS = ("totb", "lasot", "got10k", "folder", "video", "depthtrack", "vot-rgbd", "lasher", "rgbt234")
 _SEPARATOR = re.compile(r"[,\s;]+")
 
 
@@ -471,13 +471,20 @@ def load_video(
 
 
 def load_dataset(kind: str, root: str | Path, **options: Any) -> Dataset:
-    """Open a dataset by kind ('totb', 'lasot', 'got10k', 'folder', 'video'); options go to its reader."""
+    """Open a dataset by kind (one of ``DATASETS``: totb, lasot, got10k, folder, video and the second-sensor
+    benchmarks depthtrack, vot-rgbd, lasher, rgbt234); options go to its reader."""
+    from .multimodal import load_depthtrack, load_lasher, load_rgbt234, load_vot_rgbd  # it imports this module
+
     readers: dict[str, Callable[..., Dataset]] = {
         "totb": load_totb,
         "lasot": load_lasot,
         "got10k": load_got10k,
         "folder": load_image_folder,
         "video": load_video,
+        "depthtrack": load_depthtrack,
+        "vot-rgbd": load_vot_rgbd,
+        "lasher": load_lasher,
+        "rgbt234": load_rgbt234,
     }
     if kind not in readers:
         raise FusionAdapterError(f"unknown dataset kind {kind!r}; choose one of {', '.join(DATASETS)}")

@@ -1,0 +1,583 @@
+"""RGB-D and RGB-T benchmarks (DepthTrack, VOT-RGBD/CDTB, LasHeR, RGBT234) as stacked sequences.
+
+A multimodal sequence is an ordinary ``TrackingSequence`` whose frame source is a ``StackedFrames``:
+``frames.read(i)`` (and iteration) gives H x W x (3 + C) uint8, channels 0-2 the RGB frame, channels 3..
+the second sensor's frame prepared by the reader (depth clipped and normalised per frame, grey or
+JET-colourised, holes 0; infrared grey or as stored). ``sequence.meta["aux"]`` describes those channels:
+``{"modality": "depth" | "thermal", "channels": C, "preprocessing": {...}}`` (JSON-ready), and
+``aux_channels(sequence)`` reads C (0 for an RGB-only sequence). Ground-truth rows of NaN mark frames
+where the target is absent; ``gt_boxes`` keeps them and ``absent`` flags them.
+
+Load-time problems (an RGB frame without its depth or infrared frame, bad ground truth) raise
+``DatasetError`` and follow the readers' ``on_error``; read-time problems (sensors of different sizes,
+8-bit or multi-channel depth, undecodable files) raise ``FrameReadError`` naming the sequence and frame
+(``check_frames=True`` decodes every frame at load time, so these follow ``on_error`` too).
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import re
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import cv2
+import numpy as np
+
+from ..errors import FusionAdapterError
+from .dataset import Dataset, DatasetError, apply_split
+from .readers import (
+    _SEPARATOR,
+    IMAGE_SUFFIXES,
+    _check_on_error,
+    _collect,
+    _find_masks,
+    _natural_key,
+    _read_text,
+    _warned,
+    check_init_box,
+)
+from .sequence import FrameReadError, TrackingSequence, decode_image_file
+
+# A frame's number ends its file name, optionally followed by one sensor letter: 00000001.jpg, v000001.jpg,
+# 00001v.jpg (RGBT234 marks the sensor after the number, LasHeR before it).
+_FRAME_NUMBER = re.compile(r"(\d+)[A-Za-z]?$")
+_SKIP_HINT = "(on_error='skip' leaves the sequence out)"
+
+
+def _positive(value: Any, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
+        raise FusionAdapterError(f"DepthPreprocessing {what} must be a positive number of millimetres, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class DepthPreprocessing:
+    """How a depth frame (millimetres, 0 = hole) becomes uint8 channels: clip, normalise per frame, grey or JET.
+
+    ``clip_mm=None`` clips each frame at min(3 x the median of its valid depths, ``max_mm``); ``normalise``
+    stretches each frame's clipped valid depths to 1..255 (False: 0..clip -> 1..255, one scale for every frame
+    when ``clip_mm`` is given); ``form`` "gray" gives one channel, "jet" OpenCV's JET colour map (holes black).
+    """
+
+    clip_mm: float | None = None
+    max_mm: float = 10000.0
+    normalise: bool = True
+    form: Literal["gray", "jet"] = "gray"
+
+    modality: ClassVar[str] = "depth"
+    sensor: ClassVar[str] = "depth"
+
+    def __post_init__(self) -> None:
+        if self.clip_mm is not None:
+            object.__setattr__(self, "clip_mm", _positive(self.clip_mm, "clip_mm"))
+        object.__setattr__(self, "max_mm", _positive(self.max_mm, "max_mm"))
+        if not isinstance(self.normalise, bool):
+            raise FusionAdapterError(f"DepthPreprocessing normalise must be True or False, got {self.normalise!r}")
+        if self.form not in ("gray", "jet"):
+            raise FusionAdapterError(f"DepthPreprocessing form must be 'gray' or 'jet', got {self.form!r}")
+
+    @property
+    def channels(self) -> int:
+        """How many channels the prepared depth has (1 grey, 3 JET)."""
+        return 1 if self.form == "gray" else 3
+
+    def to_dict(self) -> dict[str, Any]:
+        """The options as JSON-ready values (``DepthPreprocessing(**d)`` rebuilds them)."""
+        return asdict(self)
+
+    def read_file(self, path: Path, label: str) -> np.ndarray:
+        """Decode a 16-bit depth PNG and prepare it; FrameReadError naming ``label`` (frame and sequence) and the fix
+        for a multi-channel or 8-bit file."""
+        depth = decode_image_file(path, cv2.IMREAD_UNCHANGED, what=f"depth {label}")
+        if depth.ndim == 3 and depth.shape[2] != 1:
+            raise FrameReadError(
+                f"depth {label} ({path}) has {depth.shape[2]} channels; a depth frame is one channel of millimetres "
+                "(a 16-bit PNG): use the sensor's raw depth images, not a colourised rendering"
+            )
+        if depth.dtype != np.uint16:
+            raise FrameReadError(
+                f"depth {label} ({path}) is {depth.dtype.itemsize * 8}-bit ({depth.dtype}) where 16-bit millimetres "
+                "are expected; an 8-bit copy has lost the depth scale: use the dataset's original 16-bit PNGs"
+            )
+        return prepare_depth(depth, self)
+
+
+@dataclass(frozen=True)
+class ThermalPreprocessing:
+    """How an infrared frame becomes uint8 channels: one grey channel, or the three channels as stored (RGB order)."""
+
+    form: Literal["gray", "rgb"] = "gray"
+
+    modality: ClassVar[str] = "thermal"
+    sensor: ClassVar[str] = "infrared"
+
+    def __post_init__(self) -> None:
+        if self.form not in ("gray", "rgb"):
+            raise FusionAdapterError(f"ThermalPreprocessing form must be 'gray' or 'rgb', got {self.form!r}")
+
+    @property
+    def channels(self) -> int:
+        """How many channels the prepared infrared frame has (1 grey, 3 as stored)."""
+        return 1 if self.form == "gray" else 3
+
+    def to_dict(self) -> dict[str, Any]:
+        """The options as JSON-ready values (``ThermalPreprocessing(**d)`` rebuilds them)."""
+        return asdict(self)
+
+    def read_file(self, path: Path, label: str) -> np.ndarray:
+        """Decode an infrared image into H x W x ``channels`` uint8."""
+        what = f"infrared {label}"
+        if self.form == "gray":
+            return decode_image_file(path, cv2.IMREAD_GRAYSCALE, what=what)[..., None]
+        return cv2.cvtColor(decode_image_file(path, cv2.IMREAD_COLOR, what=what), cv2.COLOR_BGR2RGB)
+
+
+def prepare_depth(depth_mm: np.ndarray, options: DepthPreprocessing | None = None) -> np.ndarray:
+    """Depth in millimetres (0 = hole) -> H x W x C uint8 with holes 0 and valid depth 1..255.
+
+    Valid depth d is clipped at c = ``options.clip_mm`` or, when None, min(3 x the frame's median valid depth,
+    ``options.max_mm``). ``normalise``: 1 + round(254 (d - lo) / (hi - lo)) over the frame's clipped valid
+    depths lo..hi (all 255 when they are equal); otherwise 1 + round(254 d / c). Form "jet" colourises those
+    values with OpenCV's COLORMAP_JET (RGB order) and leaves holes black.
+    """
+    options = options or DepthPreprocessing()
+    depth = np.asarray(depth_mm)
+    if depth.ndim == 3 and depth.shape[2] == 1:
+        depth = depth[..., 0]
+    if depth.ndim != 2:
+        raise FusionAdapterError(f"prepare_depth needs one H x W depth channel, got an array of shape {depth.shape}")
+    if depth.dtype.kind not in "uif" or depth.dtype.itemsize < 2:
+        raise FusionAdapterError(
+            f"prepare_depth needs depth in millimetres (16-bit or wider integers, or floats), got {depth.dtype}: "
+            "8-bit depth has lost its scale; pass the sensor's 16-bit depth"
+        )
+    valid = depth > 0  # NaN (float input) is a hole too
+    prepared = np.zeros(depth.shape, np.uint8)
+    if valid.any():
+        values = depth[valid].astype(np.float64)
+        clip = options.clip_mm if options.clip_mm is not None else min(3.0 * float(np.median(values)), options.max_mm)
+        values = np.minimum(values, clip)
+        if options.normalise:
+            low, high = float(values.min()), float(values.max())
+            scaled = (values - low) / (high - low) if high > low else np.ones_like(values)
+        else:
+            scaled = values / clip
+        prepared[valid] = 1 + np.rint(254.0 * scaled).astype(np.uint8)
+    if options.form == "gray":
+        return prepared[..., None]
+    colour = cv2.cvtColor(cv2.applyColorMap(prepared, cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB)
+    colour[~valid] = 0
+    return colour
+
+
+@dataclass(frozen=True)
+class StackedFrames:
+    """Frames of two registered sensors, read as one H x W x (3 + C) uint8 array per frame (RGB first)."""
+
+    color_paths: tuple[Path, ...]
+    aux_paths: tuple[Path, ...]
+    prepare: DepthPreprocessing | ThermalPreprocessing
+    sequence: str
+
+    def __post_init__(self) -> None:
+        if len(self.color_paths) != len(self.aux_paths):
+            sensor = self.prepare.sensor
+            raise FusionAdapterError(
+                f"sequence {self.sequence}: {len(self.color_paths)} colour frames but {len(self.aux_paths)} "
+                f"{sensor} frames; every RGB frame needs its {sensor} frame"
+            )
+
+    def __len__(self) -> int:
+        return len(self.color_paths)
+
+    def read(self, index: int) -> np.ndarray:
+        """Frame ``index``: RGB then the prepared second-sensor channels; FrameReadError when the sizes differ."""
+        label = f"frame {index} of sequence {self.sequence}"
+        color_path, aux_path = self.color_paths[index], self.aux_paths[index]
+        color = cv2.cvtColor(decode_image_file(color_path, cv2.IMREAD_COLOR, what=f"colour {label}"), cv2.COLOR_BGR2RGB)
+        aux = self.prepare.read_file(aux_path, label)
+        if aux.shape[:2] != color.shape[:2]:
+            (h, w), (ah, aw), sensor = color.shape[:2], aux.shape[:2], self.prepare.sensor
+            raise FrameReadError(
+                f"{label}: the colour frame {color_path.name} is {w}x{h} but the {sensor} frame {aux_path.name} is "
+                f"{aw}x{ah} (width x height); the sensors must share one pixel grid: register or resize the "
+                f"{sensor} frames to the colour frames"
+            )
+        return np.concatenate([color, aux], axis=2)
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return (self.read(index) for index in range(len(self)))
+
+
+def aux_channels(sequence: TrackingSequence) -> int:
+    """How many second-sensor channels follow RGB in the sequence's frames (0 for an RGB-only sequence)."""
+    aux = sequence.meta.get("aux")
+    return int(aux["channels"]) if aux else 0
+
+
+def _parse_boxes_with_absence(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """x,y,w,h per line where a row of four NaN marks an absent target (VOT, DepthTrack): kept NaN, flagged absent.
+
+    ``readers.parse_boxes`` refuses NaN (its datasets flag absence in separate files), hence this variant.
+    """
+    lines = _read_text(path, "ground-truth file").splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()
+    if not lines:
+        raise DatasetError("the ground-truth file is empty; it needs one x,y,w,h line per frame", path)
+    boxes = np.empty((len(lines), 4), dtype=np.float64)
+    for number, line in enumerate(lines, start=1):
+        fields = [f for f in _SEPARATOR.split(line.strip()) if f]
+        if len(fields) != 4:
+            raise DatasetError(f"expected 4 numbers (x,y,w,h), found {len(fields)} in {line.strip()!r}", path, number)
+        try:
+            values = [float(f) for f in fields]
+        except ValueError:
+            raise DatasetError(f"not a number in {line.strip()!r}", path, number) from None
+        nan = [math.isnan(v) for v in values]
+        if any(nan) and not all(nan):
+            raise DatasetError(f"NaN in part of {line.strip()!r}; an absent target is a row of four NaN", path, number)
+        if any(math.isinf(v) for v in values):
+            raise DatasetError(f"infinite value in {line.strip()!r}", path, number)
+        if values[2] < 0 or values[3] < 0:
+            raise DatasetError(f"negative width or height in {line.strip()!r}", path, number)
+        boxes[number - 1] = values
+    return boxes, np.isnan(boxes).all(axis=1)
+
+
+def _read_boxes(path: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """A sequence's ground truth with absence flags; the first frame must have a box (trackers start from it)."""
+    if not path.is_file():
+        raise DatasetError(f"sequence {name}: no ground-truth file {path.name} {_SKIP_HINT}", path.parent)
+    boxes, absent = _parse_boxes_with_absence(path)
+    if absent[0]:
+        raise DatasetError(
+            "the first frame's row is NaN (target absent); a tracker is initialised with the first frame's box, "
+            f"so it needs one: fix the annotation {_SKIP_HINT}",
+            path,
+            1,
+        )
+    check_init_box(boxes, path)
+    return boxes, absent
+
+
+def _numbered(folder: Path, what: str, name: str) -> dict[int, Path]:
+    """The image files of a sensor's folder by frame number (the digits ending the name, before one optional letter)."""
+    if not folder.is_dir():
+        raise DatasetError(f"sequence {name}: no {what} folder {folder.name}/ {_SKIP_HINT}", folder.parent)
+    numbered: dict[int, Path] = {}
+    for path in sorted(folder.iterdir(), key=_natural_key):
+        match = _FRAME_NUMBER.search(path.stem)
+        if path.suffix.lower() not in IMAGE_SUFFIXES or match is None or not path.is_file():
+            continue
+        number = int(match.group(1))
+        if number in numbered:
+            raise DatasetError(
+                f"two {what} files carry frame number {number}: {numbered[number].name} and {path.name}", folder
+            )
+        numbered[number] = path
+    if not numbered:
+        raise DatasetError(f"sequence {name}: no numbered {what} frames {_SKIP_HINT}", folder)
+    return numbered
+
+
+def _consecutive(numbered: dict[int, Path], folder: Path, name: str) -> list[tuple[int, Path]]:
+    """The colour frames in order, refusing a gap or a start other than 0 or 1."""
+    first, last = min(numbered), max(numbered)
+    if first not in (0, 1):
+        raise DatasetError(
+            f"sequence {name}: colour frames start at {numbered[first].name}; frames 0 or 1 onwards are missing", folder
+        )
+    missing = sorted(set(range(first, last + 1)) - set(numbered))
+    if missing:
+        raise DatasetError(
+            f"sequence {name}: colour frame number {missing[0]} is missing (frames run from {first} to {last})", folder
+        )
+    return [(n, numbered[n]) for n in range(first, last + 1)]
+
+
+def _paired(
+    name: str, colour: list[tuple[int, Path]], aux: Mapping[int, Path], sensor: str, aux_where: str
+) -> tuple[tuple[Path, ...], tuple[Path, ...]]:
+    """Colour and second-sensor paths frame by frame; DatasetError names the first colour frame without its partner."""
+    aux_paths = []
+    for index, (number, color_path) in enumerate(colour):
+        if number not in aux:
+            raise DatasetError(
+                f"sequence {name}, frame {index}: this colour frame has no {sensor} frame numbered {number} in "
+                f"{aux_where}; every RGB frame needs its {sensor} frame with the same number: restore the missing "
+                f"{sensor} files {_SKIP_HINT}",
+                color_path,
+            )
+        aux_paths.append(aux[number])
+    for path in [p for _, p in colour] + aux_paths:
+        if path.stat().st_size == 0:
+            raise DatasetError(f"sequence {name}: frame file is empty {_SKIP_HINT}", path)
+    return tuple(p for _, p in colour), tuple(aux_paths)
+
+
+def _stacked_sequence(
+    sequence_dir: Path,
+    *,
+    dataset: str,
+    groundtruth: Path,
+    frames: tuple[tuple[Path, ...], tuple[Path, ...]],
+    prepare: DepthPreprocessing | ThermalPreprocessing,
+    masks: bool,
+    check_frames: bool,
+) -> TrackingSequence:
+    """A TrackingSequence over paired frames, following build_sequence's rules for frames beyond the ground truth;
+    ``masks`` reads an optional mask/ folder (the synthetic RGB-D renderer writes one)."""
+    name = sequence_dir.name
+    boxes, absent = _read_boxes(groundtruth, name)
+    color_paths, aux_paths = frames
+    if len(boxes) > len(color_paths):
+        raise DatasetError(f"{len(boxes)} boxes but only {len(color_paths)} frames; frames are missing", groundtruth)
+    meta: dict[str, Any] = {"groundtruth": groundtruth}
+    if 1 < len(boxes) < len(color_paths):
+        meta["unannotated_frames"] = len(color_paths) - len(boxes)  # frames past the last box are not used
+        color_paths, aux_paths = color_paths[: len(boxes)], aux_paths[: len(boxes)]
+    meta["aux"] = {"modality": prepare.modality, "channels": prepare.channels, "preprocessing": prepare.to_dict()}
+    stacked = StackedFrames(color_paths, aux_paths, prepare, name)
+    if check_frames:
+        for index in range(len(stacked)):
+            stacked.read(index)
+    return TrackingSequence(
+        name=name,
+        frames=stacked,
+        gt_boxes=boxes,
+        absent=absent,
+        mask_paths=_find_masks(sequence_dir, color_paths) if masks else None,
+        dataset=dataset,
+        path=sequence_dir,
+        meta=meta,
+    )
+
+
+def _sequence_folders(root: Path, markers: tuple[str, ...], what: str) -> list[Path]:
+    """The sequence folders: those named by ``root/list.txt`` when present, else the folders under ``root``
+    holding any of ``markers`` (or ``root`` itself when it holds one)."""
+    if not root.is_dir():
+        raise DatasetError("dataset root is not a folder; pass the folder that holds the sequences", root)
+    list_file = root / "list.txt"
+    if list_file.is_file():
+        names = [line.strip() for line in _read_text(list_file, "sequence list").splitlines() if line.strip()]
+        if not names:
+            raise DatasetError("the sequence list is empty; it names one sequence folder per line", list_file)
+        return [root / name for name in names]
+    if any((root / m).exists() for m in markers):
+        return [root]
+    found = [
+        p for p in sorted(root.iterdir(), key=_natural_key) if p.is_dir() and any((p / m).exists() for m in markers)
+    ]
+    if not found:
+        raise DatasetError(f"no {what} sequences found (a sequence folder holds {' or '.join(markers)})", root)
+    return found
+
+
+def _options(
+    given: Any, kind: type[DepthPreprocessing] | type[ThermalPreprocessing], argument: str
+) -> DepthPreprocessing | ThermalPreprocessing:
+    """Preprocessing options as given, or built from a mapping (a recipe's ``depth = {form = "jet"}``)."""
+    if given is None:
+        return kind()
+    if isinstance(given, kind):
+        return given
+    if isinstance(given, Mapping):
+        known = {f.name for f in fields(kind)}
+        unknown = sorted(set(given) - known)
+        if unknown:
+            raise FusionAdapterError(f"unknown {argument} options {unknown}; use {', '.join(sorted(known))}")
+        return kind(**given)
+    raise FusionAdapterError(
+        f"{argument} must be a {kind.__name__} or a mapping of its options, got {type(given).__name__}"
+    )
+
+
+def _collect_sequences(
+    dataset: str,
+    root: Path,
+    folders: list[Path],
+    build: Callable[[Path], TrackingSequence],
+    split: str | None,
+    on_error: str,
+) -> Dataset:
+    def checked(folder: Path) -> TrackingSequence:
+        if not folder.is_dir():
+            raise DatasetError(f"sequence {folder.name} is listed in list.txt but there is no such folder", folder)
+        return build(folder)
+
+    candidates = [(folder.name, lambda folder=folder: checked(folder)) for folder in folders]
+    return _warned(apply_split(_collect(dataset, root, candidates, on_error), split))
+
+
+def _vot_channels(sequence_dir: Path) -> dict[str, str]:
+    """The ``channels.<name>=<pattern>`` entries of a VOT ``sequence`` file (key=value lines), if there is one."""
+    path = sequence_dir / "sequence"
+    if not path.is_file():
+        return {}
+    channels = {}
+    for number, line in enumerate(_read_text(path, "VOT sequence file").splitlines(), start=1):
+        key, sep, value = line.partition("=")
+        if not sep or not key.strip().startswith("channels."):
+            continue
+        pattern = value.strip()
+        try:
+            pattern % 1
+        except (TypeError, ValueError):
+            raise DatasetError(
+                f"channel pattern {pattern!r} needs one frame-number field such as %08d", path, number
+            ) from None
+        channels[key.strip()[len("channels.") :]] = pattern
+    return channels
+
+
+def _rgbd_frames(sequence_dir: Path) -> tuple[tuple[Path, ...], tuple[Path, ...]]:
+    """Colour and depth paths: by the VOT ``sequence`` file's channel patterns where present, else color/, depth/."""
+    name = sequence_dir.name
+    channels = _vot_channels(sequence_dir)
+    if "color" in channels and "depth" in channels:
+        colour: list[tuple[int, Path]] = []
+        while (path := sequence_dir / (channels["color"] % (len(colour) + 1))).is_file():  # VOT counts from 1
+            colour.append((len(colour) + 1, path))
+        if not colour:
+            raise DatasetError(
+                f"sequence {name}: no colour frames match channels.color={channels['color']} "
+                f"(looked for {channels['color'] % 1}) {_SKIP_HINT}",
+                sequence_dir / "sequence",
+            )
+        depth = {n: sequence_dir / (channels["depth"] % n) for n, _ in colour}
+        present = {n: p for n, p in depth.items() if p.is_file()}
+        return _paired(name, colour, present, "depth", f"channels.depth={channels['depth']}")
+    colour = _consecutive(_numbered(sequence_dir / "color", "colour", name), sequence_dir / "color", name)
+    return _paired(name, colour, _numbered(sequence_dir / "depth", "depth", name), "depth", "depth/")
+
+
+def _load_rgbd(
+    root: str | Path, dataset: str, depth: Any, split: str | None, on_error: str, check_frames: bool
+) -> Dataset:
+    _check_on_error(on_error)
+    prepare = _options(depth, DepthPreprocessing, "depth")
+    root = Path(root)
+    if (root / "sequences").is_dir() and not (root / "list.txt").is_file():
+        root = root / "sequences"  # a VOT workspace
+    folders = _sequence_folders(root, ("color", "sequence", "groundtruth.txt"), dataset)
+
+    def build(folder: Path) -> TrackingSequence:
+        return _stacked_sequence(
+            folder,
+            dataset=dataset,
+            groundtruth=folder / "groundtruth.txt",
+            frames=_rgbd_frames(folder),
+            prepare=prepare,
+            masks=True,
+            check_frames=check_frames,
+        )
+
+    return _collect_sequences(dataset, root, folders, build, split, on_error)
+
+
+def load_depthtrack(
+    root: str | Path,
+    *,
+    depth: DepthPreprocessing | Mapping[str, Any] | None = None,
+    split: str | None = None,
+    on_error: str = "raise",
+    check_frames: bool = False,
+) -> Dataset:
+    """DepthTrack: ``<seq>/color/00000001.jpg``, ``<seq>/depth/00000001.png`` (16-bit mm), ``groundtruth.txt``
+    (NaN rows: target absent); a VOT ``sequence`` file's channel patterns and ``list.txt`` are used where present."""
+    return _load_rgbd(root, "depthtrack", depth, split, on_error, check_frames)
+
+
+def load_vot_rgbd(
+    root: str | Path,
+    *,
+    depth: DepthPreprocessing | Mapping[str, Any] | None = None,
+    split: str | None = None,
+    on_error: str = "raise",
+    check_frames: bool = False,
+) -> Dataset:
+    """VOT-RGBD / CDTB: DepthTrack's layout with each ``sequence`` file's ``channels.color`` / ``channels.depth``
+    patterns and ``list.txt`` order; ``root`` may be the VOT workspace (its ``sequences/`` folder is used)."""
+    return _load_rgbd(root, "vot-rgbd", depth, split, on_error, check_frames)
+
+
+def _load_rgbt(
+    root: str | Path,
+    dataset: str,
+    thermal: Any,
+    split: str | None,
+    on_error: str,
+    check_frames: bool,
+    groundtruth: str,
+    extra_meta: Callable[[Path, int], dict[str, Any]] | None = None,
+) -> Dataset:
+    _check_on_error(on_error)
+    prepare = _options(thermal, ThermalPreprocessing, "thermal")
+    root = Path(root)
+
+    def build(folder: Path) -> TrackingSequence:
+        name = folder.name
+        colour = _consecutive(_numbered(folder / "visible", "visible", name), folder / "visible", name)
+        frames = _paired(name, colour, _numbered(folder / "infrared", "infrared", name), "infrared", "infrared/")
+        sequence = _stacked_sequence(
+            folder,
+            dataset=dataset,
+            groundtruth=folder / groundtruth,
+            frames=frames,
+            prepare=prepare,
+            masks=False,
+            check_frames=check_frames,
+        )
+        if extra_meta is not None:
+            sequence.meta.update(extra_meta(folder, len(sequence.gt_boxes)))
+        return sequence
+
+    folders = _sequence_folders(root, ("visible", groundtruth), dataset)
+    return _collect_sequences(dataset, root, folders, build, split, on_error)
+
+
+def load_lasher(
+    root: str | Path,
+    *,
+    thermal: ThermalPreprocessing | Mapping[str, Any] | None = None,
+    split: str | None = None,
+    on_error: str = "raise",
+    check_frames: bool = False,
+) -> Dataset:
+    """LasHeR (one split folder, e.g. ``testingset``): ``<seq>/visible/v000000.jpg``, ``<seq>/infrared/i000000.jpg``
+    and ``init.txt`` (x,y,w,h per frame pair; the sensors are aligned, so one ground truth serves both)."""
+    return _load_rgbt(root, "lasher", thermal, split, on_error, check_frames, "init.txt")
+
+
+def _rgbt234_infrared_boxes(folder: Path, count: int) -> dict[str, Any]:
+    """RGBT234's second ground truth (``infrared.txt``) as ``meta["gt_aux"]``, paired with the visible one."""
+    path = folder / "infrared.txt"
+    if not path.is_file():
+        raise DatasetError(f"sequence {folder.name}: no infrared ground truth infrared.txt {_SKIP_HINT}", folder)
+    boxes, _ = _parse_boxes_with_absence(path)
+    if len(boxes) != count:
+        raise DatasetError(
+            f"has {len(boxes)} boxes but visible.txt has {count}; the two ground truths must pair up frame by frame "
+            f"{_SKIP_HINT}",
+            path,
+        )
+    return {"gt_aux": boxes, "groundtruth_aux": path}
+
+
+def load_rgbt234(
+    root: str | Path,
+    *,
+    thermal: ThermalPreprocessing | Mapping[str, Any] | None = None,
+    split: str | None = None,
+    on_error: str = "raise",
+    check_frames: bool = False,
+) -> Dataset:
+    """RGBT234: ``<seq>/visible/00001v.jpg``, ``<seq>/infrared/00001i.jpg``; ``visible.txt`` is the ground truth
+    (``gt_boxes``), ``infrared.txt`` (the infrared frames' own boxes) is kept in ``meta["gt_aux"]`` (N x 4)."""
+    return _load_rgbt(root, "rgbt234", thermal, split, on_error, check_frames, "visible.txt", _rgbt234_infrared_boxes)
