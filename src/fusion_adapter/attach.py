@@ -9,6 +9,11 @@ Two hooks, named by a HookSpec:
   sample's side features, and replaces the module's output (or one entry of it) by the adapter's
   fused features.
 
+Side branches that read a second sensor (``side_input`` "aux" or "both", see :mod:`.side.base`) get its
+channels through the images: a tracker hands the image module stacked crops (B,3+C,H,W), RGB then the aux
+channels as uint8 / 255, and a pre-hook there splits them, so the backbone sees exactly the RGB crops it
+would have seen (also while fusion is disabled) and the image hook gives the branches the aux channels.
+
 Pairing by content, not by call order, is what keeps fusion right when a tracker stores backbone
 features and re-runs the head's feature extractor on copies of them later, in other batch sizes
 (pytracking's ToMP tracker does this with its memory frames every frame). The fingerprint is exact
@@ -50,7 +55,7 @@ from .adapter import FeatureFusionAdapter
 from .errors import ContractError, FusionAdapterError, StateError
 from .precision import LowPrecisionWeights, Precision
 from .registry import TrackerBinding, resolve_binding
-from .side.base import declared_side_dims, run_sides
+from .side.base import aux_channels_of, declared_side_dims, run_sides
 from .spec import HookSpec, replace_output, resolve_submodule, select_output
 
 _SAMPLED_POSITIONS = 64
@@ -218,7 +223,9 @@ class _FusionHooks:
                 "output (feature_module equal to image_module, with feature_key for one entry of it)"
             )
         self._watched = [*adapter.parameters(), *self.feature_module.parameters()]
+        self.aux_channels = aux_channels_of(side)
         self.handles = [
+            image_module.register_forward_pre_hook(self._strip_aux),
             image_module.register_forward_hook(self._on_images),
             self.feature_module.register_forward_hook(self._on_features),
         ]
@@ -254,7 +261,25 @@ class _FusionHooks:
         return getattr(self._local, "image_calls", 0), getattr(self._local, "feature_calls", 0)
 
     # --- hooks ---------------------------------------------------------------------------------
+    def _strip_aux(self, module: nn.Module, args: tuple) -> tuple | None:
+        """Before the image module: split stacked images (B,3+C,H,W) into the RGB the backbone sees and the aux
+        channels the side branches read (kept for :meth:`_on_images`), also while fusion is disabled."""
+        self._local.aux = None
+        images = args[0] if args else None
+        if not self.aux_channels or not isinstance(images, torch.Tensor) or images.dim() != 4:
+            return None
+        if images.shape[1] == 3:
+            return None  # plain RGB: the branches that read aux channels refuse in _on_images
+        if images.shape[1] != 3 + self.aux_channels:
+            raise ContractError(
+                f"images entering {self.spec.image_module!r} have {images.shape[1]} channels; the side branches read "
+                f"{self.aux_channels} aux channel(s), so stacked images have 3 + {self.aux_channels}"
+            )
+        self._local.aux = images[:, 3:]
+        return (images[:, :3].contiguous(), *args[1:])
+
     def _on_images(self, module: nn.Module, args: tuple, output: Any) -> None:
+        aux, self._local.aux = getattr(self._local, "aux", None), None
         if not self.enabled:
             return
         self._local.image_calls = getattr(self._local, "image_calls", 0) + 1
@@ -269,7 +294,7 @@ class _FusionHooks:
         self._precision_switched = False
         if images.device.type != self.precision.device_type:  # the network moved (e.g. to CUDA) after attach
             self.precision = precisions.resolve(self.precision.requested, images.device)
-        side_features = self._run_side(images)
+        side_features = self._run_side(images, aux)
         self.side_cache.reserve(batch * (2 + _count_tensors(output)))
         self.fused_cache.reserve(batch)
         samples = [tuple(f[i].clone() for f in side_features) for i in range(batch)]
@@ -283,8 +308,9 @@ class _FusionHooks:
         """Part of every cache key: entries computed in one precision are never found in another."""
         return f"|{self.precision.name}".encode()
 
-    def _run_side(self, images: torch.Tensor) -> list[torch.Tensor]:
-        """The side features of ``images``, computed (and kept) in the fused model's precision.
+    def _run_side(self, images: torch.Tensor, aux: torch.Tensor | None) -> list[torch.Tensor]:
+        """The side features of ``images`` (and their ``aux`` channels), computed (and kept) in the fused model's
+        precision.
 
         In bf16/fp16 the branches run under autocast with their frozen linear and convolution weights cast
         once (convolutions channels-last, 2-3x faster in oneDNN's bf16 kernels than casting per call).
@@ -292,11 +318,11 @@ class _FusionHooks:
         trainable = any(p.requires_grad for branch in self.side for p in branch.parameters())
         with torch.set_grad_enabled(trainable and torch.is_grad_enabled()), self.precision.autocast():
             if not self.precision.reduced:
-                return run_sides(self.side, images)
+                return run_sides(self.side, images, aux)
             with contextlib.ExitStack() as stack:
                 for weights in self._side_weights():
                     stack.enter_context(weights.installed())
-                return run_sides(self.side, images)
+                return run_sides(self.side, images, aux)
 
     def _side_weights(self) -> list[LowPrecisionWeights]:
         """One cache of cast weights per side branch, in the current precision."""
@@ -506,6 +532,11 @@ class FusedModel(nn.Module):
         if self._hooks is None:
             raise StateError(DETACHED_MESSAGE)
         return self._hooks
+
+    @property
+    def aux_channels(self) -> int:
+        """Aux channels the side branches read: online trackers crop stacked frames H x W x (3 + this)."""
+        return self.hooks.aux_channels
 
     @property
     def precision(self) -> Precision:

@@ -61,6 +61,14 @@ class ImageNormalization:
         std = images.new_tensor(self.std).view(channels, 1, 1)
         return (images - mean) / std
 
+    def stacked(self, images: torch.Tensor) -> torch.Tensor:
+        """Normalise stacked images (..., 3 + C, H, W) in [0, 1]: the RGB channels as :meth:`__call__` does, the C
+        aux channels of a second sensor left as they are (side branches normalise them their own way)."""
+        channels = len(self.mean)
+        if images.dim() < 3 or images.shape[-3] <= channels:
+            return self(images)
+        return torch.cat([self(images[..., :channels, :, :]), images[..., channels:, :, :]], dim=-3)
+
 
 IMAGENET = ImageNormalization()
 

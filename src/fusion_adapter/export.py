@@ -35,7 +35,7 @@ from .errors import FusionAdapterError
 from .fileio import atomic_output
 from .precision import check_precision
 from .registry import TrackerBinding, resolve_binding
-from .side.base import declared_side_dims, run_sides
+from .side.base import aux_channels_of, declared_side_dims, run_sides
 from .spec import HookSpec, resolve_submodule, select_entry, select_output
 
 MAIN_INPUT = "main"
@@ -118,6 +118,7 @@ class FusedFeaturePath(nn.Module):
                 f"{adapter.config.side_dims}; pass the branches the adapter was trained with"
             )
         self.sides = nn.ModuleList(branches)
+        self.aux_channels = aux_channels_of(branches) if branches else 0
 
     @classmethod
     def from_fused(cls, fused: nn.Module, *, backbone_key: str | int | None = None) -> FusedFeaturePath:
@@ -141,13 +142,16 @@ class FusedFeaturePath(nn.Module):
         return select_output(self.feature_module.forward(head_in), self.spec)
 
     def forward(self, images: torch.Tensor, *side_features: torch.Tensor) -> torch.Tensor:
-        """Tracker images (B, 3, H, W) (and side maps, when the branches are not inside) -> fused features."""
+        """Tracker images (B, 3 + aux channels, H, W) (and side maps, when the branches are not inside) -> fused
+        features; the aux channels of stacked images go to the branches that read them, as in fa.attach."""
         if len(side_features) != self.num_side_inputs:
             raise FusionAdapterError(
                 f"FusedFeaturePath takes images and {self.num_side_inputs} side map(s), got {len(side_features)}"
             )
+        aux = images[:, 3:] if self.aux_channels else None
+        images = images[:, :3] if self.aux_channels else images
         main = self.main_features(images)
-        sides = run_sides(list(self.sides), images) if len(self.sides) else list(side_features)
+        sides = run_sides(list(self.sides), images, aux) if len(self.sides) else list(side_features)
         return self.adapter(main, [_resample_to(side, main) for side in sides])
 
 
@@ -285,7 +289,7 @@ def export_fused_path_onnx(
         raise FusionAdapterError(
             f"this fused path takes {count} side map(s): pass side_shapes=[(C, h, w), ...] for them"
         )
-    shapes = [(batch, 3, *image_size)] + [(batch, *shape) for shape in (side_shapes or [])]
+    shapes = [(batch, 3 + path_module.aux_channels, *image_size)] + [(batch, *shape) for shape in (side_shapes or [])]
     names = [IMAGES_INPUT, *side_input_names(count)]
     inputs = _example_inputs(path_module, shapes)
     batch_dim = torch.export.Dim("batch")

@@ -14,6 +14,12 @@ regions of the whole batch into one tensor and does the crops (one kornia ``warp
 augmentation (kornia grayscale, saturation and Gaussian blur, brightness jitter, horizontal flip) and the
 normalisation on it at once.
 Out-of-image parts of a crop are zero, as in pytracking.
+
+With ``aux_channels`` C > 0 (a fused network whose side branches read a second sensor) the frames are
+stacked H x W x (3 + C) and every channel is cut, warped, blurred and flipped together; the photometric
+jitter (grayscale, brightness, saturation) and the normalisation touch the RGB channels only, and the aux
+channels end as uint8 / 255 (the side-branch contract, :mod:`fusion_adapter.side.base`). Without it the
+RGB channels of stacked frames are used.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ import torch.utils.data
 from ..binding import CropSettings, ImageNormalization
 from ..errors import FusionAdapterError
 from .sampling import EpochBatchIndices, TripletSampler, sample_rng
+from .sequence import FrameReadError
 
 
 @dataclass(frozen=True)
@@ -103,7 +110,8 @@ def cut_region(frame: np.ndarray, x0: float, y0: float, side: float, crop_size: 
 
 class TripletDataset(torch.utils.data.Dataset):
     """Map-style dataset over ``(epoch, index)`` keys: decodes a sample's frames and prepares its crops
-    (cut where ``crop`` says, normalised with ``normalization``: the tracker binding's settings)."""
+    (cut where ``crop`` says, normalised with ``normalization``: the tracker binding's settings);
+    ``aux_channels`` second-sensor channels of stacked frames go along (module docstring)."""
 
     def __init__(
         self,
@@ -111,11 +119,13 @@ class TripletDataset(torch.utils.data.Dataset):
         crop: CropSettings,
         normalization: ImageNormalization,
         augment: Augmentation | None = None,
+        aux_channels: int = 0,
     ) -> None:
         self.sampler = sampler
         self.crop = crop
         self.normalization = normalization
         self.augment = augment or Augmentation()
+        self.aux_channels = int(aux_channels)
 
     def __len__(self) -> int:
         return len(self.sampler)
@@ -129,7 +139,7 @@ class TripletDataset(torch.utils.data.Dataset):
         modes = ["train"] * len(triplet.train_frames) + ["test"] * len(triplet.test_frames)
         regions, affines, boxes = [], [], []
         for frame_index, mode in zip(frames, modes, strict=True):
-            image = sequence.frame(frame_index)
+            image = self._channels(sequence.frame(frame_index), sequence.name, frame_index)
             box = sequence.gt_boxes[frame_index]
             x0, y0, side = jittered_crop_box(box, self.crop, mode, rng)
             region, affine = cut_region(image, x0, y0, side, self.crop.crop_size)
@@ -153,13 +163,26 @@ class TripletDataset(torch.utils.data.Dataset):
         }
 
 
+    def _channels(self, image: np.ndarray, sequence: str, frame: int) -> np.ndarray:
+        """The frame's RGB channels, plus its aux channels when the fused network reads them."""
+        wanted = 3 + self.aux_channels
+        if image.ndim != 3 or image.shape[2] < wanted:
+            found = image.shape[2] if image.ndim == 3 else 1
+            raise FrameReadError(
+                f"{sequence} frame {frame}: {found} channel(s), but the side branches read {self.aux_channels} aux "
+                f"channel(s), so training needs stacked frames HxWx{wanted}; load the dataset with a second-sensor "
+                "reader (e.g. kind 'depthtrack')"
+            )
+        return image if image.shape[2] == wanted else image[:, :, :wanted]
+
+
 class TripletCollate:
     """Batches prepared samples: one padded uint8 tensor, one kornia warp for all crops, batched augmentation.
 
-    Returns the objective's batch (see ``fa.binding``): ``train_images``/``test_images`` (F, B, 3, S, S)
-    normalised with ``normalization``, ``train_boxes``/``test_boxes`` (F, B, 4) x, y, w, h in crop
-    pixels, and ``meta`` (one dict per sample: dataset, sequence, frame indices) so that a failing
-    batch can be named.
+    Returns the objective's batch (see ``fa.binding``): ``train_images``/``test_images`` (F, B, 3 + C, S, S)
+    normalised with ``normalization`` (C aux channels of stacked frames as uint8 / 255),
+    ``train_boxes``/``test_boxes`` (F, B, 4) x, y, w, h in crop pixels, and ``meta`` (one dict per sample:
+    dataset, sequence, frame indices) so that a failing batch can be named.
     """
 
     def __init__(self, crop_size: int, normalization: ImageNormalization) -> None:
@@ -172,7 +195,8 @@ class TripletCollate:
         regions = [r for item in items for r in item["regions"]]
         height = max(r.shape[0] for r in regions)
         width = max(r.shape[1] for r in regions)
-        canvas = torch.zeros(len(regions), height, width, 3, dtype=torch.uint8)
+        channels = regions[0].shape[2]
+        canvas = torch.zeros(len(regions), height, width, channels, dtype=torch.uint8)
         for slot, region in zip(canvas, regions, strict=True):
             slot[: region.shape[0], : region.shape[1]] = torch.from_numpy(region)
         images = canvas.permute(0, 3, 1, 2).float().div_(255.0)
@@ -183,7 +207,8 @@ class TripletCollate:
         )
         boxes = torch.from_numpy(np.concatenate([item["boxes"] for item in items])).float()
         crops, boxes = self._augment(crops, boxes, items, frames)
-        crops = self.normalization(crops.clamp_(0.0, 1.0)).view(len(items), frames, 3, size, size).transpose(0, 1)
+        crops = self.normalization.stacked(crops.clamp_(0.0, 1.0))
+        crops = crops.view(len(items), frames, channels, size, size).transpose(0, 1)
         boxes = boxes.view(len(items), frames, 4).transpose(0, 1)
         return {
             "train_images": crops[:num_train].contiguous(),
@@ -199,13 +224,15 @@ class TripletCollate:
         gray, flip = (
             torch.tensor([bool(item[key]) for item in items]).repeat_interleave(frames) for key in ("gray", "flip")
         )
+        rgb = crops[:, :3]
         if gray.any():
-            crops[gray] = kornia.color.rgb_to_grayscale(crops[gray]).expand(-1, 3, -1, -1)
+            rgb[gray] = kornia.color.rgb_to_grayscale(rgb[gray]).expand(-1, 3, -1, -1)
         brightness = torch.from_numpy(np.concatenate([item["brightness"] for item in items])).float()
-        crops = (crops * brightness.view(-1, 1, 1, 1)).clamp_(0.0, 1.0)
+        rgb = (rgb * brightness.view(-1, 1, 1, 1)).clamp_(0.0, 1.0)
         saturation = torch.from_numpy(np.concatenate([item["saturation"] for item in items])).float()
         if not torch.all(saturation == 1.0):
-            crops = kornia.enhance.adjust_saturation(crops, saturation)
+            rgb = kornia.enhance.adjust_saturation(rgb, saturation)
+        crops = rgb if crops.shape[1] == 3 else torch.cat([rgb, crops[:, 3:]], 1)
         sigma = torch.from_numpy(np.concatenate([item["blur_sigma"] for item in items])).float()
         blurred = sigma > 0
         if blurred.any():

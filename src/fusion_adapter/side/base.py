@@ -1,17 +1,25 @@
 """The side-branch contract: images in the tracker's normalisation -> feature map(s) with metadata.
 
-A side branch is any ``nn.Module`` whose forward takes the tracker's images (B,3,H,W, normalised as
-the tracker normalises them; ImageNet mean/std for pytracking) and returns one feature map or a list
-of them, and whose ``feature_info`` lists a :class:`FeatureInfo` (channels, stride) per output, so an
-adapter sizes itself. :class:`SideBranch` implements the common part: it undoes the tracker's
-normalisation, applies the branch's own, optionally resizes with kornia, and keeps itself frozen.
+A side branch is any ``nn.Module`` whose forward takes one image tensor and returns one feature map or a
+list of them, and whose ``feature_info`` lists a :class:`FeatureInfo` (channels, stride) per output, so an
+adapter sizes itself. What the tensor holds is the branch's ``side_input`` (absent means ``"rgb"``):
+
+* ``"rgb"``: the tracker's RGB crops (B,3,H,W), normalised as the tracker normalises them (ImageNet
+  mean/std for pytracking);
+* ``"aux"``: the second sensor's channels of the same crops (B,C,H,W) (depth, thermal: the channels 3..
+  of stacked H x W x (3 + C) frames), as uint8 / 255 in [0, 1] with holes 0 (see :data:`AUX_SCALE`);
+* ``"both"``: the two concatenated, (B,3+C,H,W).
+
+A branch that reads aux channels also declares how many (``aux_channels``). :class:`SideBranch`
+implements the common part: it undoes the tracker's normalisation, applies the branch's own to the RGB
+and the aux channels, optionally resizes with kornia, and keeps itself frozen.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Literal
 
 import kornia
 import torch
@@ -19,6 +27,11 @@ from torch import nn
 
 from ..binding import IMAGENET_MEAN, IMAGENET_STD
 from ..errors import ContractError, FusionAdapterError
+
+SideInput = Literal["rgb", "aux", "both"]
+SIDE_INPUTS: tuple[str, ...] = ("rgb", "aux", "both")
+#: Aux channels reach the side branches as their uint8 values times this: [0, 1], holes (0) stay 0.
+AUX_SCALE = 1.0 / 255.0
 
 
 @dataclass(frozen=True)
@@ -55,7 +68,9 @@ class SideBranch(nn.Module):
     ``tracker_mean``/``tracker_std``: the normalisation the tracker applied to its [0, 1] RGB images
     (undone here); ``mean``/``std``: the normalisation this branch's network expects (applied here);
     ``input_size``: resize the images to this (H, W) with kornia before the network (None keeps the
-    tracker's size). Subclasses implement :meth:`forward_features` on the preprocessed images.
+    tracker's size). ``side_input`` says what the branch reads (module docstring); a branch that reads
+    ``aux_channels`` channels normalises them with its own ``aux_mean``/``aux_std`` (one value per
+    channel, or one for all). Subclasses implement :meth:`forward_features` on the preprocessed images.
     """
 
     def __init__(
@@ -67,8 +82,13 @@ class SideBranch(nn.Module):
         mean: Sequence[float] = IMAGENET_MEAN,
         std: Sequence[float] = IMAGENET_STD,
         input_size: tuple[int, int] | None = None,
+        side_input: SideInput = "rgb",
+        aux_channels: int = 0,
+        aux_mean: float | Sequence[float] = 0.0,
+        aux_std: float | Sequence[float] = 1.0,
     ) -> None:
         super().__init__()
+        self.side_input, self.aux_channels = check_side_input(side_input, aux_channels, type(self).__name__)
         infos = list(feature_info)
         if not infos or not all(isinstance(i, FeatureInfo) for i in infos):
             raise FusionAdapterError("a side branch declares at least one FeatureInfo(channels, stride) per output")
@@ -85,6 +105,12 @@ class SideBranch(nn.Module):
         shift = (torch.tensor(tracker_mean) - torch.tensor(mean)) / torch.tensor(std)
         self.register_buffer("_norm_scale", scale.view(1, 3, 1, 1), persistent=False)
         self.register_buffer("_norm_shift", shift.view(1, 3, 1, 1), persistent=False)
+        aux_mean_t = _per_channel(aux_mean, self.aux_channels, "aux_mean")
+        aux_std_t = _per_channel(aux_std, self.aux_channels, "aux_std")
+        if (aux_std_t <= 0).any():
+            raise FusionAdapterError(f"aux_std values must be positive, got {aux_std!r}")
+        self.register_buffer("_aux_mean", aux_mean_t.view(1, -1, 1, 1), persistent=False)
+        self.register_buffer("_aux_std", aux_std_t.view(1, -1, 1, 1), persistent=False)
         self._frozen = False
 
     @property
@@ -116,13 +142,27 @@ class SideBranch(nn.Module):
         """Like nn.Module.train, except that a frozen branch stays in eval mode."""
         return super().train(mode and not self._frozen)
 
+    @property
+    def input_channels(self) -> int:
+        """Channels of the tensor :meth:`forward` takes: 3, ``aux_channels`` or both."""
+        return input_channels(self)
+
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
-        """Tracker-normalised (B,3,H,W) images -> this branch's normalisation and input size."""
-        if images.dim() != 4 or images.shape[1] != 3:
+        """The branch's input (module docstring) -> this branch's normalisation and input size."""
+        expected = self.input_channels
+        if images.dim() != 4 or images.shape[1] != expected:
             raise FusionAdapterError(
-                f"{type(self).__name__} expects the tracker's images as (B, 3, H, W), got {tuple(images.shape)}"
+                f"{type(self).__name__} (side_input={self.side_input!r}) expects (B, {expected}, H, W), "
+                f"got {tuple(images.shape)}"
             )
-        x = images * self._norm_scale.to(images.dtype) + self._norm_shift.to(images.dtype)
+        parts = []
+        if self.side_input != "aux":
+            rgb = images[:, :3]
+            parts.append(rgb * self._norm_scale.to(rgb.dtype) + self._norm_shift.to(rgb.dtype))
+        if self.side_input != "rgb":
+            aux = images[:, -self.aux_channels:]
+            parts.append((aux - self._aux_mean.to(aux.dtype)) / self._aux_std.to(aux.dtype))
+        x = parts[0] if len(parts) == 1 else torch.cat(parts, 1)
         if self.input_size is not None and tuple(x.shape[-2:]) != self.input_size:
             x = kornia.geometry.transform.resize(x, self.input_size, interpolation="bilinear", antialias=True)
         return x
@@ -134,6 +174,52 @@ class SideBranch(nn.Module):
     def forward(self, images: torch.Tensor) -> torch.Tensor | list[torch.Tensor]:
         """Feature map(s) of the tracker's images: one tensor, or a list when several are declared."""
         return self.forward_features(self.preprocess(images))
+
+
+def _per_channel(value: float | Sequence[float], channels: int, what: str) -> torch.Tensor:
+    values = [float(value)] * max(channels, 1) if isinstance(value, (int, float)) else [float(v) for v in value]
+    if channels and len(values) != channels:
+        raise FusionAdapterError(f"{what} needs one value or one per aux channel ({channels}), got {value!r}")
+    return torch.tensor(values)
+
+
+def check_side_input(side_input: str, aux_channels: int, name: str) -> tuple[str, int]:
+    """Validated (side_input, aux_channels) of a branch named ``name``: aux channels exactly when it reads them."""
+    if side_input not in SIDE_INPUTS:
+        raise FusionAdapterError(f"{name}: side_input must be one of {SIDE_INPUTS}, got {side_input!r}")
+    if not isinstance(aux_channels, int) or aux_channels < 0:
+        raise FusionAdapterError(f"{name}: aux_channels must be a non-negative int, got {aux_channels!r}")
+    if (side_input == "rgb") != (aux_channels == 0):
+        raise FusionAdapterError(
+            f"{name}: side_input={side_input!r} with aux_channels={aux_channels}; a branch reads aux channels "
+            "(side_input 'aux' or 'both', aux_channels >= 1) or none (side_input 'rgb', aux_channels 0)"
+        )
+    return side_input, aux_channels
+
+
+def side_input_of(side: nn.Module) -> tuple[str, int]:
+    """What a branch reads: (side_input, aux_channels); a module that declares nothing reads RGB."""
+    return check_side_input(
+        getattr(side, "side_input", "rgb"), getattr(side, "aux_channels", 0), type(side).__name__
+    )
+
+
+def input_channels(side: nn.Module) -> int:
+    """Channels of the tensor a branch's forward takes."""
+    side_input, aux = side_input_of(side)
+    return {"rgb": 3, "aux": aux, "both": 3 + aux}[side_input]
+
+
+def aux_channels_of(sides: nn.Module | Iterable[nn.Module]) -> int:
+    """The aux channels the branches read (0 when all read RGB); branches that read aux must agree on it."""
+    modules = [sides] if isinstance(sides, nn.Module) else list(sides)
+    counts = {side_input_of(side)[1] for side in modules} - {0}
+    if len(counts) > 1:
+        raise ContractError(
+            f"side branches read different numbers of aux channels {sorted(counts)}; stacked frames carry one set "
+            "(H x W x (3 + C)): use branches that agree on C"
+        )
+    return counts.pop() if counts else 0
 
 
 def feature_info_of(side: nn.Module) -> list[FeatureInfo]:
@@ -187,18 +273,35 @@ def declared_side_dims(sides: nn.Module | Iterable[nn.Module]) -> tuple[int, ...
     return side_dims(modules)
 
 
-def run_sides(sides: nn.Module | Iterable[nn.Module], images: torch.Tensor) -> list[torch.Tensor]:
-    """Every side feature map for ``images``, flattened in the order of :func:`side_dims`.
+def branch_input(side: nn.Module, images: torch.Tensor, aux: torch.Tensor | None, name: str) -> torch.Tensor:
+    """The tensor ``side`` reads (module docstring) from the tracker's RGB ``images`` and the crops' ``aux``."""
+    side_input, channels = side_input_of(side)
+    if side_input == "rgb":
+        return images
+    if aux is None or aux.shape[1] != channels:
+        found = "no aux channels" if aux is None else f"{aux.shape[1]} aux channels"
+        raise ContractError(
+            f"{name} reads {channels} aux channel(s) (side_input={side_input!r}) but the images carry {found}; feed "
+            f"stacked frames H x W x (3 + {channels}) (fa.data.load_depthtrack and the other second-sensor readers "
+            "make them) through a tracker that crops all channels, or use a branch that reads RGB"
+        )
+    return aux if side_input == "aux" else torch.cat([images, aux.to(images.dtype)], 1)
 
-    Each branch returns one (B,C,h,w) map or a list of them, one per image, and as many as its
-    ``feature_info`` declares (a branch without ``feature_info`` may return any number).
+
+def run_sides(
+    sides: nn.Module | Iterable[nn.Module], images: torch.Tensor, aux: torch.Tensor | None = None
+) -> list[torch.Tensor]:
+    """Every side feature map for ``images`` (and the crops' ``aux`` channels), in the order of :func:`side_dims`.
+
+    Each branch gets what its ``side_input`` says and returns one (B,C,h,w) map or a list of them, one per
+    image, and as many as its ``feature_info`` declares (a branch without ``feature_info`` may return any number).
     """
     modules = [sides] if isinstance(sides, nn.Module) else list(sides)
     features: list[torch.Tensor] = []
     for index, side in enumerate(modules):
-        out = side(images)
-        maps = [out] if isinstance(out, torch.Tensor) else list(out) if isinstance(out, (list, tuple)) else None
         name = f"side branch {index} ({type(side).__name__})"
+        out = side(branch_input(side, images, aux, name))
+        maps = [out] if isinstance(out, torch.Tensor) else list(out) if isinstance(out, (list, tuple)) else None
         if maps is None or not all(isinstance(m, torch.Tensor) and m.dim() == 4 for m in maps):
             raise ContractError(f"{name} must return a (B,C,h,w) tensor or a list of them, got {type(out).__name__}")
         for m in maps:

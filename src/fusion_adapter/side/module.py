@@ -9,7 +9,7 @@ from torch import nn
 
 from ..errors import ContractError, FusionAdapterError
 from ..registry import register_side_branch
-from .base import IMAGENET_MEAN, IMAGENET_STD, FeatureInfo, SideBranch
+from .base import IMAGENET_MEAN, IMAGENET_STD, FeatureInfo, SideBranch, SideInput
 
 
 class ModuleSideBranch(SideBranch):
@@ -17,7 +17,8 @@ class ModuleSideBranch(SideBranch):
 
     ``channels`` and ``stride`` describe each output (an int for one output, sequences for several);
     ``mean``/``std`` are the normalisation ``module`` expects (default: the tracker's, i.e. none
-    applied), ``input_size`` resizes first. Frozen by default.
+    applied), ``input_size`` resizes first. A module that reads a second sensor's channels declares it with
+    ``side_input`` ("aux" or "both") and ``aux_channels``, and its own ``aux_mean``/``aux_std``. Frozen by default.
     """
 
     def __init__(
@@ -32,6 +33,10 @@ class ModuleSideBranch(SideBranch):
         mean: Sequence[float] | None = None,
         std: Sequence[float] | None = None,
         input_size: tuple[int, int] | None = None,
+        side_input: SideInput = "rgb",
+        aux_channels: int = 0,
+        aux_mean: float | Sequence[float] = 0.0,
+        aux_std: float | Sequence[float] = 1.0,
     ) -> None:
         if not isinstance(module, nn.Module):
             raise TypeError(f"the 'module' side branch wraps an nn.Module, got {type(module).__name__}")
@@ -50,6 +55,10 @@ class ModuleSideBranch(SideBranch):
             mean=tracker_mean if mean is None else mean,
             std=tracker_std if std is None else std,
             input_size=input_size,
+            side_input=side_input,
+            aux_channels=aux_channels,
+            aux_mean=aux_mean,
+            aux_std=aux_std,
         )
         self.module = module
         if frozen:

@@ -316,7 +316,10 @@ class TwoStepTrainer(Job):
         stage_index, _ = self.plan[epoch]
         step = self.recipe.steps[stage_index]
         loader = make_loader(
-            TripletDataset(self._sampler(stage_index), self.crop, self.normalization, self.recipe.augment),
+            TripletDataset(
+                self._sampler(stage_index), self.crop, self.normalization, self.recipe.augment,
+                aux_channels=self.fused.aux_channels,
+            ),
             step.batch_size,
             epoch,
             rank=ddp.rank(),

@@ -243,7 +243,7 @@ class ATOMTracker(OnlineTracker):
     def _features(self, patches: Tensor) -> dict[str, Tensor]:
         """Backbone layers (layer2 and layer3, fused where an adapter is attached) of 0..255 patches (N, 3, S, S)."""
         self.num_feature_extractions += 1
-        return self.inner.extract_features(IMAGENET(patches / 255.0), self.layers)
+        return self.inner.extract_features(IMAGENET.stacked(patches / 255.0), self.layers)
 
     def _classification_features(self, backbone: dict[str, Tensor]) -> Tensor:
         """The normalised layer3 the classifier reads (not yet projected)."""

@@ -84,6 +84,7 @@ class OnlineTracker:
                 f"image_sample_size {self.sample_size} must be a multiple of the network's stride {self.stride}"
             )
         self.feature_sz = self.sample_size // self.stride
+        self.aux_channels = int(getattr(net, "aux_channels", 0))
         first = next(iter(net.parameters()), None)
         default = first.device if first is not None else torch.device("cpu")
         self.device = torch.device(self.params.device) if self.params.device else default
@@ -121,7 +122,7 @@ class OnlineTracker:
         check_attached(self.net)
         self._refuse_inference_mode("initialize")
         p = self.params
-        tensor = frame_to_tensor(image, self.device)
+        tensor = frame_to_tensor(image, self.device, self.aux_channels)
         self.image_hw = (int(tensor.shape[-2]), int(tensor.shape[-1]))
         box_t = check_box(box, self.image_hw[1], self.image_hw[0])
         self.pos = box_t[:2] + box_t[2:] / 2
@@ -182,7 +183,7 @@ class OnlineTracker:
             raise StateError("call initialize(image, box) before track(image)")
         self._refuse_inference_mode("track")
         p = self.params
-        tensor = frame_to_tensor(image, self.device)
+        tensor = frame_to_tensor(image, self.device, self.aux_channels)
         check_frame_size(tensor, self.image_hw)
         self.frame_num += 1
         patch = sample_patch(tensor, self._sample_center(), self.target_scale * self.sample_size, self.sample_size,

@@ -90,7 +90,7 @@ class DiMPTracker(OnlineTracker):
     # ------------------------------------------------------------------ network
     def _backbone(self, patches: torch.Tensor) -> dict[str, torch.Tensor]:
         """Backbone features (layer2, layer3) of 0..255 patches (N, 3, S, S), ImageNet-normalised first."""
-        return self.inner.extract_backbone_features(IMAGENET(patches / 255.0))
+        return self.inner.extract_backbone_features(IMAGENET.stacked(patches / 255.0))
 
     def _classification_features(self, backbone: dict[str, torch.Tensor]) -> torch.Tensor:
         """Classification features through ``classifier.feature_extractor`` (where a fusion adapter hooks in)."""

@@ -95,6 +95,7 @@ class ToMPTracker:
         self.stride = config.stride
         self.feature_sz = config.feature_sz
         self.crop_size = config.crop_size
+        self.aux_channels = int(getattr(net, "aux_channels", 0))
         first = next(iter(net.parameters()), None)
         default = first.device if first is not None else torch.device("cpu")
         self.device = torch.device(self.params.device) if self.params.device else default
@@ -103,8 +104,8 @@ class ToMPTracker:
 
     # ------------------------------------------------------------------ input checks
     def _to_tensor(self, image: np.ndarray) -> torch.Tensor:
-        """A checked frame as a float tensor (1, 3, H, W), values 0..255, on the tracker's device."""
-        return frame_to_tensor(image, self.device)
+        """A checked frame as a float tensor (1, 3 + aux channels, H, W), values 0..255, on the tracker's device."""
+        return frame_to_tensor(image, self.device, self.aux_channels)
 
     def _check_box(self, box: Sequence[float], width: int, height: int) -> torch.Tensor:
         """The checked box x, y, w, h as float64 (see trackers.common.frames.check_box)."""
@@ -131,7 +132,7 @@ class ToMPTracker:
     # ------------------------------------------------------------------ network
     @torch.no_grad()
     def _backbone(self, patch: torch.Tensor) -> torch.Tensor:
-        return self.backbone(IMAGENET(patch / 255.0), [self.head_layer])[self.head_layer]
+        return self.backbone(IMAGENET.stacked(patch / 255.0), [self.head_layer])[self.head_layer]
 
     @torch.no_grad()
     def _classify(self, test_x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
