@@ -1,4 +1,4 @@
-"""Write a synthetic benchmark to disk in TOTB's layout, atomically per sequence and resumably."""
+"""Write a synthetic benchmark to disk in TOTB's (or DepthTrack's) layout, atomically per sequence and resumably."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -24,16 +24,51 @@ from .scene import ATTRIBUTES, TRANSPARENT_CLASSES, RenderedSequence, render_seq
 
 MANIFEST = "manifest.json"
 PARTIAL = ".partial"
+CAMOUFLAGE_PREFIX = "Camo"
+CAMOUFLAGE_LIST = "camouflage.txt"
+SEQUENCE_LIST = "list.txt"
 
 
-def sequence_rng(preset: SynthPreset, seed: int, class_name: str, index: int) -> np.random.Generator:
-    """The random generator of one sequence: independent of which other sequences are rendered."""
-    key = f"{preset.stream}/{preset.width}x{preset.height}/{seed}/{class_name}/{index}".encode()
-    return np.random.default_rng(int.from_bytes(hashlib.sha256(key).digest()[:16], "little"))
+class SequenceKey(NamedTuple):
+    """One sequence of a preset: its class, its number within the class and whether it is camouflaged."""
+
+    class_name: str
+    index: int
+    camouflaged: bool = False
+
+    @property
+    def stem(self) -> str:
+        """The class part of the name and of the random key: ``Camo<Class>`` for a camouflaged sequence."""
+        return f"{CAMOUFLAGE_PREFIX}{self.class_name}" if self.camouflaged else self.class_name
+
+    @property
+    def name(self) -> str:
+        """The sequence's folder name: ``<Class>_<N>`` or ``Camo<Class>_<N>``."""
+        return f"{self.stem}_{self.index}"
+
+
+def sequence_rng(preset: SynthPreset, seed: int, class_name: str, index: int, purpose: str = "") -> np.random.Generator:
+    """The random generator of one sequence: independent of which other sequences are rendered.
+
+    ``purpose`` (e.g. ``"depth"``) keys a separate generator of the same sequence, so that optional extras never
+    draw from, and so never change, the generator of the RGB frames.
+    """
+    key = f"{preset.stream}/{preset.width}x{preset.height}/{seed}/{class_name}/{index}" + (
+        f"/{purpose}" if purpose else "")
+    return np.random.default_rng(int.from_bytes(hashlib.sha256(key.encode()).digest()[:16], "little"))
 
 
 def sequence_names(preset: SynthPreset, classes: Sequence[str] | None = None) -> list[tuple[str, int]]:
-    """(class, index) of every sequence of the preset, optionally only for some classes."""
+    """(class, index) of every ordinary sequence of the preset, optionally only for some classes.
+
+    Camouflaged sequences are not listed here; ``planned_sequences`` lists every sequence.
+    """
+    return [(key.class_name, key.index) for key in planned_sequences(preset, classes) if not key.camouflaged]
+
+
+def planned_sequences(preset: SynthPreset, classes: Sequence[str] | None = None) -> list[SequenceKey]:
+    """Every sequence of the preset (per class: the ordinary ones, then the camouflaged ones), optionally for some
+    classes only."""
     wanted = list(preset.transparent_classes) + list(preset.opaque_classes)
     if classes is not None:
         unknown = [c for c in classes if c not in wanted]
@@ -45,7 +80,8 @@ def sequence_names(preset: SynthPreset, classes: Sequence[str] | None = None) ->
     out = []
     for name in wanted:
         count = preset.sequences_per_class if name in TRANSPARENT_CLASSES else preset.opaque_sequences_per_class
-        out.extend((name, i) for i in range(1, count + 1))
+        out.extend(SequenceKey(name, i) for i in range(1, count + 1))
+        out.extend(SequenceKey(name, i, True) for i in range(1, preset.camouflaged_per_class + 1))
     return out
 
 
@@ -53,58 +89,125 @@ def _line(values: np.ndarray) -> str:
     return ",".join(str(int(v)) for v in values) + "\n"
 
 
-def write_sequence(seq: RenderedSequence, folder: Path, jpeg_quality: int) -> None:
-    """Write frames, masks and the TOTB annotation files of one sequence into ``folder``."""
-    (folder / "img").mkdir(parents=True)
+def _masks(seq: RenderedSequence, mask: str) -> np.ndarray:
+    if mask == "target" and seq.target_masks is not None:
+        return seq.target_masks
+    return seq.masks
+
+
+def _write_frames(seq: RenderedSequence, folder: Path, jpeg_quality: int, mask: str, rgb: str, digits: int) -> None:
+    """RGB frames (JPEG) in ``rgb/``, masks (8-bit PNG 0/255) in ``mask/`` and depth (16-bit PNG, mm) in ``depth/``."""
+    (folder / rgb).mkdir(parents=True)
     (folder / "mask").mkdir()
-    for i, (frame, mask) in enumerate(zip(seq.frames, seq.masks), start=1):
-        if not cv2.imwrite(str(folder / "img" / f"{i:05d}.jpg"), frame[..., ::-1],
+    if seq.depth is not None:
+        (folder / "depth").mkdir()
+    for i, (frame, mask_image) in enumerate(zip(seq.frames, _masks(seq, mask)), start=1):
+        stem = f"{i:0{digits}d}"
+        if not cv2.imwrite(str(folder / rgb / f"{stem}.jpg"), frame[..., ::-1],
                            [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]):
-            raise OSError(f"could not write {folder / 'img' / f'{i:05d}.jpg'}")
-        cv2.imwrite(str(folder / "mask" / f"{i:05d}.png"), mask, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    (folder / "groundtruth.txt").write_text("".join(_line(b) for b in seq.boxes))
-    (folder / "full_occlusion.txt").write_text(_line(seq.full_occlusion))
-    (folder / "out_of_view.txt").write_text(_line(seq.out_of_view))
+            raise OSError(f"could not write {folder / rgb / f'{stem}.jpg'}")
+        cv2.imwrite(str(folder / "mask" / f"{stem}.png"), mask_image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if seq.depth is not None and not cv2.imwrite(str(folder / "depth" / f"{stem}.png"), seq.depth[i - 1],
+                                                     [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+            raise OSError(f"could not write {folder / 'depth' / f'{stem}.png'}")
     (folder / "attributes.txt").write_text(_line(np.array([seq.attributes[a] for a in ATTRIBUTES])))
 
 
-def _entry_from_files(folder: Path, class_name: str, root: Path) -> dict[str, Any]:
+def write_sequence(seq: RenderedSequence, folder: Path, jpeg_quality: int, mask: str = "transparent") -> None:
+    """Write frames, masks (and depth, if rendered) and the TOTB annotation files of one sequence into ``folder``."""
+    _write_frames(seq, folder, jpeg_quality, mask, "img", 5)
+    (folder / "groundtruth.txt").write_text("".join(_line(b) for b in seq.boxes))
+    (folder / "full_occlusion.txt").write_text(_line(seq.full_occlusion))
+    (folder / "out_of_view.txt").write_text(_line(seq.out_of_view))
+
+
+def _tag(values: np.ndarray) -> str:
+    return "".join(f"{int(v)}\n" for v in values)
+
+
+def write_depthtrack_sequence(seq: RenderedSequence, folder: Path, jpeg_quality: int, camouflaged: bool,
+                              mask: str = "target") -> None:
+    """Write one sequence in DepthTrack's layout: ``color/``, ``depth/``, ``groundtruth.txt`` (NaN rows where the
+    target is absent), VOT-style per-frame ``.tag`` files (``camouflage.tag`` among them), plus ``mask/`` and
+    TOTB's ``attributes.txt``."""
+    if seq.depth is None:
+        raise FusionAdapterError("the depthtrack layout needs depth frames: render with a depth generator")
+    _write_frames(seq, folder, jpeg_quality, mask, "color", 8)
+    absent = seq.full_occlusion | seq.out_of_view
+    (folder / "groundtruth.txt").write_text("".join("nan,nan,nan,nan\n" if gone else _line(b)
+                                                    for b, gone in zip(seq.boxes, absent)))
+    (folder / "full-occlusion.tag").write_text(_tag(seq.full_occlusion))
+    (folder / "out-of-frame.tag").write_text(_tag(seq.out_of_view))
+    (folder / "camouflage.tag").write_text(_tag(np.full(len(seq.frames), camouflaged)))
+
+
+def _final(preset: SynthPreset, root: Path, key: SequenceKey) -> Path:
+    """Where a complete sequence lives: ``<root>/<Class>/<name>`` (TOTB) or ``<root>/<name>`` (DepthTrack)."""
+    return root / key.name if preset.layout == "depthtrack" else root / key.class_name / key.name
+
+
+def _entry(preset: SynthPreset, key: SequenceKey, folder: Path, root: Path, frames: int,
+           attributes: list[str], render_seconds: float | None) -> dict[str, Any]:
+    entry = {"name": key.name, "class": key.class_name, "path": folder.relative_to(root).as_posix(),
+             "kind": "transparent" if key.class_name in TRANSPARENT_CLASSES else "opaque", "frames": frames,
+             "attributes": attributes, "render_seconds": render_seconds}
+    if preset.extended:
+        entry["camouflage"] = key.camouflaged
+    return entry
+
+
+def _entry_from_files(preset: SynthPreset, key: SequenceKey, folder: Path, root: Path) -> dict[str, Any]:
     values = [int(x) for x in (folder / "attributes.txt").read_text().strip().split(",")]
-    return {"name": folder.name, "class": class_name, "path": folder.relative_to(root).as_posix(),
-            "kind": "transparent" if class_name in TRANSPARENT_CLASSES else "opaque",
-            "frames": len(list((folder / "img").glob("*.jpg"))),
-            "attributes": [a for a, v in zip(ATTRIBUTES, values) if v], "render_seconds": None}
+    frames = len(list((folder / ("color" if preset.layout == "depthtrack" else "img")).glob("*.jpg")))
+    return _entry(preset, key, folder, root, frames, [a for a, v in zip(ATTRIBUTES, values) if v], None)
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
     atomic_write_text(path, json.dumps(data, indent=1) + "\n")
 
 
-def _render_one(preset: SynthPreset, seed: int, class_name: str, index: int, root: Path) -> dict[str, Any]:
-    """Render, write and move into place one sequence; return its manifest entry."""
-    name = f"{class_name}_{index}"
-    final = root / class_name / name
-    rel = final.relative_to(root).as_posix()
-    t0 = time.perf_counter()
-    rng = sequence_rng(preset, seed, class_name, index)
+def render_key(preset: SynthPreset, seed: int, key: SequenceKey) -> RenderedSequence:
+    """Render one sequence of a preset in memory, exactly as ``render_benchmark`` writes it."""
+    rng = sequence_rng(preset, seed, key.stem, key.index)
     n = int(rng.integers(preset.min_frames, preset.max_frames + 1))
-    seq = render_sequence(class_name, preset.width, preset.height, n, rng)
-    tmp = root / PARTIAL / name
+    depth_rng = sequence_rng(preset, seed, key.stem, key.index, "depth") if preset.depth else None
+    camouflage_rng = sequence_rng(preset, seed, key.stem, key.index, "camouflage") if key.camouflaged else None
+    return render_sequence(key.class_name, preset.width, preset.height, n, rng, depth_rng=depth_rng,
+                           camouflage_rng=camouflage_rng)
+
+
+def _render_one(preset: SynthPreset, seed: int, key: SequenceKey, root: Path) -> dict[str, Any]:
+    """Render, write and move into place one sequence; return its manifest entry."""
+    final = _final(preset, root, key)
+    t0 = time.perf_counter()
+    seq = render_key(preset, seed, key)
+    tmp = root / PARTIAL / key.name
     if tmp.exists():
         shutil.rmtree(tmp)
-    write_sequence(seq, tmp, preset.jpeg_quality)
+    if preset.layout == "depthtrack":
+        write_depthtrack_sequence(seq, tmp, preset.jpeg_quality, key.camouflaged, preset.mask)
+    else:
+        write_sequence(seq, tmp, preset.jpeg_quality, preset.mask)
     final.parent.mkdir(exist_ok=True)
     os.replace(tmp, final)
-    return {"name": name, "class": class_name, "path": rel,
-            "kind": "transparent" if class_name in TRANSPARENT_CLASSES else "opaque",
-            "frames": n, "attributes": [a for a in ATTRIBUTES if seq.attributes[a]],
-            "render_seconds": round(time.perf_counter() - t0, 3), **seq.info}
+    entry = _entry(preset, key, final, root, len(seq.frames), [a for a in ATTRIBUTES if seq.attributes[a]],
+                   round(time.perf_counter() - t0, 3))
+    return {**entry, **seq.info}
+
+
+def _write_lists(preset: SynthPreset, root: Path, entries: list[dict[str, Any]]) -> None:
+    """The benchmark-level lists: ``list.txt`` (DepthTrack layout) and ``camouflage.txt`` (camouflaged names)."""
+    if preset.layout == "depthtrack":
+        atomic_write_text(root / SEQUENCE_LIST, "".join(f"{e['path']}\n" for e in entries))
+    if preset.camouflaged_per_class:
+        atomic_write_text(root / CAMOUFLAGE_LIST, "".join(f"{e['path']}\n" for e in entries if e.get("camouflage")))
 
 
 def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset = "totb-mini", seed: int = 0,
                      classes: Sequence[str] | None = None, workers: int | None = None,
                      progress: bool = True) -> dict[str, Any]:
-    """Render a TOTB-layout benchmark into ``out_dir`` (resuming what is there) and return its manifest.
+    """Render a TOTB-layout (or DepthTrack-layout) benchmark into ``out_dir`` (resuming what is there); return its
+    manifest.
 
     Sequences are renamed into place when complete; ``workers`` processes (default up to 2) never change the bytes.
     """
@@ -115,7 +218,7 @@ def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset 
     if workers < 1:
         raise FusionAdapterError(f"workers must be at least 1, got {workers}")
     root = Path(out_dir)
-    todo = sequence_names(preset, classes)
+    todo = planned_sequences(preset, classes)
     root.mkdir(parents=True, exist_ok=True)
     manifest_path = root / MANIFEST
     previous: dict[str, dict[str, Any]] = {}
@@ -127,30 +230,30 @@ def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset 
                 f"seed {old.get('seed')}; rerun with those, or choose another --out (or delete it)"
             )
         previous = {e["path"]: e for e in old.get("sequences", [])}
-    manifest: dict[str, Any] = {"format": "totb", "preset": preset.to_dict(), "seed": seed,
+    manifest: dict[str, Any] = {"format": preset.layout, "preset": preset.to_dict(), "seed": seed,
                                 "library_version": __version__, "attributes_order": list(ATTRIBUTES),
                                 "status": "incomplete", "sequences": list(previous.values())}
     _write_json(manifest_path, manifest)
     entries: dict[str, dict[str, Any]] = dict(previous)
     missing = []
-    for class_name, index in todo:
-        final = root / class_name / f"{class_name}_{index}"
+    for key in todo:
+        final = _final(preset, root, key)
         if final.exists():
-            entries.setdefault(final.relative_to(root).as_posix(), _entry_from_files(final, class_name, root))
+            entries.setdefault(final.relative_to(root).as_posix(), _entry_from_files(preset, key, final, root))
         else:
-            missing.append((class_name, index))
+            missing.append(key)
     start = time.perf_counter()
     bar = tqdm(total=len(todo), initial=len(todo) - len(missing), desc=f"synth {preset.name}", unit="seq",
                disable=not progress)
     if workers == 1 or len(missing) <= 1:
-        for class_name, index in missing:
-            entry = _render_one(preset, seed, class_name, index, root)
+        for key in missing:
+            entry = _render_one(preset, seed, key, root)
             entries[entry["path"]] = entry
             bar.update()
     else:
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(workers, len(missing)), mp_context=context) as pool:
-            futures = [pool.submit(_render_one, preset, seed, c, i, root) for c, i in missing]
+            futures = [pool.submit(_render_one, preset, seed, key, root) for key in missing]
             for future in as_completed(futures):
                 entry = future.result()
                 entries[entry["path"]] = entry
@@ -160,6 +263,7 @@ def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset 
     if partial.exists() and not any(partial.iterdir()):
         partial.rmdir()
     manifest["sequences"] = sorted(entries.values(), key=lambda e: e["path"])
+    _write_lists(preset, root, manifest["sequences"])
     manifest["status"] = "complete"
     manifest["rendered_this_run"] = len(missing)
     manifest["render_seconds_this_run"] = round(time.perf_counter() - start, 3)

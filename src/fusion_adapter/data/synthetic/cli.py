@@ -1,4 +1,4 @@
-"""``fusion-adapter synth``: render a synthetic TOTB-layout benchmark (and optionally a contact sheet)."""
+"""``fusion-adapter synth``: render a synthetic TOTB- or DepthTrack-layout benchmark (and a contact sheet)."""
 
 from __future__ import annotations
 
@@ -33,7 +33,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     count = len(manifest["sequences"])
     frames = sum(e["frames"] for e in manifest["sequences"])
-    print(f"{count} sequences, {frames} frames in {args.out} "
+    camouflaged = sum(bool(e.get("camouflage")) for e in manifest["sequences"])
+    extra = f" ({camouflaged} camouflaged)" if camouflaged else ""
+    layout = " in DepthTrack's layout" if manifest["format"] == "depthtrack" else ""
+    print(f"{count} sequences{extra}, {frames} frames in {args.out}{layout} "
           f"({manifest['rendered_this_run']} rendered in {manifest['render_seconds_this_run']:.1f} s)")
     if args.contact_sheet:
         print(f"contact sheet: {contact_sheet(args.out, args.contact_sheet)}")

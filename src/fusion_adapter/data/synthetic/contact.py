@@ -1,4 +1,4 @@
-"""Contact sheets: a PNG grid of frames with the ground-truth box drawn, to see what was rendered."""
+"""Contact sheets: a PNG grid of frames with the ground-truth box drawn (and depth below, if rendered)."""
 
 from __future__ import annotations
 
@@ -13,18 +13,36 @@ import numpy as np
 from ...errors import MissingFileError
 
 
-def _flags(path: Path, n: int) -> np.ndarray:
-    if not path.exists():
-        return np.zeros(n, dtype=bool)
-    return np.array([int(x) for x in path.read_text().strip().split(",")], dtype=bool)
+def _flags(folder: Path, totb: str, vot: str, n: int) -> np.ndarray:
+    """Per-frame flags from TOTB's one comma-separated line or a VOT-style tag file (one value per line)."""
+    for path in (folder / totb, folder / vot):
+        if path.exists():
+            return np.array([int(x) for x in path.read_text().replace(",", " ").split()], dtype=bool)
+    return np.zeros(n, dtype=bool)
 
 
-def _sequences(root: Path) -> list[tuple[str, list[str]]]:
+def _sequences(root: Path) -> list[tuple[str, list[str], str]]:
+    """(folder, labels, group) of every sequence; the default sheet shows the first of each group."""
     manifest = root / "manifest.json"
     if manifest.exists():
         data = json.loads(manifest.read_text())
-        return [(e["path"], e["attributes"]) for e in data["sequences"]]
-    return [(p.parent.relative_to(root).as_posix(), []) for p in sorted(root.glob("*/*/img"))]
+        return [(e["path"], e["attributes"] + (["camouflage"] if e.get("camouflage") else []),
+                 e["class"] + ("/camouflage" if e.get("camouflage") else "")) for e in data["sequences"]]
+    found = sorted(root.glob("*/*/img")) + sorted(root.glob("*/color"))
+    return [(p.parent.relative_to(root).as_posix(), [], p.parent.relative_to(root).parts[0]) for p in found]
+
+
+def _depth_tile(path: Path) -> np.ndarray:
+    """A 16-bit depth frame (mm) as a JET image, near blue to far red, holes black."""
+    depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float64)
+    valid = depth > 0
+    scaled = np.zeros(depth.shape, np.uint8)
+    if valid.any():
+        lo, hi = np.percentile(depth[valid], [1, 99])
+        scaled[valid] = np.clip(1 + 254 * (depth[valid] - lo) / max(hi - lo, 1.0), 1, 255).astype(np.uint8)
+    tile = cv2.applyColorMap(scaled, cv2.COLORMAP_JET)
+    tile[~valid] = 0
+    return tile
 
 
 def contact_sheet(root: str | os.PathLike[str], out_path: str | os.PathLike[str],
@@ -37,15 +55,15 @@ def contact_sheet(root: str | os.PathLike[str], out_path: str | os.PathLike[str]
     root = Path(root)
     known = _sequences(root)
     if not known:
-        raise MissingFileError(f"no sequences under {root}; expected <Class>/<Class>_<N>/img/*.jpg")
-    by_path = dict(known)
+        raise MissingFileError(f"no sequences under {root}; expected <Class>/<Class>_<N>/img/*.jpg "
+                               "or <Sequence>/color/*.jpg")
+    by_path = {path: labels for path, labels, _ in known}
     if sequences is None:
         seen: set[str] = set()
         chosen = []
-        for path, _ in known:
-            cls = path.split("/")[0]
-            if cls not in seen:
-                seen.add(cls)
+        for path, _, group in known:
+            if group not in seen:
+                seen.add(group)
                 chosen.append(path)
         chosen = chosen[:max_sequences]
     else:
@@ -56,10 +74,12 @@ def contact_sheet(root: str | os.PathLike[str], out_path: str | os.PathLike[str]
     strips = []
     for path in chosen:
         folder = root / path
-        images = sorted((folder / "img").glob("*.jpg"))
+        frames = folder / "img" if (folder / "img").is_dir() else folder / "color"
+        images = sorted(frames.glob("*.jpg"))
+        depths = sorted((folder / "depth").glob("*.png"))
         boxes = np.loadtxt(folder / "groundtruth.txt", delimiter=",", ndmin=2)
-        foc = _flags(folder / "full_occlusion.txt", len(images))
-        ov = _flags(folder / "out_of_view.txt", len(images))
+        foc = _flags(folder, "full_occlusion.txt", "full-occlusion.tag", len(images))
+        ov = _flags(folder, "out_of_view.txt", "out-of-frame.tag", len(images))
         picks = np.linspace(0, len(images) - 1, frames_per_sequence).round().astype(int)
         flagged = np.nonzero(foc | ov)[0]
         if len(flagged) and frames_per_sequence > 2:
@@ -71,11 +91,12 @@ def contact_sheet(root: str | os.PathLike[str], out_path: str | os.PathLike[str]
             x, y, w, h = boxes[i]
             hidden = bool(foc[i] or ov[i])
             color = (0, 150, 255) if hidden else (60, 230, 60)
-            cv2.rectangle(img, (int(x - 1), int(y - 1)), (int(x + w - 2), int(y + h - 2)), color, 1)
+            if np.isfinite(boxes[i]).all():  # DepthTrack's NaN row: target absent, no box to draw
+                cv2.rectangle(img, (int(x - 1), int(y - 1)), (int(x + w - 2), int(y + h - 2)), color, 1)
             tag = f"#{i + 1}" + (" FOC" if foc[i] else "") + (" OV" if ov[i] else "")
             cv2.putText(img, tag, (3, img.shape[0] - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1,
                         cv2.LINE_AA)
-            tiles.append(img)
+            tiles.append(np.concatenate([img, _depth_tile(depths[i])], axis=0) if len(depths) == len(images) else img)
         strip = np.concatenate(tiles, axis=1)
         label = np.full((16, strip.shape[1], 3), 32, np.uint8)
         text = f"{folder.name}  {' '.join(by_path.get(path, []))}"

@@ -1,4 +1,4 @@
-"""Named render presets: frame size, sequences per class, sequence length."""
+"""Named render presets: frame size, sequences per class, sequence length, and what else to render."""
 
 from __future__ import annotations
 
@@ -7,6 +7,11 @@ from typing import Any
 
 from ...errors import FusionAdapterError
 from .scene import OPAQUE_CLASSES, TRANSPARENT_CLASSES
+
+LAYOUTS = ("totb", "depthtrack")
+MASKS = ("transparent", "target")
+#: Fields added after the first presets, with their defaults: left out of the manifest while at the default.
+LATER_FIELDS: dict[str, Any] = {"depth": False, "camouflaged_per_class": 0, "layout": "totb", "mask": "transparent"}
 
 #: The bundled tomp_tiny's training set (docs/results.md): opaque classes only, 40 sequences each.
 TOMP_PRETRAIN = dict(width=192, height=144, sequences_per_class=0, opaque_sequences_per_class=40,
@@ -20,6 +25,10 @@ class SynthPreset:
     ``stream`` names the random stream that keys every sequence (default: ``name``): presets that share
     it render the same sequence for the same class, index, frame size and seed, so a smaller preset can
     hold exactly the first sequences of a larger one.
+
+    ``depth`` adds a depth channel, ``camouflaged_per_class`` adds that many camouflaged sequences per class
+    (``Camo<Class>_<N>``), ``layout`` is ``"totb"`` or ``"depthtrack"`` (which needs depth) and ``mask`` what the
+    masks mark: ``"transparent"`` (TOTB's transparent body) or ``"target"`` (the whole visible target).
     """
 
     name: str
@@ -33,10 +42,25 @@ class SynthPreset:
     opaque_classes: tuple[str, ...] = OPAQUE_CLASSES
     jpeg_quality: int = 90
     stream: str = ""
+    depth: bool = False
+    camouflaged_per_class: int = 0
+    layout: str = "totb"
+    mask: str = "transparent"
 
     def __post_init__(self) -> None:
         if not self.stream:
             object.__setattr__(self, "stream", self.name)
+        if self.layout not in LAYOUTS:
+            raise FusionAdapterError(f"preset {self.name!r}: layout must be one of {', '.join(LAYOUTS)}, "
+                                     f"got {self.layout!r}")
+        if self.layout == "depthtrack" and not self.depth:
+            raise FusionAdapterError(f"preset {self.name!r}: the depthtrack layout stores depth frames; "
+                                     "set depth=True (or use layout='totb')")
+        if self.mask not in MASKS:
+            raise FusionAdapterError(f"preset {self.name!r}: mask must be one of {', '.join(MASKS)}, got {self.mask!r}")
+        if self.camouflaged_per_class < 0:
+            raise FusionAdapterError(f"preset {self.name!r}: camouflaged_per_class must be 0 or more, got "
+                                     f"{self.camouflaged_per_class}")
         if self.width < 32 or self.height < 32:
             raise FusionAdapterError(
                 f"preset {self.name!r}: frames must be at least 32x32, got {self.width}x{self.height}"
@@ -51,11 +75,19 @@ class SynthPreset:
                              f"{', '.join(TRANSPARENT_CLASSES + OPAQUE_CLASSES)}")
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-ready fields, for the manifest."""
+        """Plain JSON-ready fields, for the manifest; the later fields only when set, so older manifests still match."""
         out = asdict(self)
         out["transparent_classes"] = list(self.transparent_classes)
         out["opaque_classes"] = list(self.opaque_classes)
+        for name, default in LATER_FIELDS.items():
+            if out[name] == default:
+                del out[name]
         return out
+
+    @property
+    def extended(self) -> bool:
+        """Whether the preset renders more than TOTB's RGB sequences (depth, camouflage or another layout)."""
+        return any(getattr(self, name) != default for name, default in LATER_FIELDS.items())
 
 
 PRESETS: dict[str, SynthPreset] = {
@@ -66,6 +98,10 @@ PRESETS: dict[str, SynthPreset] = {
     "tomp-pretrain-mini": SynthPreset(
         "tomp-pretrain-mini", **{**TOMP_PRETRAIN, "opaque_sequences_per_class": 10}, stream="tomp-pretrain"
     ),
+    # RGB-D in DepthTrack's layout, 2 ordinary + 2 camouflaged sequences per class, whole-target masks:
+    # the data of the depth and camouflage side branches and of the RGB-D demo.
+    "rgbd-camo-mini": SynthPreset("rgbd-camo-mini", 160, 120, 2, 2, 30, 60, depth=True, camouflaged_per_class=2,
+                                  layout="depthtrack", mask="target"),
 }
 
 

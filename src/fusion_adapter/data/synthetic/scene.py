@@ -23,6 +23,8 @@ import torch.nn.functional as F
 from ...errors import FusionAdapterError
 from ..sequence import ATTRIBUTES
 from .backgrounds import make_scene, object_texture, wood
+from .camouflage import camouflage_target
+from .depth import DepthLayer, render_depth
 from .shapes import OPAQUE_FAMILIES, TRANSPARENT_FAMILIES, ShapeFamily, pole
 
 Tensor = torch.Tensor
@@ -64,6 +66,8 @@ class RenderedSequence:
     out_of_view: np.ndarray  # (T,) bool
     attributes: dict[str, bool]
     info: dict[str, Any] = field(default_factory=dict)
+    target_masks: np.ndarray | None = None  # (T, H, W) uint8, 255 on the target's whole visible silhouette
+    depth: np.ndarray | None = None  # (T, H, W) uint16 millimetres, 0 = no reading (only when asked for)
 
 
 @dataclass
@@ -82,6 +86,7 @@ class Actor:
     liquid: float = 2.0
     accent: tuple[float, float, float] = (0.2, 0.2, 0.22)
     texture: Tensor | None = None
+    camouflage: float = 0.0  # 0: ordinary; >0: wears the background (texture from the scene, cues weakened)
 
 
 def smoothstep(t: np.ndarray, a: float, b: float) -> np.ndarray:
@@ -126,10 +131,12 @@ def _window_of(actor: Actor, width: int, height: int) -> tuple[Tensor, Tensor]:
     return rows, cols
 
 
-def render_actor(image: Tensor, actor: Actor) -> tuple[Tensor, Tensor, Tensor]:
+def render_actor(image: Tensor, actor: Actor,
+                 fields: dict[str, Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Composite one actor into ``image`` (T, 3, H, W) in place; return it, its silhouette and transparent alpha.
 
     Only a crop that follows the actor is computed (cheap for small objects); refraction samples the whole frame.
+    A ``fields`` dict receives the actor's thickness field over the whole frame (key ``height``, for depth).
     """
     n, _, height, width = image.shape
     rows, cols = _window_of(actor, width, height)
@@ -164,6 +171,9 @@ def render_actor(image: Tensor, actor: Actor) -> tuple[Tensor, Tensor, Tensor]:
         oa = kornia.filters.box_blur(shape.opaque_alpha.expand_as(u).contiguous(), (3, 3)) * (alpha > 0)
         shade = 1.0 - 0.25 * torch.sqrt(hgrad[:, :1] ** 2 + hgrad[:, 1:] ** 2).clamp(0, 1)
         rgb = shape.opaque_rgb.expand(n, 3, -1, -1) if shape.opaque_rgb.shape[-1] == 1 else shape.opaque_rgb
+        if actor.camouflage:
+            rgb = rgb * (1 - actor.camouflage) + _texture_at(actor, u, v) * actor.camouflage
+            shade = 1 + (1 - actor.camouflage) * (shade - 1)
         patch = patch * (1 - oa) + (rgb * shade).clamp(0, 1) * oa
         body = body * (1 - oa)
         alpha = torch.maximum(alpha, oa)
@@ -172,6 +182,10 @@ def render_actor(image: Tensor, actor: Actor) -> tuple[Tensor, Tensor, Tensor]:
     transparent = torch.zeros(n, 1, height, width)
     silhouette[index] = alpha.permute(0, 2, 3, 1)
     transparent[index] = body.permute(0, 2, 3, 1)
+    if fields is not None:
+        thickness = torch.zeros(n, 1, height, width)
+        thickness[index] = (height_field * (alpha > 0)).permute(0, 2, 3, 1)
+        fields["height"] = thickness
     return image, silhouette, transparent
 
 
@@ -188,31 +202,46 @@ def _glass(image: Tensor, patch: Tensor, actor: Actor, shape: Any, alpha: Tensor
         a, b = shape.lens[0] * sx, shape.lens[1] * sy
         disp = disp + torch.cat([cos * a - sin * b, sin * a + cos * b], dim=1)
     disp = disp * (alpha > 0)
+    camo = actor.camouflage
+    keep = 1 - camo  # a camouflaged glass shows its optical cues (bending, tint, rim, highlights) this much
+    if camo:
+        disp = disp * keep
     seen = kornia.geometry.transform.remap(image, (xs + disp[:, :1])[:, 0], (ys + disp[:, 1:])[:, 0],
                                            padding_mode="reflection", align_corners=True)
-    seen = kornia.filters.gaussian_blur2d(seen, (5, 5), (0.9, 0.9))
+    blurred = kornia.filters.gaussian_blur2d(seen, (5, 5), (0.9, 0.9))
+    seen = blurred * keep + seen * camo if camo else blurred
     tint = torch.tensor(fam.tint).view(1, 3, 1, 1)
     if shape.tint is not None:
         tint = tint * shape.tint
-    glass = seen * tint * torch.exp(-fam.absorb * height)
+    if camo:
+        tint = 1 + (tint - 1) * keep
+    glass = seen * tint * torch.exp(-(fam.absorb * keep if camo else fam.absorb) * height)
     edge = (1 - height).clamp(0, 1) ** 3
+    if camo:
+        edge = edge * keep
     env = patch.mean(dim=(2, 3), keepdim=True) * 0.5 + 0.5
     glass = glass * (1 - 0.35 * edge) + env * 0.3 * edge
     dark = torch.exp(-(((sdf_px + 2.6) / 1.4) ** 2))
-    glass = glass * (1 - 0.35 * dark)
+    glass = glass * (1 - 0.35 * (dark * keep if camo else dark))
     rim = torch.exp(-(((sdf_px + 0.9) / 0.75) ** 2)) * (0.35 + 0.65 * facing) * fam.rim
-    glass = glass + rim
+    glass = glass + (rim * keep if camo else rim)
     if shape.highlight is not None:
-        glass = glass + 0.85 * shape.highlight.clamp(0, 1)
+        glass = glass + 0.85 * shape.highlight.clamp(0, 1) * (keep if camo else 1)
     if shape.marks is not None:
-        glass = glass * (1 - 0.5 * shape.marks) + 0.95 * 0.5 * shape.marks
+        marks = shape.marks * keep if camo else shape.marks
+        glass = glass * (1 - 0.5 * marks) + 0.95 * 0.5 * marks
     return patch * (1 - alpha) + glass.clamp(0, 1) * alpha
 
 
-def _opaque(patch: Tensor, actor: Actor, u: Tensor, v: Tensor, alpha: Tensor, hgrad: Tensor) -> Tensor:
+def _texture_at(actor: Actor, u: Tensor, v: Tensor) -> Tensor:
+    """The actor's surface texture at object coordinates (u, v): (T, 3, H, W)."""
     grid = torch.cat([u, v], dim=1).permute(0, 2, 3, 1).clamp(-1.5, 1.5)
     texture = actor.texture.expand(u.shape[0], -1, -1, -1)
-    color = F.grid_sample(texture, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
+    return F.grid_sample(texture, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
+
+
+def _opaque(patch: Tensor, actor: Actor, u: Tensor, v: Tensor, alpha: Tensor, hgrad: Tensor) -> Tensor:
+    color = _texture_at(actor, u, v)
     n = torch.cat([-1.2 * hgrad, torch.ones_like(u)], dim=1)
     n = n / torch.sqrt((n * n).sum(1, keepdim=True))
     light = torch.tensor([-0.5, -0.6, 0.62]).view(1, 3, 1, 1)
@@ -221,6 +250,10 @@ def _opaque(patch: Tensor, actor: Actor, u: Tensor, v: Tensor, alpha: Tensor, hg
     half = half / half.norm()
     diffuse = 0.35 + 0.75 * (n * light).sum(1, keepdim=True).clamp(min=0)
     spec = (n * half).sum(1, keepdim=True).clamp(min=0) ** 24 * 0.45
+    if actor.camouflage:  # flatten the shading towards the scene's own lighting (1 where the surface faces us)
+        flat = 0.35 + 0.75 * float(light[0, 2, 0, 0])
+        diffuse = 1 + (1 - actor.camouflage) * (diffuse / flat - 1)
+        spec = spec * (1 - actor.camouflage)
     return patch * (1 - alpha) + (color * diffuse + spec).clamp(0, 1) * alpha
 
 
@@ -510,13 +543,16 @@ def measure(boxes: np.ndarray, visible: np.ndarray, occluded: np.ndarray, full_o
 
 
 def render_sequence(class_name: str, width: int, height: int, n: int, rng: np.random.Generator,
-                    aim: Iterable[str] | None = None) -> RenderedSequence:
+                    aim: Iterable[str] | None = None, *, depth_rng: np.random.Generator | None = None,
+                    camouflage_rng: np.random.Generator | None = None) -> RenderedSequence:
     """Plan, render and label one sequence of ``n`` frames of the given class.
 
     ``aim`` names attributes to stage (e.g. ``{"FOC", "SV"}``; default: drawn at random); labels are measured.
+    ``depth_rng`` adds a depth channel and ``camouflage_rng`` dresses the target in the background; each draws
+    only from its own generator, so ``rng`` (and everything else in the frames) stays as without them.
     """
     with single_thread(), torch.inference_mode():
-        return _render(class_name, width, height, n, rng, aim)
+        return _render(class_name, width, height, n, rng, aim, depth_rng, camouflage_rng)
 
 
 @contextlib.contextmanager
@@ -531,7 +567,8 @@ def single_thread() -> Iterator[None]:
 
 
 def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Generator,
-            aim: Iterable[str] | None) -> RenderedSequence:
+            aim: Iterable[str] | None, depth_rng: np.random.Generator | None = None,
+            camouflage_rng: np.random.Generator | None = None) -> RenderedSequence:
     glass = class_name in TRANSPARENT_FAMILIES
     if not glass and class_name not in OPAQUE_FAMILIES:
         known = ", ".join(TRANSPARENT_CLASSES + OPAQUE_CLASSES)
@@ -568,13 +605,23 @@ def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Gen
     image = kornia.geometry.transform.warp_affine(canvas[None].expand(n, -1, -1, -1), view, (height, width),
                                                   padding_mode="border")
     image = image.contiguous()
+    camouflage = None
+    if camouflage_rng is not None:
+        camouflage = camouflage_target(camouflage_rng, target, canvas, view)
+    layers: list[DepthLayer] | None = [] if depth_rng is not None else None
+
+    def draw(actor: Actor, role: str) -> tuple[Tensor, Tensor]:
+        nonlocal image
+        fields: dict[str, Tensor] | None = {} if layers is not None else None
+        image, sil, glass_alpha = render_actor(image, actor, fields)
+        if layers is not None and fields is not None:
+            layers.append(DepthLayer(role, sil, glass_alpha, fields["height"], np.sqrt(actor.sx * actor.sy)))
+        return sil, glass_alpha
+
     for actor in distractors:
-        image, _, _ = render_actor(image, actor)
-    image, silhouette, body = render_actor(image, target)
-    if occluder is not None:
-        image, cover, _ = render_actor(image, occluder)
-    else:
-        cover = torch.zeros_like(silhouette)
+        draw(actor, "distractor")
+    silhouette, body = draw(target, "target")
+    cover = draw(occluder, "occluder")[0] if occluder is not None else torch.zeros_like(silhouette)
 
     light = torch.from_numpy(gain.astype(np.float32)).view(-1, 1, 1, 1) * (
         1 + torch.from_numpy(cast.astype(np.float32)).view(-1, 3, 1, 1))
@@ -603,6 +650,7 @@ def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Gen
         if out_of_view[i] or not visible[i]:
             boxes[i] = boxes[i - 1]
     masks = ((body[:, 0] > 0.5) & (cover[:, 0] <= 0.5)).to(torch.uint8).numpy() * 255
+    target_masks = ((silhouette[:, 0] > 0.5) & (cover[:, 0] <= 0.5)).to(torch.uint8).numpy() * 255
 
     near = np.zeros(n, dtype=bool)
     size = np.sqrt(target.sx * target.sy) * 2
@@ -620,4 +668,10 @@ def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Gen
     attributes, values = measure(boxes, visible, occluded, full_occ, out_of_view, width, height, extras)
     info = {"scene": scene_kind, "planned": [k for k in ATTRIBUTES if plan[k]], "distractors": distractor_info,
             "occluder": None if occluder is None else ("full" if plan["FOC"] else "partial"), "measured": values}
-    return RenderedSequence(frames, masks.astype(np.uint8), boxes, full_occ, out_of_view, attributes, info)
+    depth = None
+    if layers is not None and depth_rng is not None:
+        depth, info["depth"] = render_depth(depth_rng, layers, n, height, width)
+    if camouflage is not None:
+        info["camouflage_params"] = camouflage
+    return RenderedSequence(frames, masks.astype(np.uint8), boxes, full_occ, out_of_view, attributes, info,
+                            target_masks.astype(np.uint8), depth)
