@@ -81,6 +81,16 @@ def test_class_pattern_splits_and_intersections(tmp_path):
         get_split("videos:1&nonsense")
 
 
+def test_name_pattern_splits_and_class_splits_of_classless_datasets(tmp_path):
+    root = make_totb(tmp_path, classes=("Beaker", "GlassBall"), per_class=2, n=2)
+    assert load_totb(root, split="names:Glass*,Beaker_2").names == ["Beaker_2", "GlassBall_1", "GlassBall_2"]
+    classless = load_image_folder(write_sequence(tmp_path / "clip", 2, frame_dir="", flags=False, ext=".png"))
+    with pytest.raises(ValueError, match=r"has none.*'names:Camo\*'"):
+        classless.filter(get_split("classes:Beaker").accepts)
+    with pytest.raises(ValueError, match="names no sequence"):
+        get_split("names:")
+
+
 @pytest.mark.parametrize(
     ("line", "message"),
     [

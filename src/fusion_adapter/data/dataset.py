@@ -138,16 +138,25 @@ class Dataset(Sequence[TrackingSequence]):
 
 @dataclass(frozen=True)
 class Split:
-    """A named subset of a dataset: by class (names or shell patterns), by each video's index within
-    its class, or the sequences every one of ``all_of`` accepts."""
+    """A named subset of a dataset: by class or by sequence name (names or shell patterns), by each video's
+    index within its class, or the sequences every one of ``all_of`` accepts."""
 
     name: str
     classes: frozenset[str] | None = None
     indices: frozenset[int] | None = None
     all_of: tuple[Split, ...] = ()
+    names: frozenset[str] | None = None
 
     def accepts(self, sequence: TrackingSequence) -> bool:
-        if self.classes is not None and not any(fnmatch.fnmatchcase(sequence.class_name, c) for c in self.classes):
+        if self.classes is not None:
+            if sequence.class_name is None:
+                raise FusionAdapterError(
+                    f"split {self.name!r} selects classes, but sequence {sequence.name!r} has none (its dataset is not "
+                    "grouped by class); select by name instead, e.g. 'names:Camo*'"
+                )
+            if not any(fnmatch.fnmatchcase(sequence.class_name, c) for c in self.classes):
+                return False
+        if self.names is not None and not any(fnmatch.fnmatchcase(sequence.name, n) for n in self.names):
             return False
         if self.indices is not None:
             index = video_index(sequence.name)
@@ -172,11 +181,12 @@ def video_index(name: str) -> int | None:
 
 def get_split(name: str) -> Split:
     """Look a split up by name: 'totem-train', 'totem-test', 'videos:1-10' / 'videos:1,3,11-15',
-    'classes:Beaker,Glass*', or several of them joined by '&' (the sequences all of them keep).
+    'classes:Beaker,Glass*', 'names:Camo*', or several of them joined by '&' (the sequences all of them keep).
 
     'videos:...' keeps the sequences whose trailing number (the video's index within its class) is in
     the given ranges, e.g. 'videos:1-10' for a per-video train split of TOTB and 'videos:11-15' for test;
-    'classes:...' keeps the classes matching any of the comma-separated names or shell patterns.
+    'classes:...' keeps the classes matching any of the comma-separated names or shell patterns, 'names:...'
+    the sequences whose names match (for datasets without classes, e.g. DepthTrack).
     """
     if name in SPLITS:
         return SPLITS[name]
@@ -187,13 +197,18 @@ def get_split(name: str) -> Split:
         if not patterns:
             raise FusionAdapterError(f"split {name!r} names no class; write e.g. 'classes:Beaker,Glass*'")
         return Split(name, classes=patterns)
+    if name.startswith("names:"):
+        patterns = frozenset(p.strip() for p in name[len("names:") :].split(",") if p.strip())
+        if not patterns:
+            raise FusionAdapterError(f"split {name!r} names no sequence; write e.g. 'names:Camo*,Beaker_1'")
+        return Split(name, names=patterns)
     match = _INDEX_SPLIT.match(name)
     if match is None:
         suggestion = _close_split(name)
         hint = f" (did you mean {suggestion!r}?)" if suggestion else ""
         raise UnknownNameError(
             f"unknown split {name!r}{hint}; use one of {', '.join(SPLITS)}, 'videos:A-B[,C-D...]', "
-            "'classes:NAME[,PATTERN...]', or several joined by '&'"
+            "'classes:NAME[,PATTERN...]', 'names:NAME[,PATTERN...]', or several joined by '&'"
         )
     indices: set[int] = set()
     for part in match.group(1).split(","):
@@ -209,7 +224,7 @@ def _close_split(name: str) -> str | None:
     """The split name a mistyped one most likely meant ('totem_test' -> 'totem-test', 'video:1-3' -> 'videos:1-3')."""
     head, sep, tail = name.partition(":")
     if sep:
-        prefix = difflib.get_close_matches(head.strip().lower(), ["videos", "classes"], n=1, cutoff=0.6)
+        prefix = difflib.get_close_matches(head.strip().lower(), ["videos", "classes", "names"], n=1, cutoff=0.6)
         if prefix and prefix[0] != head:
             return f"{prefix[0]}:{tail}"
     close = difflib.get_close_matches(name.strip().lower(), list(SPLITS), n=1, cutoff=0.5)
