@@ -84,6 +84,8 @@ def test_class_pattern_splits_and_intersections(tmp_path):
 def test_name_pattern_splits_and_class_splits_of_classless_datasets(tmp_path):
     root = make_totb(tmp_path, classes=("Beaker", "GlassBall"), per_class=2, n=2)
     assert load_totb(root, split="names:Glass*,Beaker_2").names == ["Beaker_2", "GlassBall_1", "GlassBall_2"]
+    assert load_totb(root, split="names:!Glass*").names == ["Beaker_1", "Beaker_2"]
+    assert load_totb(root, split="names:Glass*,!*_2").names == ["GlassBall_1"]
     classless = load_image_folder(write_sequence(tmp_path / "clip", 2, frame_dir="", flags=False, ext=".png"))
     with pytest.raises(ValueError, match=r"has none.*'names:Camo\*'"):
         classless.filter(get_split("classes:Beaker").accepts)

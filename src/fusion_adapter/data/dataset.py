@@ -156,13 +156,22 @@ class Split:
                 )
             if not any(fnmatch.fnmatchcase(sequence.class_name, c) for c in self.classes):
                 return False
-        if self.names is not None and not any(fnmatch.fnmatchcase(sequence.name, n) for n in self.names):
+        if self.names is not None and not _name_matches(sequence.name, self.names):
             return False
         if self.indices is not None:
             index = video_index(sequence.name)
             if index is None or index not in self.indices:
                 return False
         return all(part.accepts(sequence) for part in self.all_of)
+
+
+def _name_matches(name: str, patterns: frozenset[str]) -> bool:
+    """Whether ``name`` matches a pattern and no '!'-pattern (only '!'-patterns: every name they do not match)."""
+    keep = [p for p in patterns if not p.startswith("!")]
+    drop = [p[1:] for p in patterns if p.startswith("!")]
+    if any(fnmatch.fnmatchcase(name, p) for p in drop):
+        return False
+    return not keep or any(fnmatch.fnmatchcase(name, p) for p in keep)
 
 
 SPLITS: dict[str, Split] = {
@@ -186,7 +195,8 @@ def get_split(name: str) -> Split:
     'videos:...' keeps the sequences whose trailing number (the video's index within its class) is in
     the given ranges, e.g. 'videos:1-10' for a per-video train split of TOTB and 'videos:11-15' for test;
     'classes:...' keeps the classes matching any of the comma-separated names or shell patterns, 'names:...'
-    the sequences whose names match (for datasets without classes, e.g. DepthTrack).
+    the sequences whose names match (for datasets without classes, e.g. DepthTrack; '!PATTERN' leaves the
+    names it matches out: 'names:!Camo*').
     """
     if name in SPLITS:
         return SPLITS[name]
