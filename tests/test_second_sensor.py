@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -193,3 +195,36 @@ def test_exported_fused_path_splits_stacked_images_like_the_hooks():
         path = FusedFeaturePath.from_fused(fused, backbone_key="layer3").eval()
         torch.testing.assert_close(path(stacked), hooked)
     fused.detach()
+
+
+def _write_depthtrack(root, name: str = "Cup_1", frames: int = 4):
+    """A DepthTrack-layout sequence: colour JPEGs, 16-bit depth PNGs (a near square on a far plane)."""
+    import cv2
+
+    folder = root / name
+    (folder / "color").mkdir(parents=True)
+    (folder / "depth").mkdir()
+    rng = np.random.default_rng(4)
+    for i in range(frames):
+        cv2.imwrite(str(folder / "color" / f"{i + 1:08d}.jpg"), rng.integers(0, 256, (72, 96, 3), dtype=np.uint8))
+        depth = np.full((72, 96), 4000, np.uint16)
+        depth[20 + i : 44 + i, 30:60] = 1200
+        cv2.imwrite(str(folder / "depth" / f"{i + 1:08d}.png"), depth)
+    (folder / "groundtruth.txt").write_text("".join(f"30,{20 + i},30,24\n" for i in range(frames)))
+    return root
+
+
+def test_the_runner_gives_each_tracker_the_channels_it_reads(tmp_path):
+    dataset = fa.data.load_depthtrack(_write_depthtrack(tmp_path / "rgbd"))
+    frozen = fa.trackers.create_tracker("tomp_tiny", pretrained=True)
+    fa.eval.run_tracker(frozen, list(dataset), tmp_path / "frozen", progress=False)
+    rgb_only = [dataclasses.replace(dataset[0], meta={})]  # a sequence that says it carries no aux channels
+    net = fa.trackers.create("tomp_tiny", pretrained=True)
+    side = RecordingBranch("aux", 1, channels=8)
+    fused = fa.attach(net, fa.FeatureFusionAdapter.for_tracker("tomp_tiny", side), side, tracker="tomp_tiny")
+    fa.eval.run_tracker(fused.online_tracker(), list(dataset), tmp_path / "fused", progress=False)
+    assert side.seen and (tmp_path / "fused" / "Cup_1_confidence.txt").is_file()
+    with pytest.raises(fa.data.DatasetError, match="read 1 aux channel.*carries none"):
+        fa.eval.run_tracker(fused.online_tracker(), rgb_only, tmp_path / "rgb", progress=False)
+    frozen_boxes = np.loadtxt(tmp_path / "frozen" / "Cup_1.txt")
+    assert frozen_boxes.shape == (4, 4)

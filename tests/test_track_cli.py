@@ -13,7 +13,7 @@ def test_track_writes_results_and_resumes(synthetic_tiny, tmp_path, capsys):
     args = ["track", "--tracker", "tomp_tiny", "--dataset-root", str(synthetic_tiny), "--out", str(out),
             "--split", "classes:Beaker,GlassBall,OpaqueBall"]
     assert main(args) == 0
-    written = sorted(p.name for p in out.glob("*.txt") if not p.name.endswith("_time.txt"))
+    written = sorted(p.name for p in out.glob("*.txt") if not p.name.endswith(("_time.txt", "_confidence.txt")))
     assert written == ["Beaker_1.txt", "GlassBall_1.txt", "OpaqueBall_1.txt"]
     first = (out / "Beaker_1.txt").read_text()
     assert len(first.splitlines()) == len(fa.data.load_totb(synthetic_tiny)["Beaker_1"].gt_boxes)

@@ -1,11 +1,23 @@
-"""``fusion-adapter eval``: score existing result folders on a benchmark and write a report."""
+"""``fusion-adapter eval``: score existing result folders on a benchmark and write a report.
+
+``--metric ope`` (default) gives SUC / PRE / NPRE and the attribute table; ``longterm`` VOT's precision /
+recall / F-score (it reads ``<sequence>_confidence.txt`` too); ``lasher`` and ``rgbt234`` the RGB-T
+toolkit's PR / NPR / SR and MPR / MSR.
+"""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..cli import usage_error
+
+if TYPE_CHECKING:
+    from ..data.dataset import Dataset
+    from .results import Evaluation, MetricEvaluation
+
+METRICS: tuple[str, ...] = ("ope", "longterm", "lasher", "rgbt234")
 
 
 def _result_set(text: str) -> tuple[str, Path]:
@@ -55,7 +67,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="result folders of <sequence>.txt files; NAME defaults to the folder name",
     )  # fmt: skip
     parser.add_argument("--out", type=Path, help="write markdown/CSV tables and PNG plots here")
-    parser.add_argument("--convention", default="pytracking", choices=CONVENTIONS, help="metric convention")
+    parser.add_argument(
+        "--metric", default="ope", choices=METRICS,
+        help="ope (SUC/PRE/NPRE, default), longterm (VOT Pr/Re/F from the confidences), lasher, rgbt234",
+    )  # fmt: skip
+    parser.add_argument("--convention", default="pytracking", choices=CONVENTIONS, help="OPE metric convention")
+    parser.add_argument(
+        "--resolution", type=int, default=100, help="longterm: number of confidence thresholds (default 100)"
+    )
+    parser.add_argument(
+        "--first-frame", default="keep", choices=("keep", "vot"),
+        help="longterm: score frame 0 as written (keep) or as the VOT toolkit stores it, a miss (vot)",
+    )  # fmt: skip
     parser.add_argument("--exclude-invalid-frames", action="store_true", help="pytracking: leave invalid frames out")
     parser.add_argument("--skip-missing", action="store_true", help="score only sequences every result set has")
     parser.add_argument(
@@ -71,12 +94,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from .report import attribute_table, sequence_table, summary_table, write_report
-    from .results import evaluate
 
     names = [name for name, _ in args.results]
     if len(set(names)) != len(names):
         usage_error(f"result set names must differ, got {names}; write NAME=DIR to name them")
+    metric = getattr(args, "metric", "ope")
+    if metric != "ope" and args.exclude_invalid_frames:
+        usage_error("--exclude-invalid-frames is for --metric ope; the other metrics have their own absent-frame rules")
     dataset = load_dataset_from_args(args)
+    if metric != "ope":
+        return _run_metric(args, metric, dataset)
+    from .results import evaluate
+
     evaluation = evaluate(
         dataset,
         dict(args.results),
@@ -87,12 +116,7 @@ def run(args: argparse.Namespace) -> int:
         force=args.force,
         pad=args.pad_results,
     )
-    for name, missing in evaluation.missing.items():
-        print(f"{name}: no results for {len(missing)} sequence(s), left out for all: {', '.join(missing)}")
-    for name, notes in evaluation.adjusted.items():
-        print(f"{name}: {len(notes)} sequence(s) do not fit the benchmark and were scored as asked:")
-        for note in notes:
-            print(f"  {note}")
+    _print_adjustments(evaluation)
     print()
     print(summary_table(evaluation).to_text())
     print()
@@ -102,5 +126,45 @@ def run(args: argparse.Namespace) -> int:
         print(sequence_table(evaluation).to_text())
     if args.out:
         paths = write_report(evaluation, args.out)
+        print(f"\nwrote {len(paths)} files to {args.out}: {', '.join(sorted(p.name for p in paths.values()))}")
+    return 0
+
+
+def _print_adjustments(evaluation: Evaluation | MetricEvaluation) -> None:
+    for name, missing in evaluation.missing.items():
+        print(f"{name}: no results for {len(missing)} sequence(s), left out for all: {', '.join(missing)}")
+    for name, notes in evaluation.adjusted.items():
+        print(f"{name}: {len(notes)} sequence(s) do not fit the benchmark and were scored as asked:")
+        for note in notes:
+            print(f"  {note}")
+
+
+def _run_metric(args: argparse.Namespace, metric: str, dataset: Dataset) -> int:
+    """``--metric longterm | lasher | rgbt234``: score, print the tables, write the report."""
+    from .report import metric_sequence_table, metric_summary_table, write_metric_report
+    from .results import evaluate_longterm, evaluate_rgbt
+
+    common = {
+        "skip_missing": args.skip_missing,
+        "dataset_name": dataset.name,
+        "force": args.force,
+        "pad": args.pad_results,
+    }
+    if metric == "longterm":
+        if args.resolution < 4:
+            usage_error(f"--resolution must be at least 4 (+inf, -inf and two more thresholds), got {args.resolution}")
+        evaluation = evaluate_longterm(
+            dataset, dict(args.results), resolution=args.resolution, first_frame=args.first_frame, **common
+        )
+    else:
+        evaluation = evaluate_rgbt(dataset, dict(args.results), convention=metric, **common)
+    _print_adjustments(evaluation)
+    print()
+    print(metric_summary_table(evaluation).to_text())
+    if args.per_sequence:
+        print()
+        print(metric_sequence_table(evaluation).to_text())
+    if args.out:
+        paths = write_metric_report(evaluation, args.out)
         print(f"\nwrote {len(paths)} files to {args.out}: {', '.join(sorted(p.name for p in paths.values()))}")
     return 0

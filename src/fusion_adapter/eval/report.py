@@ -1,5 +1,8 @@
 """Tables (text, markdown, CSV) and plots (success, precision, normalized precision, attributes).
 
+``write_metric_report`` does the same for a :class:`MetricEvaluation` (long-term or RGB-T scores): a
+summary and a per-sequence table, a precision-recall plot (long-term) or precision / success plots (RGB-T).
+
 matplotlib is imported inside the plotting functions (Agg backend), so importing this module is cheap.
 """
 
@@ -14,8 +17,16 @@ from pathlib import Path
 import numpy as np
 
 from ..data.sequence import ATTRIBUTE_NAMES, ATTRIBUTES
-from .metrics import NORM_PRECISION_THRESHOLDS, PRECISION_THRESHOLDS, SUCCESS_THRESHOLDS
-from .results import Evaluation
+from .longterm import LongTermResult
+from .metrics import (
+    NORM_PRECISION_INDEX,
+    NORM_PRECISION_THRESHOLDS,
+    PRECISION_INDEX,
+    PRECISION_THRESHOLDS,
+    SUCCESS_THRESHOLDS,
+)
+from .results import Evaluation, MetricEvaluation
+from .rgbt import RGBTResult
 
 
 @dataclass(frozen=True)
@@ -25,11 +36,12 @@ class Table:
     columns: tuple[str, ...]
     rows: tuple[tuple[str | float | int, ...], ...]
     title: str = ""
+    digits: int = 1  # decimals of floats in text and markdown (CSV keeps full precision)
 
     def _cells(self) -> list[list[str]]:
         def fmt(value: str | float | int) -> str:
             if isinstance(value, float):
-                return "-" if math.isnan(value) else f"{value:.1f}"
+                return "-" if math.isnan(value) else f"{value:.{self.digits}f}"
             return str(value)
 
         return [[fmt(v) for v in row] for row in self.rows]
@@ -194,3 +206,121 @@ def write_report(evaluation: Evaluation, out_dir: str | Path) -> dict[str, Path]
 
 def _legend() -> str:
     return "\n" + ", ".join(f"{a}: {ATTRIBUTE_NAMES[a]}" for a in ATTRIBUTES) + ".\n"
+
+
+_METRIC_TITLES = {
+    "longterm": "VOT long-term precision / recall / F-score",
+    "lasher": "LasHeR PR / NPR / SR",
+    "rgbt234": "RGBT234 MPR / MSR",
+}
+
+
+def _sequence_scores(result: LongTermResult | RGBTResult, index: int) -> tuple[float, ...]:
+    """One sequence's headline numbers: Pr, Re, F at the overall threshold, or PR (NPR) SR."""
+    if isinstance(result, LongTermResult):
+        best = result.best_index
+        precision = float(result.sequence_precision[index, best])
+        recall = float(result.sequence_recall[index, best])
+        fscore = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+        return precision, recall, float("nan") if math.isnan(recall) else fscore
+    values = [float(result.sequence_precision[index, PRECISION_INDEX])]
+    if result.sequence_norm_precision is not None:
+        values.append(float(result.sequence_norm_precision[index, NORM_PRECISION_INDEX]))
+    values.append(float(result.sequence_success[index].mean()))
+    return tuple(values)
+
+
+def _score_names(evaluation: MetricEvaluation) -> tuple[str, ...]:
+    return {"longterm": ("Pr", "Re", "F"), "lasher": ("PR", "NPR", "SR"), "rgbt234": ("MPR", "MSR")}[evaluation.metric]
+
+
+def _headline(result: LongTermResult | RGBTResult) -> tuple[float, ...]:
+    if isinstance(result, LongTermResult):
+        return result.precision, result.recall, result.fscore
+    return tuple(result.as_dict().values())
+
+
+def metric_summary_table(evaluation: MetricEvaluation) -> Table:
+    """The headline scores per result set (fractions, three decimals): Pr / Re / F (and the threshold) or PR ..."""
+    names = _score_names(evaluation)
+    columns = ("Tracker", *names) + (("Threshold",) if evaluation.metric == "longterm" else ()) + ("Sequences",)
+    rows = []
+    for name, result in evaluation.results.items():
+        extra = (result.threshold,) if isinstance(result, LongTermResult) else ()
+        rows.append((name, *_headline(result), *extra, result.num_sequences))
+    title = f"{evaluation.dataset} ({len(evaluation.sequences)} sequences, {_METRIC_TITLES[evaluation.metric]})"
+    return Table(columns, tuple(rows), title, digits=3)
+
+
+def metric_sequence_table(evaluation: MetricEvaluation) -> Table:
+    """Every sequence's scores per result set (long-term: Pr / Re / F at the result set's chosen threshold)."""
+    names = _score_names(evaluation)
+    columns = ("Sequence",) + tuple(f"{tracker} {n}" for tracker in evaluation.results for n in names)
+    rows = tuple(
+        (sequence,) + tuple(v for result in evaluation.results.values() for v in _sequence_scores(result, index))
+        for index, sequence in enumerate(evaluation.sequences)
+    )
+    return Table(columns, rows, f"Per-sequence scores on {evaluation.dataset}", digits=3)
+
+
+def plot_metric_curves(evaluation: MetricEvaluation, out_dir: str | Path) -> dict[str, Path]:
+    """Long-term: the precision-recall plot (the chosen threshold marked); RGB-T: precision, success (and NPR)."""
+    plt = _pyplot()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths: dict[str, Path] = {}
+    if evaluation.metric == "longterm":
+        figure, axes = plt.subplots(figsize=(6, 4.5), dpi=120)
+        ranked = sorted(evaluation.results.items(), key=lambda item: item[1].fscore, reverse=True)  # type: ignore[union-attr]
+        for name, result in ranked:
+            assert isinstance(result, LongTermResult)
+            line = axes.plot(result.recall_curve, result.precision_curve, linewidth=2,
+                             label=f"[{result.fscore:.3f}] {name}")  # fmt: skip
+            axes.plot([result.recall], [result.precision], "o", color=line[0].get_color())
+        axes.set(xlabel="Recall", ylabel="Precision", xlim=(0, 1), ylim=(0, 1))
+        axes.set_title(f"Tracking precision-recall on {evaluation.dataset}")
+        axes.grid(True, alpha=0.3)
+        axes.legend(loc="lower left", title="F-score", fontsize=8)
+        figure.tight_layout()
+        paths["precision_recall"] = out_dir / "precision_recall.png"
+        figure.savefig(paths["precision_recall"])
+        plt.close(figure)
+        return paths
+    rgbt234 = evaluation.metric == "rgbt234"
+    specs = {  # key: thresholds, curve, score, x label, y label, legend title
+        "precision": (PRECISION_THRESHOLDS, "precision_curve", "precision", "Location error threshold (px)",
+                      "Precision", "MPR" if rgbt234 else "PR"),
+        "success": (SUCCESS_THRESHOLDS, "success_curve", "success", "Overlap threshold", "Success rate",
+                    "MSR" if rgbt234 else "SR"),
+    }  # fmt: skip
+    if not rgbt234:
+        specs["norm_precision"] = (NORM_PRECISION_THRESHOLDS, "norm_precision_curve", "norm_precision",
+                                   "Normalized location error threshold", "Normalized precision", "NPR")  # fmt: skip
+    for key, (thresholds, curve, score, xlabel, ylabel, label) in specs.items():
+        figure, axes = plt.subplots(figsize=(6, 4.5), dpi=120)
+        ranked = sorted(evaluation.results.items(), key=lambda item: getattr(item[1], score), reverse=True)
+        for name, result in ranked:
+            axes.plot(thresholds, getattr(result, curve), linewidth=2, label=f"[{getattr(result, score):.3f}] {name}")
+        axes.set(xlabel=xlabel, ylabel=ylabel, xlim=(thresholds[0], thresholds[-1]), ylim=(0, 1))
+        axes.set_title(f"{ylabel} plot on {evaluation.dataset} ({label})")
+        axes.grid(True, alpha=0.3)
+        axes.legend(loc="lower left" if key == "success" else "lower right", title=label, fontsize=8)
+        figure.tight_layout()
+        paths[key] = out_dir / f"{key}.png"
+        figure.savefig(paths[key])
+        plt.close(figure)
+    return paths
+
+
+def write_metric_report(evaluation: MetricEvaluation, out_dir: str | Path) -> dict[str, Path]:
+    """Write ``summary`` and ``sequences`` tables (markdown + CSV) and the metric's plots into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths: dict[str, Path] = {}
+    for key, table in (("summary", metric_summary_table(evaluation)), ("sequences", metric_sequence_table(evaluation))):
+        paths[f"{key}.md"] = out_dir / f"{key}.md"
+        paths[f"{key}.md"].write_text(table.to_markdown())
+        paths[f"{key}.csv"] = out_dir / f"{key}.csv"
+        paths[f"{key}.csv"].write_text(table.to_csv())
+    paths.update({f"{k}.png": v for k, v in plot_metric_curves(evaluation, out_dir).items()})
+    return paths

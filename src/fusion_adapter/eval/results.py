@@ -5,22 +5,30 @@ Results are checked against the benchmark before they are scored: a sequence who
 results file changed after the run, is refused (``force=True`` scores it anyway); results without a
 record (pytracking, got10k) must have one row per ground-truth frame unless ``pad=True`` asks for the
 convention's padding rule.
+
+``evaluate_longterm`` (VOT's long-term precision / recall / F-score, which also reads each sequence's
+``<name>_confidence.txt``) and ``evaluate_rgbt`` (LasHeR's or RGBT234's scores) check result folders the same
+way and return a :class:`MetricEvaluation`.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
+from ..data.dataset import DatasetError
 from ..data.sequence import ATTRIBUTES, TrackingSequence
 from ..errors import FusionAdapterError, MissingFileError, UnknownNameError
+from .longterm import LongTermResult, longterm
 from .metrics import OPEResult, aggregate_ope, ope
-from .runner import read_record, read_results, record_path, results_path
+from .rgbt import RGBTResult, rgbt
+from .runner import confidence_path, read_record, read_results, record_path, results_path
 
 
 class ResultsMismatchError(FusionAdapterError):
@@ -213,3 +221,208 @@ def _checked_results(
         more = f" ({len(refused) - 1} more sequence(s) of this result set do not fit either)" * (len(refused) > 1)
         raise ResultsMismatchError(f"result set {name!r}: {message}{more}; {fix}")
     return boxes, notes
+
+
+def read_confidences(path: str | Path) -> np.ndarray:
+    """Read a confidence file (one score per line, ``nan`` for a frame without one) into a float array."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingFileError(
+            f"{path} does not exist: long-term scores need the tracker's confidence per frame; rerun the tracker "
+            "with fusion-adapter track / fa.eval.run_tracker (they write <sequence>_confidence.txt) or write one "
+            "score per frame there"
+        )
+    try:
+        lines = path.read_text(encoding="utf-8-sig").splitlines()
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"not a confidence file: not text ({exc.reason} at byte {exc.start})", path) from None
+    except OSError as exc:
+        raise DatasetError(f"cannot read the confidence file ({exc.strerror or exc})", path) from None
+    while lines and not lines[-1].strip():
+        lines.pop()
+    scores = []
+    for number, line in enumerate(lines, start=1):
+        text = line.strip()
+        if not text:
+            raise DatasetError("empty line; write one score per frame (nan for a frame without one)", path, number)
+        try:
+            scores.append(float(text))
+        except ValueError:
+            raise DatasetError(f"not a number: {text!r}; write one score per line", path, number) from None
+    return np.array(scores, dtype=np.float64)
+
+
+@dataclass
+class MetricEvaluation:
+    """Several result sets scored with the long-term or an RGB-T metric on the same sequences."""
+
+    metric: str  # "longterm", "lasher" or "rgbt234"
+    dataset: str
+    sequences: list[str]
+    results: dict[str, LongTermResult | RGBTResult]
+    folders: dict[str, Path]
+    missing: dict[str, list[str]] = field(default_factory=dict)
+    adjusted: dict[str, list[str]] = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> LongTermResult | RGBTResult:
+        if name not in self.results:
+            raise UnknownNameError(f"no result set {name!r}; have {', '.join(self.results)}")
+        return self.results[name]
+
+
+def _gather(
+    dataset: Sequence[TrackingSequence],
+    results: Mapping[str, str | Path],
+    *,
+    skip_missing: bool,
+    force: bool,
+    pad: bool,
+) -> tuple[list[TrackingSequence], dict[str, Path], dict[str, dict[str, np.ndarray]], dict, dict]:
+    """The checks of :func:`evaluate`: results for every sequence (or skip_missing), fitting the benchmark."""
+    if not results:
+        raise FusionAdapterError("evaluation needs at least one result set: {'name': results_dir}")
+    sequences = list(dataset)
+    if not sequences:
+        raise FusionAdapterError("the dataset has no sequences to evaluate")
+    partial = [s.name for s in sequences if not s.has_full_groundtruth]
+    if partial:
+        raise FusionAdapterError(
+            f"{len(partial)} sequence(s) lack per-frame ground truth (e.g. {partial[0]}); these metrics need a box "
+            "(or an absent mark) for every frame"
+        )
+    folders = {name: Path(folder) for name, folder in results.items()}
+    missing = {
+        name: [s.name for s in sequences if not results_path(folder, s.name).is_file()]
+        for name, folder in folders.items()
+    }
+    missing = {name: names for name, names in missing.items() if names}
+    if missing and not skip_missing:
+        name, names = next(iter(missing.items()))
+        raise MissingFileError(
+            f"result set {name!r} has no results for {len(names)} sequence(s), e.g. "
+            f"{results_path(folders[name], names[0])}; run the tracker on them or pass skip_missing=True"
+        )
+    left_out = {n for names in missing.values() for n in names}
+    scored = [s for s in sequences if s.name not in left_out]
+    if not scored:
+        raise FusionAdapterError("no sequence has results in every result set; nothing to compare")
+    predictions: dict[str, dict[str, np.ndarray]] = {}
+    adjusted: dict[str, list[str]] = {}
+    for name, folder in folders.items():
+        predictions[name], notes = _checked_results(name, folder, scored, force=force, pad=pad)
+        if notes:
+            adjusted[name] = notes
+    return scored, folders, predictions, missing, adjusted
+
+
+def _fit_length(boxes: np.ndarray, count: int, fill: float) -> np.ndarray:
+    """Cut to ``count`` rows or pad with ``fill`` (what pad / force let through)."""
+    if len(boxes) >= count:
+        return boxes[:count]
+    shape = (count - len(boxes),) + boxes.shape[1:]
+    return np.concatenate([boxes, np.full(shape, fill)])
+
+
+def _image_size(sequence: TrackingSequence) -> tuple[int, int]:
+    height, width = sequence.frame(0).shape[:2]
+    return int(width), int(height)
+
+
+def evaluate_longterm(
+    dataset: Sequence[TrackingSequence],
+    results: Mapping[str, str | Path],
+    *,
+    resolution: int = 100,
+    first_frame: Literal["keep", "vot"] = "keep",
+    bounded: bool = True,
+    skip_missing: bool = False,
+    force: bool = False,
+    pad: bool = False,
+    dataset_name: str | None = None,
+) -> MetricEvaluation:
+    """VOT long-term precision, recall and F-score of each result folder (boxes plus ``<name>_confidence.txt``).
+
+    A frame whose ground truth is flagged absent or has no area counts as target absent (the NaN row of
+    :func:`fa.eval.longterm`); ``bounded`` bounds the IoU by the image, whose size is read from the first
+    frame of each sequence. Results are checked as :func:`evaluate` checks them; ``pad``/``force`` pad a
+    short result with empty boxes that are never reported.
+    """
+    scored, folders, predictions, missing, adjusted = _gather(
+        dataset, results, skip_missing=skip_missing, force=force, pad=pad
+    )
+    gts = []
+    for sequence in scored:
+        gt = sequence.gt_boxes.copy()
+        gt[~sequence.visible | sequence.invalid] = np.nan
+        gts.append(gt)
+    sizes = [_image_size(s) for s in scored] if bounded else None
+    scores: dict[str, LongTermResult | RGBTResult] = {}
+    for name, folder in folders.items():
+        preds, confidences = [], []
+        for sequence in scored:
+            pred = predictions[name][sequence.name]
+            path = confidence_path(folder, sequence.name)
+            confidence = read_confidences(path)
+            if len(confidence) != len(pred):
+                raise FusionAdapterError(
+                    f"{path} has {len(confidence)} scores but {results_path(folder, sequence.name).name} has "
+                    f"{len(pred)} boxes; they must pair up frame by frame (rerun the sequence)"
+                )
+            preds.append(_fit_length(pred, len(sequence.gt_boxes), math.nan))
+            confidences.append(_fit_length(confidence, len(sequence.gt_boxes), math.nan))
+        scores[name] = longterm(preds, confidences, gts, sizes, resolution, first_frame=first_frame)
+    return MetricEvaluation(
+        metric="longterm",
+        dataset=dataset_name or getattr(dataset, "name", "dataset"),
+        sequences=[s.name for s in scored],
+        results=scores,
+        folders=folders,
+        missing=missing,
+        adjusted=adjusted,
+    )
+
+
+def evaluate_rgbt(
+    dataset: Sequence[TrackingSequence],
+    results: Mapping[str, str | Path],
+    *,
+    convention: Literal["lasher", "rgbt234"] = "lasher",
+    skip_missing: bool = False,
+    force: bool = False,
+    pad: bool = False,
+    dataset_name: str | None = None,
+) -> MetricEvaluation:
+    """LasHeR's PR / NPR / SR or RGBT234's MPR / MSR of each result folder (see :func:`fa.eval.rgbt`).
+
+    The ground truth is ``sequence.gt_boxes``; RGBT234 adds ``sequence.meta["gt_aux"]`` (the infrared
+    boxes its reader keeps). Results are checked as :func:`evaluate` checks them; ``pad``/``force`` pad a
+    short result with zero boxes (failures).
+    """
+    scored, folders, predictions, missing, adjusted = _gather(
+        dataset, results, skip_missing=skip_missing, force=force, pad=pad
+    )
+    gts_aux = None
+    if convention == "rgbt234":
+        lacking = [s.name for s in scored if s.meta.get("gt_aux") is None]
+        if lacking:
+            raise FusionAdapterError(
+                f"{len(lacking)} sequence(s) have no infrared ground truth (meta['gt_aux']), e.g. {lacking[0]}; the "
+                "rgbt234 metric needs both: load the benchmark with the RGBT234 reader (--dataset rgbt234)"
+            )
+        gts_aux = [s.meta["gt_aux"] for s in scored]
+    scores: dict[str, LongTermResult | RGBTResult] = {}
+    for name in folders:
+        preds = [_fit_length(predictions[name][s.name], len(s.gt_boxes), 0.0) for s in scored]
+        try:
+            scores[name] = rgbt(preds, [s.gt_boxes for s in scored], gts_aux, convention=convention)
+        except FusionAdapterError as exc:
+            raise FusionAdapterError(f"result set {name!r}: {exc}") from None
+    return MetricEvaluation(
+        metric=convention,
+        dataset=dataset_name or getattr(dataset, "name", "dataset"),
+        sequences=[s.name for s in scored],
+        results=scores,
+        folders=folders,
+        missing=missing,
+        adjusted=adjusted,
+    )

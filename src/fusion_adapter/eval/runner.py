@@ -2,7 +2,9 @@
 
 Each finished sequence leaves ``<results_dir>/<name>.txt`` (one ``x<TAB>y<TAB>w<TAB>h`` row per frame,
 integer pixels as pytracking writes them; the first row is the initial box), ``<name>_time.txt``
-(seconds per frame, the first being ``initialize``) and ``<name>_record.json`` (what the results were
+(seconds per frame, the first being ``initialize``), ``<name>_confidence.txt`` (the tracker's score per
+frame, the second value ``track()`` returns; 1 for the first frame and for a bare box, as the VOT server
+replies) and ``<name>_record.json`` (what the results were
 made on: dataset root and split, the sequence's frame count and first box, tracker, adapter checksum,
 precision (``precision``: what the adapter and side branches computed in; ``tracker_precision``: the frozen
 tracker's, float32 unless it ran under autocast), and the results file's SHA-256), which ``evaluate`` checks
@@ -24,7 +26,7 @@ import queue as queue_module
 import re
 import time
 import traceback
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -34,6 +36,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..data.dataset import ON_ERROR, DatasetError, SkippedSequence
+from ..data.multimodal import aux_channels
 from ..data.sequence import FrameReadError, TrackingSequence
 from ..errors import FusionAdapterError
 from ..fileio import atomic_write_text
@@ -89,6 +92,11 @@ def times_path(results_dir: str | Path, name: str) -> Path:
     return Path(results_dir) / f"{name}_time.txt"
 
 
+def confidence_path(results_dir: str | Path, name: str) -> Path:
+    """Where the per-frame confidences (tracker scores) of sequence ``name`` go."""
+    return Path(results_dir) / f"{name}_confidence.txt"
+
+
 def record_path(results_dir: str | Path, name: str) -> Path:
     """Where the record of what sequence ``name``'s results were made on goes."""
     return Path(results_dir) / f"{name}_record.json"
@@ -105,16 +113,28 @@ def write_results(
     boxes: np.ndarray,
     times: Iterable[float],
     record: Mapping[str, Any] | None = None,
+    confidences: Iterable[float] | None = None,
 ) -> Path:
     """Write one sequence's boxes (tab separated, truncated to int as pytracking does) and times, atomically.
 
     With ``record`` (see :func:`sequence_record`) ``<name>_record.json`` is written too, with the results
     file's SHA-256, before the results file; without one a stale record of an earlier run is removed.
+    ``confidences`` (one score per frame) go to ``<name>_confidence.txt``, also before the results file;
+    without them a stale confidence file is removed.
     """
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
     text = _format_rows(boxes)
     atomic_write_text(times_path(results_dir, name), "".join(f"{t:f}\n" for t in times))
+    if confidences is None:
+        confidence_path(results_dir, name).unlink(missing_ok=True)
+    else:
+        scores = np.asarray(list(confidences), dtype=np.float64).reshape(-1)
+        if len(scores) != len(boxes):
+            raise FusionAdapterError(
+                f"sequence {name}: {len(scores)} confidences for {len(boxes)} boxes; give one score per frame"
+            )
+        atomic_write_text(confidence_path(results_dir, name), "".join(f"{float(v)!r}\n" for v in scores))
     if record is None:
         record_path(results_dir, name).unlink(missing_ok=True)
     else:
@@ -282,13 +302,51 @@ def _as_box(output: Any, sequence: str, frame: int) -> Box:
     return (x, y, w, h)
 
 
+def _score(output: Any, sequence: str, frame: int) -> float:
+    """The score of ``(box, score)``; 1 for a bare box or a None score (the tracker claims the target)."""
+    if not (isinstance(output, (tuple, list)) and len(output) == 2) or output[1] is None:
+        return 1.0
+    score = output[1]
+    try:
+        if hasattr(score, "item"):  # numpy scalars and one-element tensors, on any device
+            score = score.item()
+        return float(score)
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError(
+            f"tracker.track() returned the score {output[1]!r} on frame {frame} of {sequence}; it must be a number"
+        ) from None
+
+
 def track_sequence(
     tracker: Tracker, sequence: TrackingSequence, on_frames: Callable[[int], None] | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Run one sequence: initialise on frame 0 with its ground truth, track the rest; boxes and seconds."""
-    boxes, times = [sequence.init_box], []
+    boxes, times, _ = _track_scored(tracker, sequence, on_frames)
+    return boxes, times
+
+
+def tracker_frames(tracker: Tracker, sequence: TrackingSequence) -> Iterator[np.ndarray]:
+    """The sequence's frames as ``tracker`` takes them: the stacked frames of a second-sensor sequence whole for
+    a tracker that reads their aux channels (its ``aux_channels``), their RGB part for any other tracker."""
+    wanted, carried = int(getattr(tracker, "aux_channels", 0)), aux_channels(sequence)
+    if wanted and carried != wanted:
+        raise DatasetError(
+            f"the tracker's side branches read {wanted} aux channel(s) but sequence {sequence.name} carries "
+            f"{carried or 'none'}; load it with the second-sensor reader of its benchmark (e.g. kind 'depthtrack', "
+            "with the depth form the branches were trained on)"
+        )
+    if carried and not wanted:
+        return (frame[:, :, :3] for frame in sequence)
+    return iter(sequence)
+
+
+def _track_scored(
+    tracker: Tracker, sequence: TrackingSequence, on_frames: Callable[[int], None] | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`track_sequence` that also keeps each frame's score (1 for the initial frame)."""
+    boxes, times, scores = [sequence.init_box], [], [1.0]
     pending = 0
-    for index, image in enumerate(sequence):
+    for index, image in enumerate(tracker_frames(tracker, sequence)):
         start = time.perf_counter()
         if index == 0:
             tracker.initialize(image, sequence.init_box)
@@ -297,13 +355,14 @@ def track_sequence(
         times.append(time.perf_counter() - start)
         if index:
             boxes.append(_as_box(output, sequence.name, index))
+            scores.append(_score(output, sequence.name, index))
         pending += 1
         if on_frames is not None and pending >= _PROGRESS_EVERY:
             on_frames(pending)
             pending = 0
     if on_frames is not None and pending:
         on_frames(pending)
-    return np.array(boxes, dtype=np.float64), np.array(times, dtype=np.float64)
+    return np.array(boxes, dtype=np.float64), np.array(times, dtype=np.float64), np.array(scores, dtype=np.float64)
 
 
 def _make_tracker(tracker: TrackerOrFactory) -> Tracker:
@@ -332,13 +391,13 @@ def _run_shard(
     for sequence in sequences:
         instance = _make_tracker(tracker)
         try:
-            boxes, times = track_sequence(instance, sequence, lambda n: report(("frames", n)))
+            boxes, times, scores = _track_scored(instance, sequence, lambda n: report(("frames", n)))
         except (DatasetError, FrameReadError) as exc:
             if on_error == "raise":
                 raise
             report(("skipped", sequence.name, str(exc)))
             continue
-        write_results(results_dir, sequence.name, boxes, times, records[sequence.name])
+        write_results(results_dir, sequence.name, boxes, times, records[sequence.name], confidences=scores)
         report(("done", sequence.name, len(boxes), float(times.sum())))
 
 
