@@ -2,9 +2,12 @@
 
     python benchmarks/results.py --out runs/results --seeds 0 1 2 --jobs 2
     python benchmarks/results.py --out runs/results-dimp --recipes dimp_tiny-synthetic --seeds 0 1 2
+    python benchmarks/results.py --out runs/results-rgbd \
+        --recipes tomp_tiny-depth-camouflage tomp_tiny-camouflage-rgb --seeds 0 1 2
 
-Every run is the demo's own stages (``fusion_adapter.demo``) on one rendered ``totb-mini`` benchmark
-(and the ``tomp-pretrain-mini`` sequences the recipes train on besides):
+Every run is the demo's own stages (``fusion_adapter.demo``) on the rendered benchmark the recipes train
+on (``totb-mini``, or ``rgbd-camo-mini`` for the RGB-D recipes; and the ``tomp-pretrain-mini`` sequences
+the recipes train on besides):
 the frozen baseline is tracked once, then each recipe x seed trains an adapter and tracks the same
 test sequences fused. Runs resume: finished adapters and result files are reused, so a stopped sweep
 continues where it stopped. ``--jobs`` runs that many trainings side by side (one torch thread each).
@@ -29,7 +32,6 @@ DEFAULT_RECIPES = [
     "tomp_tiny-synthetic-ffn",
     "tomp_tiny-synthetic-side-only",
 ]
-SPLITS = ("transparent", "opaque")
 METRICS = ("suc", "pre", "npre")
 
 
@@ -41,25 +43,29 @@ def train_and_track(recipe: str, seed: int, out: Path) -> None:
 
     torch.set_num_threads(1)
     benchmark, recipe_path = out / "synthetic", ADAPTERS / f"{recipe}.toml"
-    splits = demo.demo_splits(benchmark)
+    splits = demo.demo_splits(benchmark, demo=demo.demo_benchmark(recipe_path))
     roots = demo.data_roots(recipe_path, benchmark, out / "tracker-pretraining")
     adapter = demo.train_adapter(recipe_path, roots, seed, out / "runs" / f"{recipe}-seed{seed}")
     demo.track_fused(recipe_path, adapter, splits, out / "results" / f"{recipe}-seed{seed}", workers=1)
 
 
-def summarize(numbers: dict[str, dict], recipes: list[str], seeds: list[int], tracker: str) -> str:
+def summarize(numbers: dict[str, dict], recipes: list[str], seeds: list[int], tracker: str, benchmark) -> str:
     """A markdown table: per recipe, mean +- sd over seeds of each score and its change against the frozen
-    ``tracker``."""
+    ``tracker``, on the splits of the demo ``benchmark`` (with the F-score where it is long-term)."""
+    splits = [name for name, _ in benchmark.splits]
+    metrics = METRICS + (("f",) if benchmark.longterm else ())
+    changes = ("suc", "f") if benchmark.longterm else ("suc",)
+    label = {"suc": "SUC", "pre": "PRE", "npre": "NPRE", "f": "F"}
     baseline = numbers["baseline"]
-    header = ["recipe", *(f"{split} {metric}" for split in SPLITS for metric in ("SUC", "PRE", "NPRE")),
-              "transparent dSUC", "opaque dSUC"]
+    header = ["recipe", *(f"{split} {label[m]}" for split in splits for m in metrics),
+              *(f"{split} d{label[m]}" for split in splits for m in changes)]
     lines = ["| " + " | ".join(header) + " |", "|---" + "|---:" * (len(header) - 1) + "|"]
     lines.append(f"| frozen {tracker} | " + " | ".join(
-        f"{baseline[split][metric]:.1f}" for split in SPLITS for metric in METRICS) + " | | |")
+        f"{baseline[split][m]:.1f}" for split in splits for m in metrics) + " |" + " |" * len(splits) * len(changes))
     for recipe in recipes:
         runs = [numbers[f"{recipe}-seed{seed}"] for seed in seeds]
-        cells = [_mean_sd([run[split][metric] for run in runs]) for split in SPLITS for metric in METRICS]
-        cells += [_mean_sd([run[s]["suc"] - baseline[s]["suc"] for run in runs], signed=True) for s in SPLITS]
+        cells = [_mean_sd([run[split][m] for run in runs]) for split in splits for m in metrics]
+        cells += [_mean_sd([run[s][m] - baseline[s][m] for run in runs], signed=True) for s in splits for m in changes]
         lines.append(f"| {recipe} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -91,8 +97,12 @@ def main() -> None:
     trackers = {load_recipe(ADAPTERS / f"{r}.toml").tracker.name for r in args.recipes}
     if len(trackers) != 1:
         parser.error(f"the recipes of a sweep share one frozen baseline and so one tracker; got {sorted(trackers)}")
+    benchmarks = {demo.demo_benchmark(ADAPTERS / f"{r}.toml") for r in args.recipes}
+    if len(benchmarks) != 1:
+        parser.error(f"the recipes of a sweep share one benchmark; got {sorted(b.preset for b in benchmarks)}")
+    benchmark = benchmarks.pop()
     torch.set_num_threads(1)
-    splits = demo.demo_splits(args.out / "synthetic")
+    splits = demo.demo_splits(args.out / "synthetic", demo=benchmark)
     for recipe in args.recipes:   # render once, before the trainings start side by side
         demo.data_roots(ADAPTERS / f"{recipe}.toml", args.out / "synthetic", args.out / "tracker-pretraining")
     baseline = args.out / "results" / "baseline"
@@ -103,9 +113,9 @@ def main() -> None:
             future.result()
     results = {"baseline": args.out / "results" / "baseline"}
     results.update({f"{r}-seed{s}": args.out / "results" / f"{r}-seed{s}" for r, s in runs})
-    numbers = demo.score(splits, results)
+    numbers = demo.score(splits, results, benchmark.longterm)
     atomic_write_text(args.out / "summary.json", json.dumps(numbers, indent=2) + "\n")
-    table = summarize(numbers, args.recipes, args.seeds, trackers.pop())
+    table = summarize(numbers, args.recipes, args.seeds, trackers.pop(), benchmark)
     atomic_write_text(args.out / "summary.md", table)
     print(table)
 

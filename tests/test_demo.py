@@ -28,7 +28,7 @@ def test_demo_runs_end_to_end_and_reuses_its_work(tmp_path, capsys):
     assert (out / "tracker-pretraining" / "manifest.json").is_file()   # the recipe's second data source
     assert any((report / "transparent").glob("*.png")) and any((report / "transparent").glob("*.md"))
     printed = capsys.readouterr().out
-    assert "transparent SUC" in printed
+    assert "transparent SUC" in printed and "opaque SUC" in printed
     assert main(args) == 0
     assert "reusing the adapter" in capsys.readouterr().out
 

@@ -1,14 +1,16 @@
 """``fusion-adapter demo`` (``make demo``): the whole method, end to end, on a CPU in minutes.
 
-1. render the synthetic TOTB-format benchmark (``totb-mini``) and the first sequences of tomp_tiny's own
-   training set (``tomp-pretrain-mini``, the stand-in for LaSOT); both are reused when already there,
-2. track its transparent test classes and its opaque test sequences with the recipe's frozen tracker
-   (the bundled ``tomp_tiny`` for the default recipe),
+1. render the synthetic benchmark the recipe trains on (:data:`DEMO_BENCHMARKS`: ``totb-mini`` in TOTB's
+   layout, or ``rgbd-camo-mini``, RGB-D with camouflaged targets in DepthTrack's) and, if the recipe uses
+   them, the first sequences of tomp_tiny's own training set (``tomp-pretrain-mini``, the stand-in for
+   LaSOT); both are reused when already there,
+2. track its two test splits (transparent / opaque, or camouflaged / ordinary) with the recipe's frozen
+   tracker (the bundled ``tomp_tiny`` for the default recipe),
 3. train an adapter with the two-step recipe (default ``adapters/tomp_tiny-synthetic.toml``) on the
-   training classes (only adapter weights move; the bundled ``trans2seg_tiny`` is the side branch),
+   training sequences (only adapter weights move; the recipe's side branch stays frozen),
 4. track the same sequences with the fused tracker,
-5. print SUC / PRE / NPRE side by side and the per-attribute table, write the report, plots, a
-   qualitative strip and ``results.json``.
+5. print SUC / PRE / NPRE side by side (and the long-term F-score where targets leave the view), the
+   per-attribute table of TOTB, write the report, plots, a qualitative strip and ``results.json``.
 
 Every stage resumes: a second run reuses the rendered frames, finished result files and the adapter.
 The stages are functions so that ``benchmarks/results.py`` can repeat them over seeds and ablations.
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 from . import precision as precisions
@@ -33,6 +36,49 @@ PRETRAINING_PRESET = "tomp-pretrain-mini"
 Numbers = dict[str, dict[str, float]]
 
 
+@dataclass(frozen=True)
+class DemoBenchmark:
+    """What the demo renders and scores for recipes whose ``synthetic`` data is of ``kind``: the preset, the
+    test splits (name, split expression; the first is where the side branch should help, the second where
+    the tracker must stay as good as it was) and whether targets leave the view (then the long-term F-score,
+    from the trackers' confidences, is scored too)."""
+
+    kind: str
+    preset: str
+    splits: tuple[tuple[str, str], ...]
+    longterm: bool = False
+
+    @property
+    def gain_split(self) -> str:
+        return self.splits[0][0]
+
+    @property
+    def keep_split(self) -> str:
+        return self.splits[1][0]
+
+
+TOTB_DEMO = DemoBenchmark("totb", "totb-mini", (("transparent", "totem-test"), ("opaque", OPAQUE_TEST_SPLIT)))
+# rgbd-camo-mini: sequences 1 of each class (ordinary and camouflaged) train, sequences 2 are tested.
+RGBD_DEMO = DemoBenchmark(
+    "depthtrack", "rgbd-camo-mini", (("camouflaged", "names:Camo*&videos:2"), ("ordinary", "names:!Camo*&videos:2")),
+    longterm=True,
+)
+DEMO_BENCHMARKS = {demo.kind: demo for demo in (TOTB_DEMO, RGBD_DEMO)}
+
+
+def demo_benchmark(recipe_path: Path) -> DemoBenchmark:
+    """The benchmark of the recipe's ``synthetic`` data source (the folder the demo renders)."""
+    from fusion_adapter.train import load_recipe
+
+    kinds = {d.kind for d in load_recipe(recipe_path).data.datasets if d.data_key == "synthetic"}
+    if len(kinds) != 1 or next(iter(kinds)) not in DEMO_BENCHMARKS:
+        raise FusionAdapterError(
+            f"recipe {recipe_path} must train on the 'synthetic' source of one of the kinds the demo renders "
+            f"({', '.join(DEMO_BENCHMARKS)}); it has {sorted(kinds) or 'none'}"
+        )
+    return DEMO_BENCHMARKS[kinds.pop()]
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("demo-output"), help="output folder (default: demo-output)")
     parser.add_argument("--benchmark", type=Path, help="synthetic benchmark folder (default: OUT/synthetic)")
@@ -43,7 +89,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--pretraining-preset", default=PRETRAINING_PRESET,
         help=f"preset of the tracker-pretraining sequences (default: {PRETRAINING_PRESET})",
     )
-    parser.add_argument("--preset", default="totb-mini", help="synthetic preset to render (default: totb-mini)")
+    parser.add_argument(
+        "--preset", help="synthetic preset to render (default: the recipe's: totb-mini, or rgbd-camo-mini for RGB-D)"
+    )
     parser.add_argument("--render-seed", type=int, default=0, help="seed of the rendered benchmark (default: 0)")
     parser.add_argument("--seed", type=int, default=0, help="training seed of the adapter (default: 0)")
     parser.add_argument(
@@ -53,17 +101,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     precisions.add_arguments(parser, "the adapter (training and tracking; overrides the recipe's) and side branch")
 
 
-def demo_splits(benchmark: Path, preset: str = "totb-mini", render_seed: int = 0) -> dict[str, list]:
-    """Render the benchmark (or reuse it) and return its transparent and opaque test sequences."""
+def demo_splits(
+    benchmark: Path, preset: str | None = None, render_seed: int = 0, demo: DemoBenchmark = TOTB_DEMO
+) -> dict[str, list]:
+    """Render the benchmark (or reuse it; ``preset`` None is the demo benchmark's) and return its test splits."""
     import fusion_adapter as fa
     from fusion_adapter.data.synthetic import render_benchmark
 
-    render_benchmark(benchmark, preset=preset, seed=render_seed)
-    dataset = fa.data.load_totb(benchmark)
-    return {
-        "transparent": [s for s in dataset if s.class_name in fa.data.TOTEM_TEST_CLASSES],
-        "opaque": list(fa.data.apply_split(dataset, OPAQUE_TEST_SPLIT)),
-    }
+    render_benchmark(benchmark, preset=preset or demo.preset, seed=render_seed)
+    dataset = fa.data.load_dataset(demo.kind, benchmark)
+    return {name: list(fa.data.apply_split(dataset, split)) for name, split in demo.splits}
 
 
 def track_baseline(
@@ -147,8 +194,9 @@ def track_fused(
     fa.eval.run_tracker(fused.online_tracker(), sequences, results, workers=workers)
 
 
-def score(splits: dict[str, list], results: dict[str, Path]) -> dict[str, Numbers]:
-    """SUC / PRE / NPRE in percent per tracker and split: ``{tracker: {split: {"suc", "pre", "npre"}}}``."""
+def score(splits: dict[str, list], results: dict[str, Path], longterm: bool = False) -> dict[str, Numbers]:
+    """SUC / PRE / NPRE in percent per tracker and split: ``{tracker: {split: {"suc", "pre", "npre"}}}``; with
+    ``longterm`` also the long-term F-score ``"f"`` (and its precision and recall), in percent too."""
     import fusion_adapter as fa
 
     numbers: dict[str, Numbers] = {name: {} for name in results}
@@ -160,7 +208,26 @@ def score(splits: dict[str, list], results: dict[str, Path]) -> dict[str, Number
                 "pre": round(overall.precision, 2),
                 "npre": round(overall.norm_precision, 2),
             }
+        if longterm:
+            for name, folder in results.items():
+                numbers[name][split].update(_longterm_numbers(sequences, folder))
     return numbers
+
+
+def _longterm_numbers(sequences: list, folder: Path) -> dict[str, float]:
+    """The long-term F-score, precision and recall (percent) of the results in ``folder`` on ``sequences``."""
+    import fusion_adapter as fa
+    from fusion_adapter.eval.results import read_confidences
+    from fusion_adapter.eval.runner import confidence_path, read_results, results_path
+
+    result = fa.eval.longterm(
+        [read_results(results_path(folder, s.name)) for s in sequences],
+        [read_confidences(confidence_path(folder, s.name)) for s in sequences],
+        [s.gt_boxes for s in sequences],
+        image_sizes=[s.frame(0).shape[1::-1] for s in sequences],
+    )
+    return {"f": round(100 * result.fscore, 2), "lt_pr": round(100 * result.precision, 2),
+            "lt_re": round(100 * result.recall, 2)}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -175,18 +242,23 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.recipe.is_file():
         usage_error(f"recipe {args.recipe} not found; pass --recipe adapters/tomp_tiny-synthetic.toml from a checkout")
+    try:
+        demo = demo_benchmark(args.recipe)
+    except FusionAdapterError as exc:
+        usage_error(str(exc))
+    preset = args.preset or demo.preset
     out: Path = args.out
     benchmark = args.benchmark or out / "synthetic"
     pretraining = args.pretraining_data or out / "tracker-pretraining"
     torch.set_num_threads(1 if args.workers > 1 else torch.get_num_threads())
 
-    print(f"[1/5] synthetic benchmark ({args.preset}, seed {args.render_seed}) in {benchmark}; "
+    print(f"[1/5] synthetic benchmark ({preset}, seed {args.render_seed}) in {benchmark}; "
           f"tracker-pretraining sequences ({args.pretraining_preset}) in {pretraining} if the recipe uses them")
     try:
         roots = data_roots(args.recipe, benchmark, pretraining, args.pretraining_preset)
     except FusionAdapterError as exc:
         usage_error(str(exc))
-    splits = demo_splits(benchmark, args.preset, args.render_seed)
+    splits = demo_splits(benchmark, preset, args.render_seed, demo)
     precision = precisions.resolve(args.precision)
     whole = args.autocast_tracker and precision.reduced
     suffix = "" if not precision.reduced else f"-{precision.name}" + ("-whole" if whole else "")
@@ -209,24 +281,30 @@ def run(args: argparse.Namespace) -> int:
         evaluation = fa.eval.evaluate(sequences, results, dataset_name=f"synthetic {split}")
         print()
         print(fa.eval.summary_table(evaluation).to_text())
-        if split == "transparent":
+        if demo is TOTB_DEMO and split == demo.gain_split:
             print()
             print(fa.eval.attribute_table(evaluation).to_text())
         fa.eval.write_report(evaluation, report_dir / split)
-    numbers = score(splits, results)
-    strip = qualitative_strip(_most_improved(splits["transparent"], results), results, report_dir / "qualitative.png")
+    numbers = score(splits, results, demo.longterm)
+    improved = _most_improved(splits[demo.gain_split], results)
+    strip = qualitative_strip(improved, results, report_dir / "qualitative.png")
     results_file = out / "results.json"
     atomic_write_text(results_file, json.dumps(numbers, indent=2) + "\n")
-    gain = numbers["fused"]["transparent"]["suc"] - numbers["baseline"]["transparent"]["suc"]
-    drift = numbers["fused"]["opaque"]["suc"] - numbers["baseline"]["opaque"]["suc"]
     print()
-    print(f"transparent SUC {gain:+.1f} points with the adapter; opaque SUC {drift:+.1f} points")
+    changes = []
+    for split in (demo.gain_split, demo.keep_split):
+        fused, frozen = numbers["fused"][split], numbers["baseline"][split]
+        change = f"{split} SUC {fused['suc'] - frozen['suc']:+.1f}"
+        if demo.longterm:
+            change += f", F-score {fused['f'] - frozen['f']:+.1f}"
+        changes.append(change + " points")
+    print(f"with the adapter: {'; '.join(changes)}")
     print(f"report, plots: {report_dir}/  qualitative strip: {strip}  numbers: {results_file}")
     return 0
 
 
 def _most_improved(sequences: list, results: dict[str, Path], count: int = 4) -> list:
-    """The transparent sequences where the fused tracker's success gained most (the figure-1 strip)."""
+    """The sequences where the fused tracker's success gained most (the figure-1 strip)."""
     import fusion_adapter as fa
 
     per_sequence = fa.eval.evaluate(sequences, results).trackers

@@ -55,7 +55,8 @@ def qualitative_strip(
         indices = np.linspace(0, len(sequence) - 1, frames_per_sequence).round().astype(int)
         tiles = []
         for index in indices:
-            frame = cv2.resize(sequence.frame(int(index)), None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
+            rgb = sequence.frame(int(index))[:, :, :3]  # stacked RGB-D / RGB-T frames: the RGB part
+            frame = cv2.resize(rgb, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
             _draw_box(frame, sequence.gt_boxes[index] * scale, GROUND_TRUTH_COLOUR, 2)
             for per_sequence, colour in zip(boxes.values(), TRACKER_COLOURS):
                 predicted = per_sequence[sequence.name]
