@@ -133,7 +133,7 @@ def test_objective_batch_errors():
     batch = _batch(objective)
     with pytest.raises(KeyError, match="test_boxes"):
         objective.loss(net, {k: v for k, v in batch.items() if k != "test_boxes"})
-    with pytest.raises(fa.FusionAdapterError, match=r"train_images must be \(1, B, 3, 160, 160\)"):
+    with pytest.raises(fa.FusionAdapterError, match=r"train_images must be \(1, B, 3 \(\+ aux channels\), 160, 160\)"):
         objective.loss(net, {**batch, "train_images": batch["train_images"].repeat(2, 1, 1, 1, 1)})
     with pytest.raises(fa.FusionAdapterError, match="use that network's binding objective"):
         fa.trackers.get("atom").objective.loss(net, {**batch, **{k: torch.zeros(1, 2, 3, 288, 288) for k in (

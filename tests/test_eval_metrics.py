@@ -119,8 +119,19 @@ def test_nan_or_negative_prediction_is_an_error():
         ope(pred, GT)
     gt = GT.copy()
     gt[1, 0] = np.nan
-    with pytest.raises(ValueError, match="gt_boxes has NaN"):
+    with pytest.raises(ValueError, match="gt_boxes has NaN.*mark those frames valid=False"):
         ope(GT, gt)
+
+
+@pytest.mark.parametrize("convention", ["pytracking", "got10k", "lasot"])
+def test_nan_ground_truth_rows_of_absent_frames_score_as_absent_frames(convention):
+    """DepthTrack's NaN rows (the target is absent) score as the same frames with any box marked invisible."""
+    visible = np.array([True, False, True, True])
+    gt = GT.copy()
+    gt[1] = np.nan
+    absent_nan, absent_box = (ope(GT, g, valid=visible, convention=convention) for g in (gt, GT))
+    for curve in ("success_curve", "precision_curve", "norm_precision_curve"):
+        np.testing.assert_allclose(getattr(absent_nan, curve), getattr(absent_box, curve))
 
 
 def test_short_results_are_zero_padded_and_long_ones_cut():

@@ -141,7 +141,7 @@ def test_objective_batch_errors():
     batch = _batch(objective)
     with pytest.raises(KeyError, match="test_boxes"):
         objective.loss(net, {k: v for k, v in batch.items() if k != "test_boxes"})
-    with pytest.raises(ValueError, match=r"train_images must be \(2, B, 3, 160, 160\)"):
+    with pytest.raises(ValueError, match=r"train_images must be \(2, B, 3 \(\+ aux channels\), 160, 160\)"):
         objective.loss(net, {**batch, "train_images": batch["train_images"][:1]})
     with pytest.raises(ValueError, match="train_boxes"):
         objective.loss(net, {**batch, "train_boxes": batch["train_boxes"][:, :1]})

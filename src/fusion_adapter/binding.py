@@ -10,7 +10,9 @@ family touches only its own folder.
 A training batch (what :meth:`Objective.loss` receives) is a dict:
 
 - ``train_images`` (num_train_frames, B, 3, S, S) and ``test_images`` (num_test_frames, B, 3, S, S):
-  crops of S = ``crop.crop_size`` pixels, already normalised with the binding's ``normalization``;
+  crops of S = ``crop.crop_size`` pixels, already normalised with the binding's ``normalization``
+  (3 + C channels when the side branches read C aux channels of a second sensor: the objective passes
+  them to the network whole, and the hooks split them before the backbone);
 - ``train_boxes`` / ``test_boxes`` (frames, B, 4): the target boxes x, y, w, h in crop pixels;
 - ``meta``: one dict per sample (dataset, sequence, frame indices) to name a failing batch.
 """
@@ -139,8 +141,10 @@ def check_batch(batch: Mapping[str, Any], objective: Objective, crop_size: int, 
         raise UnknownNameError(f"{who}: the batch lacks {missing}; a training batch holds {list(BATCH_KEYS)}")
     for key, frames in (("train_images", objective.num_train_frames), ("test_images", objective.num_test_frames)):
         shape = tuple(batch[key].shape)
-        if len(shape) != 5 or shape[0] != frames or shape[2] != 3 or shape[3:] != (crop_size, crop_size):
-            raise FusionAdapterError(f"{who}: {key} must be ({frames}, B, 3, {crop_size}, {crop_size}), got {shape}")
+        if len(shape) != 5 or shape[0] != frames or shape[2] < 3 or shape[3:] != (crop_size, crop_size):
+            raise FusionAdapterError(
+                f"{who}: {key} must be ({frames}, B, 3 (+ aux channels), {crop_size}, {crop_size}), got {shape}"
+            )
     for key, images in (("train_boxes", "train_images"), ("test_boxes", "test_images")):
         expected = tuple(batch[images].shape[:2]) + (4,)
         if tuple(batch[key].shape) != expected:

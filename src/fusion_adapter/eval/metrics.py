@@ -103,6 +103,7 @@ def ope(
             raise FusionAdapterError(
                 f"valid has {len(visible)} entries but gt_boxes has {len(gt)} rows; give one flag per frame"
             )
+    gt = _absent_rows_as_empty(gt, visible)
     if convention == "pytracking":
         errors = _pytracking_errors(pred, gt, visible, exclude_invalid_frames)
     elif convention == "got10k":
@@ -192,6 +193,23 @@ def _hold_previous(boxes: np.ndarray, bad: np.ndarray) -> np.ndarray:
     keep[0] = True
     source = np.maximum.accumulate(np.where(keep, np.arange(len(boxes)), 0))
     return boxes[source]
+
+
+def _absent_rows_as_empty(gt: np.ndarray, visible: np.ndarray | None) -> np.ndarray:
+    """Ground truth whose NaN rows (the target is absent: DepthTrack, VOT long-term) hold a placeholder box; each
+    such frame must be marked absent in ``visible``, which every convention scores without reading the box, so
+    the frame counts exactly as an absent frame with a box does (and a damaged annotation file is refused)."""
+    absent = np.isnan(gt).any(1)
+    if not absent.any():
+        return gt
+    if visible is None or visible[absent].any():
+        raise FusionAdapterError(
+            f"gt_boxes has NaN in rows {_rows(absent)}; a NaN row means the target is absent, so mark those frames "
+            "valid=False (the second-sensor readers do), or fix the annotation file"
+        )
+    gt = gt.copy()
+    gt[absent] = (0.0, 0.0, 1.0, 1.0)
+    return gt
 
 
 def _pytracking_errors(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray | None, exclude: bool) -> FrameErrors:
