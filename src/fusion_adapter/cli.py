@@ -31,7 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "train-side": (
         "fusion_adapter.side.cli",
-        "train trans2seg_tiny (or trans2seg) for transparent-object segmentation on a dataset's masks",
+        "train a side branch (trans2seg_tiny, trans2seg, camouflage_tiny, depth_tiny) on a dataset's masks",
     ),
     "pretrain-tracker": (
         "fusion_adapter.train.pretrain_cli",
@@ -51,7 +51,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "synth": (
         "fusion_adapter.data.synthetic.cli",
-        "render a synthetic TOTB-layout benchmark of transparent and opaque objects",
+        "render a synthetic benchmark of transparent and opaque objects (TOTB layout; RGB-D in DepthTrack's)",
     ),
     "list": ("fusion_adapter.list_cli", "list registered trackers and side branches (wildcards allowed)"),
     "vot": (

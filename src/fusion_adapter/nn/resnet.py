@@ -29,6 +29,8 @@ the deepest requested layer. Options on every constructor (all keyword-only):
   e.g. ``resnet18(base_width=16, layers=(1, 1, 1, 1))`` for tiny test models.
 - ``num_classes`` (default 1000 like torchvision/pytracking so their checkpoints load; ``None`` drops
   ``avgpool``/``fc``) and ``norm_layer`` (default ``nn.BatchNorm2d``; called with the channel count).
+- ``in_channels`` (default 3): channels of the input images, e.g. 1 for a depth or thermal ResNet; only
+  the first conv's input changes.
 """
 
 from __future__ import annotations
@@ -130,8 +132,11 @@ class ResNet(nn.Module):
         output_stride: int = 32,
         num_classes: int | None = 1000,
         norm_layer: NormLayer = nn.BatchNorm2d,
+        in_channels: int = 3,
     ) -> None:
         super().__init__()
+        if not isinstance(in_channels, int) or in_channels < 1:
+            raise FusionAdapterError(f"in_channels must be a positive int, got {in_channels!r}")
         if len(layers) != 4 or any(int(n) < 1 for n in layers):
             raise FusionAdapterError(f"layers must be four positive block counts, got {tuple(layers)!r}")
         if output_stride not in (8, 16, 32):
@@ -143,11 +148,12 @@ class ResNet(nn.Module):
         self.block_counts = tuple(int(n) for n in layers)
         self.deep_stem = deep_stem
         self.output_stride = output_stride
+        self.in_channels = in_channels
 
         if deep_stem:
             self.inplanes = 2 * stem_width
             self.conv1 = nn.Sequential(
-                _conv3x3(3, stem_width, stride=2),
+                _conv3x3(in_channels, stem_width, stride=2),
                 norm_layer(stem_width),
                 nn.ReLU(inplace=True),
                 _conv3x3(stem_width, stem_width),
@@ -157,7 +163,7 @@ class ResNet(nn.Module):
             )
         else:
             self.inplanes = base_width
-            self.conv1 = nn.Conv2d(3, base_width, kernel_size=7, stride=2, padding=3, bias=False)
+            self.conv1 = nn.Conv2d(in_channels, base_width, kernel_size=7, stride=2, padding=3, bias=False)
         self.bn1 = norm_layer(self.inplanes)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
@@ -239,8 +245,10 @@ class ResNet(nn.Module):
     def forward(self, x: torch.Tensor, output_layers: Iterable[str] | None = None) -> OrderedDict[str, torch.Tensor]:
         """Run the network up to the deepest requested layer; return ``{name: tensor}`` in request order."""
         names = self.output_layers if output_layers is None else self._check_layers(output_layers, self.num_classes)
-        if x.dim() != 4 or x.shape[1] != 3:
-            raise FusionAdapterError(f"ResNet expects images of shape (B, 3, H, W), got {tuple(x.shape)}")
+        if x.dim() != 4 or x.shape[1] != self.in_channels:
+            raise FusionAdapterError(
+                f"ResNet expects images of shape (B, {self.in_channels}, H, W), got {tuple(x.shape)}"
+            )
         wanted = set(names)
         last = max(LAYER_NAMES.index(n) for n in names)
         found: dict[str, torch.Tensor] = {}

@@ -1,4 +1,8 @@
-"""``fusion-adapter train-side ROOT --out side.safetensors``: train a Trans2Seg branch on masks.
+"""``fusion-adapter train-side ROOT --out side.safetensors``: train a side branch on per-frame masks.
+
+``--branch`` picks the network and what it reads (``fusion_adapter.side.training.BRANCHES``): the RGB
+branches (trans2seg_tiny, trans2seg, camouflage_tiny) read ``img/`` or ``color/`` frames, depth_tiny the
+``depth/`` frames (16-bit mm) of DepthTrack-style sequences.
 
 Checkpoints, ``train.log`` and ``metrics.jsonl`` go to ``<out stem>-run/`` beside the weights file;
 ``--resume`` continues a stopped run (Ctrl-C leaves a checkpoint) exactly.
@@ -13,12 +17,24 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the command's options."""
-    from .training import CONFIGS, SideTrainConfig
+    from .training import BRANCHES, SideTrainConfig
 
     defaults = SideTrainConfig()
-    parser.add_argument("root", type=Path, help="TOTB-style root: <Class>/<Sequence>/img/00001.jpg + mask/00001.png")
+    parser.add_argument(
+        "root", type=Path,
+        help="TOTB-style root (<Class>/<Sequence>/img/00001.jpg + mask/00001.png) or DepthTrack-style "
+        "(<seq>/color/, depth/, mask/)",
+    )
     parser.add_argument("--out", type=Path, required=True, help="safetensors file to write (branch + seg_head.*)")
-    parser.add_argument("--branch", choices=sorted(CONFIGS), default=defaults.branch)
+    parser.add_argument("--branch", choices=sorted(BRANCHES), default=defaults.branch)
+    parser.add_argument(
+        "--include", action="append", default=[], metavar="PATTERN",
+        help="train only on sequences whose name (path under ROOT) matches this shell pattern (repeatable)",
+    )
+    parser.add_argument(
+        "--depth-form", choices=("gray", "jet"), default=defaults.depth_form,
+        help="depth branches: depth as 1 grey channel or 3 JET channels (clipped as the readers do)",
+    )
     parser.add_argument("--size", type=int, default=defaults.size, help="square training resolution (multiple of 16)")
     parser.add_argument("--epochs", type=int, default=defaults.epochs)
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
@@ -51,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
         frames_per_sequence=args.frames_per_sequence or None,
         seed=args.seed,
         device=args.device,
+        include=tuple(args.include),
+        depth_form=args.depth_form,
     )
     result = train_side(args.root, args.out, config, resume=args.resume, progress=not args.no_progress)
     print(f"saved {result.path} (held-out mIoU {result.miou:.4f}, {result.seconds:.1f} s)")

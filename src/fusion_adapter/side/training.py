@@ -1,22 +1,29 @@
-"""Train a Trans2Seg side branch for transparent-object segmentation on per-frame masks.
+"""Train a side branch to segment the target (transparent, camouflaged, or seen in depth) on per-frame masks.
 
-The data are TOTB-style sequence folders with masks, as the synthetic benchmark writes them:
-``<root>/<Class>/<Class>_<N>/img/00001.jpg`` with ``mask/00001.png`` (uint8, 0 background, 255
-transparent object); the class level may be absent. Sequences, not frames, are split into training
-and held-out sets, so the reported mIoU (mean over background and object of the IoU accumulated over
-the held-out frames) measures frames of unseen sequences. A small segmentation head on the encoder
-features exists only for training; it is saved under ``seg_head.*`` and ignored when the branch loads.
+The data are sequence folders with masks, as the synthetic benchmarks write them: TOTB-style
+``<root>/<Class>/<Class>_<N>/img/00001.jpg`` with ``mask/00001.png`` (uint8, 0 background, 255 object;
+the class level may be absent), or DepthTrack-style ``<root>/<seq>/color/00000001.jpg`` with
+``depth/00000001.png`` (16-bit millimetres) and ``mask/00000001.png``. :data:`BRANCHES` says what each
+trainable branch is built from and reads: RGB branches get the frames in the tracker's normalisation,
+depth branches the depth frames prepared as the readers prepare them (:func:`~fusion_adapter.data.
+multimodal.prepare_depth`), as uint8 x ``AUX_SCALE``, and learn the object mask from depth alone.
+Sequences, not frames, are split into training and held-out sets, so the reported mIoU (mean over
+background and object of the IoU accumulated over the held-out frames) measures frames of unseen
+sequences. A small segmentation head on the branch's features exists only for training; it is saved
+under ``seg_head.*`` and ignored when the branch loads.
 """
 
 from __future__ import annotations
 
+import fnmatch
 import logging
 import random
+import shlex
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import kornia
@@ -27,49 +34,90 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..binding import IMAGENET
+from ..data.multimodal import DepthPreprocessing, prepare_depth
 from ..errors import FusionAdapterError, MissingFileError
 from ..train.loop import Job, Optimization, TrainingLoop
+from .base import AUX_SCALE, SideBranch, side_input_of
+from .depth import TINY as DEPTH_TINY
+from .depth import DepthResNetBranch
 from .trans2seg import MEDIUM, TINY, Trans2SegBranch
 
 logger = logging.getLogger("fusion_adapter.train")
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
-CONFIGS = {"trans2seg_tiny": TINY, "trans2seg": MEDIUM}
+Reads = Literal["rgb", "depth"]
+
+
+@dataclass(frozen=True)
+class TrainableBranch:
+    """A branch train-side trains: its factory (given the run's options, returns it unfrozen), what it reads
+    (``"rgb"`` frames or ``"depth"`` frames) and what its masks show (for the log)."""
+
+    build: Callable[[SideTrainConfig], SideBranch]
+    reads: Reads
+    target: str
+
+
+def _depth_tiny(config: SideTrainConfig) -> SideBranch:
+    return DepthResNetBranch(DEPTH_TINY, aux_channels=config.depth_preprocessing.channels, frozen=False)
+
+
+#: The branches `fusion-adapter train-side --branch NAME` trains.
+BRANCHES: dict[str, TrainableBranch] = {
+    "trans2seg_tiny": TrainableBranch(lambda c: Trans2SegBranch(TINY, frozen=False), "rgb", "transparent object"),
+    "trans2seg": TrainableBranch(lambda c: Trans2SegBranch(MEDIUM, frozen=False), "rgb", "transparent object"),
+    "camouflage_tiny": TrainableBranch(lambda c: Trans2SegBranch(TINY, frozen=False), "rgb", "camouflaged target"),
+    "depth_tiny": TrainableBranch(_depth_tiny, "depth", "target from depth"),
+}
 
 
 @dataclass(frozen=True)
 class MaskedSequence:
-    """One sequence folder's frames that have a mask, as (image path, mask path) pairs in frame order."""
+    """One sequence folder's frames that have a mask, as (input path, mask path) pairs in frame order; the
+    input is the RGB image, or the depth frame for a depth branch."""
 
     name: str
     frames: tuple[tuple[Path, Path], ...]
 
 
-def find_mask_sequences(root: str | Path) -> list[MaskedSequence]:
-    """Every folder under ``root`` with ``img/`` (or ``color/``) and ``mask/`` subfolders, sorted by path."""
+def find_mask_sequences(
+    root: str | Path, reads: Reads = "rgb", include: Sequence[str] = ()
+) -> list[MaskedSequence]:
+    """Every folder under ``root`` with ``img/`` (or ``color/``) and ``mask/`` subfolders, sorted by path; for
+    ``reads="depth"`` the folders with ``depth/`` and ``mask/``. ``include``: shell patterns (fnmatch) of the
+    sequence names (paths relative to ``root``) to keep; empty keeps all."""
     root = Path(root)
     if not root.is_dir():
         raise MissingFileError(f"dataset root {str(root)!r} is not a directory")
+    if reads not in ("rgb", "depth"):
+        raise FusionAdapterError(f"reads must be 'rgb' or 'depth', got {reads!r}")
+    inputs = ("img", "color") if reads == "rgb" else ("depth",)
+    suffixes = IMAGE_SUFFIXES if reads == "rgb" else (".png",)
     sequences = []
     for mask_dir in sorted(root.rglob("mask")):
         if not mask_dir.is_dir():
             continue
-        image_dir = next((mask_dir.parent / n for n in ("img", "color") if (mask_dir.parent / n).is_dir()), None)
-        if image_dir is None:
+        input_dir = next((mask_dir.parent / n for n in inputs if (mask_dir.parent / n).is_dir()), None)
+        name = str(mask_dir.parent.relative_to(root))
+        if input_dir is None or (include and not any(fnmatch.fnmatchcase(name, p) for p in include)):
             continue
         masks = {p.stem: p for p in mask_dir.iterdir() if p.suffix.lower() == ".png"}
         frames = tuple(
-            (image, masks[image.stem])
-            for image in sorted(image_dir.iterdir())
-            if image.suffix.lower() in IMAGE_SUFFIXES and image.stem in masks
+            (path, masks[path.stem])
+            for path in sorted(input_dir.iterdir())
+            if path.suffix.lower() in suffixes and path.stem in masks
         )
         if frames:
-            sequences.append(MaskedSequence(str(mask_dir.parent.relative_to(root)), frames))
+            sequences.append(MaskedSequence(name, frames))
     if not sequences:
-        raise MissingFileError(
-            f"no sequences with masks under {str(root)!r}: expected <Sequence>/img/00001.jpg with "
-            "<Sequence>/mask/00001.png (render some with `fusion-adapter synth`)"
+        layout = (
+            "<Sequence>/img/00001.jpg with <Sequence>/mask/00001.png (render some with `fusion-adapter synth`)"
+            if reads == "rgb"
+            else "<Sequence>/depth/00000001.png (16-bit millimetres) with <Sequence>/mask/00000001.png (render some "
+            "with `fusion-adapter synth --preset rgbd-camo-mini`)"
         )
+        selected = f" matching {list(include)}" if include else ""
+        raise MissingFileError(f"no sequences{selected} with masks under {str(root)!r}: expected {layout}")
     return sequences
 
 
@@ -94,20 +142,39 @@ def _pick(frames: tuple[tuple[Path, Path], ...], limit: int | None) -> list[tupl
     return [frames[i] for i in positions]
 
 
+def _read_input(path: Path, depth: DepthPreprocessing | None) -> torch.Tensor | None:
+    """(1,C,H,W) float 0..255: the RGB image, or the depth frame (16-bit mm) prepared as the readers prepare it."""
+    if depth is None:
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            return None
+        return kornia.color.bgr_to_rgb(kornia.image.image_to_tensor(bgr, keepdim=False).float())
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        return None
+    if raw.dtype != np.uint16:
+        raise FusionAdapterError(
+            f"depth frame {path} is {raw.dtype} where 16-bit millimetres are expected; use the dataset's original PNGs"
+        )
+    return kornia.image.image_to_tensor(prepare_depth(raw, depth), keepdim=False).float()
+
+
 def load_frames(
-    sequences: list[MaskedSequence], size: int, frames_per_sequence: int | None
+    sequences: list[MaskedSequence],
+    size: int,
+    frames_per_sequence: int | None,
+    depth: DepthPreprocessing | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, list[dict[str, Any]]]:
-    """uint8 images (N,3,S,S) RGB and masks (N,1,S,S) in {0,1}, resized to ``size`` (kornia), and which
-    sequence and frame each one is."""
+    """uint8 inputs (N,C,S,S) and masks (N,1,S,S) in {0,1}, resized to ``size`` (kornia), and which sequence
+    and frame each one is. Inputs are RGB, or with ``depth`` the sequences' depth frames so prepared."""
     images, masks, names = [], [], []
     for sequence in sequences:
         for image_path, mask_path in _pick(sequence.frames, frames_per_sequence):
             names.append({"sequence": sequence.name, "frames": [image_path.stem]})
-            bgr = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
+            image = _read_input(image_path, depth)
             mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
-            if bgr is None or mask is None:
-                raise OSError(f"cannot decode {image_path if bgr is None else mask_path}")
-            image = kornia.color.bgr_to_rgb(kornia.image.image_to_tensor(bgr, keepdim=False).float())
+            if image is None or mask is None:
+                raise OSError(f"cannot decode {image_path if image is None else mask_path}")
             target = torch.from_numpy((mask > 127).astype(np.float32))[None, None]
             resized = kornia.geometry.transform.resize(image, (size, size), antialias=True)
             images.append(resized.round().clamp(0, 255).byte())
@@ -118,6 +185,13 @@ def load_frames(
 def tracker_normalise(images: torch.Tensor) -> torch.Tensor:
     """uint8 RGB -> float, ImageNet-normalised, as a pytracking tracker feeds its backbone."""
     return IMAGENET(images.float() / 255.0)
+
+
+def branch_input(branch: nn.Module, images: torch.Tensor) -> torch.Tensor:
+    """What ``branch`` reads from uint8-valued inputs (0..255): tracker-normalised RGB, or aux x ``AUX_SCALE``."""
+    if side_input_of(branch)[0] == "aux":
+        return (images.float() * AUX_SCALE).clamp(0.0, 1.0)
+    return tracker_normalise(images)
 
 
 class SegmentationHead(nn.Module):
@@ -153,7 +227,7 @@ def mean_iou(confusion: torch.Tensor) -> tuple[float, list[float]]:
 
 @torch.no_grad()
 def evaluate(
-    branch: Trans2SegBranch, head: SegmentationHead, images: torch.Tensor, masks: torch.Tensor, batch_size: int
+    branch: SideBranch, head: SegmentationHead, images: torch.Tensor, masks: torch.Tensor, batch_size: int
 ) -> tuple[float, list[float]]:
     """Held-out mIoU of branch + head (threshold 0.5 on the object probability)."""
     branch.eval()
@@ -161,7 +235,7 @@ def evaluate(
     device = next(head.parameters()).device
     confusion = torch.zeros(2, 2, dtype=torch.long)
     for start in range(0, len(images), batch_size):
-        x = tracker_normalise(images[start : start + batch_size].to(device))
+        x = branch_input(branch, images[start : start + batch_size].to(device))
         truth = masks[start : start + batch_size].to(device).long().flatten()
         pred = (head(branch(x), x.shape[-2:]) > 0).long().flatten()
         confusion += torch.bincount(truth * 2 + pred, minlength=4).view(2, 2).cpu()
@@ -170,7 +244,12 @@ def evaluate(
 
 @dataclass
 class SideTrainConfig:
-    """Options of `fusion-adapter train-side` (defaults train trans2seg_tiny in minutes on a CPU)."""
+    """Options of `fusion-adapter train-side` (defaults train trans2seg_tiny in minutes on a CPU).
+
+    ``include``: shell patterns of sequence names to train and hold out on (empty: all); ``depth_form``:
+    how depth branches get the depth frames ('gray': one channel, 'jet': three), clipped per frame at
+    min(3 x median, 10 m) as the readers do by default.
+    """
 
     branch: str = "trans2seg_tiny"
     size: int = 128
@@ -182,16 +261,48 @@ class SideTrainConfig:
     frames_per_sequence: int | None = 16
     seed: int = 0
     device: str = "auto"
+    include: tuple[str, ...] = ()
+    depth_form: Literal["gray", "jet"] = "gray"
 
     def __post_init__(self) -> None:
-        if self.branch not in CONFIGS:
-            raise FusionAdapterError(f"train-side trains one of {sorted(CONFIGS)}, got {self.branch!r}")
+        if self.branch not in BRANCHES:
+            raise FusionAdapterError(f"train-side trains one of {sorted(BRANCHES)}, got {self.branch!r}")
+        if isinstance(self.include, str):
+            raise FusionAdapterError("include takes a list of patterns, e.g. ('*camo*',), not one string")
+        self.include = tuple(self.include)
+        if self.depth_form not in ("gray", "jet"):
+            raise FusionAdapterError(f"depth_form must be 'gray' (1 channel) or 'jet' (3), got {self.depth_form!r}")
         if self.size % 16 or self.size < 32:
             raise FusionAdapterError(
                 f"size must be a multiple of 16 (the branch's stride), at least 32; got {self.size}"
             )
         if self.epochs < 1 or self.batch_size < 1:
             raise FusionAdapterError("epochs and batch_size must be positive")
+
+    @property
+    def reads(self) -> Reads:
+        """What the branch trains on: 'rgb' frames or 'depth' frames."""
+        return BRANCHES[self.branch].reads
+
+    @property
+    def depth_preprocessing(self) -> DepthPreprocessing:
+        """How depth frames become the branch's aux channels (the readers' default clip, ``depth_form``)."""
+        return DepthPreprocessing(form=self.depth_form)
+
+    def command(self, root: str | Path, out: str | Path) -> str:
+        """The `fusion-adapter train-side` command line that runs these options."""
+        words = ["fusion-adapter", "train-side", str(root), "--out", str(out), "--branch", self.branch]
+        for option, value in (
+            ("size", self.size), ("epochs", self.epochs), ("batch-size", self.batch_size), ("lr", self.lr),
+            ("weight-decay", self.weight_decay), ("val-fraction", self.val_fraction),
+            ("frames-per-sequence", self.frames_per_sequence or 0), ("seed", self.seed),
+        ):
+            words += [f"--{option}", str(value)]
+        for pattern in self.include:
+            words += ["--include", pattern]
+        if self.reads == "depth":
+            words += ["--depth-form", self.depth_form]
+        return shlex.join(words)
 
 
 @dataclass
@@ -233,7 +344,7 @@ class SideTrainingJob(Job):
         self.sequences = sequences
         self.device = device
         torch.manual_seed(config.seed)
-        self.branch = Trans2SegBranch(CONFIGS[config.branch], frozen=False).to(device)
+        self.branch = BRANCHES[config.branch].build(config).to(device)
         self.head = SegmentationHead(self.branch.feature_info[0].channels).to(device)
         parameters = [*self.branch.parameters(), *self.head.parameters()]
         optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
@@ -242,10 +353,12 @@ class SideTrainingJob(Job):
             optimizer, max_lr=config.lr, total_steps=config.epochs * self.steps_per_epoch, pct_start=0.1
         )
         self._optimization = Optimization("adamw", optimizer, parameters, scheduler, "step")
+        # colour jitter is for RGB only: depth values are distances, not colours
+        jitter = [K.ColorJitter(0.2, 0.2, 0.2, 0.02, p=0.5)] if config.reads == "rgb" else []
         self.augment = K.AugmentationSequential(
             K.RandomHorizontalFlip(),
             K.RandomResizedCrop((config.size, config.size), scale=(0.5, 1.0)),
-            K.ColorJitter(0.2, 0.2, 0.2, 0.02, p=0.5),
+            *jitter,
             data_keys=["input", "mask"],
         )
         self.generator = torch.Generator().manual_seed(config.seed)
@@ -299,10 +412,10 @@ class SideTrainingJob(Job):
         return [self.meta[int(i)] for i in batch]
 
     def losses(self, batch: torch.Tensor) -> dict[str, torch.Tensor]:
-        rgb = self.images[batch].to(self.device).float() / 255.0
+        inputs = self.images[batch].to(self.device).float() / 255.0
         mask = self.masks[batch].to(self.device).float()
-        rgb, mask = self.augment(rgb, mask)
-        x = tracker_normalise((rgb * 255.0).clamp(0, 255))
+        inputs, mask = self.augment(inputs, mask)
+        x = branch_input(self.branch, (inputs * 255.0).clamp(0, 255))
         return {"total": segmentation_loss(self.head(self.branch(x), x.shape[-2:]), (mask > 0.5).float())}
 
 
@@ -322,14 +435,18 @@ def train_side(
 ) -> SideTrainResult:
     """Train the branch with a segmentation head on ``root``'s masks; save safetensors to ``out``.
 
+    RGB branches read the sequences' images, depth branches their depth frames (:data:`BRANCHES`).
     Checkpoints, log and metrics go to :func:`side_run_dir`; ``resume`` continues a stopped run exactly.
     """
     config = config or SideTrainConfig()
     started = time.perf_counter()
-    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if config.device == "auto" else config.device)
-    train_seqs, val_seqs = split_sequences(find_mask_sequences(root), config.val_fraction, config.seed)
-    train_frames = load_frames(train_seqs, config.size, config.frames_per_sequence)
-    val_images, val_masks, _ = load_frames(val_seqs, config.size, config.frames_per_sequence)
+    auto = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(auto if config.device == "auto" else config.device)
+    sequences_found = find_mask_sequences(root, config.reads, config.include)
+    train_seqs, val_seqs = split_sequences(sequences_found, config.val_fraction, config.seed)
+    depth = config.depth_preprocessing if config.reads == "depth" else None
+    train_frames = load_frames(train_seqs, config.size, config.frames_per_sequence, depth)
+    val_images, val_masks, _ = load_frames(val_seqs, config.size, config.frames_per_sequence, depth)
     logger.info(
         "train-side: %d frames of %d sequences; held out %d of %d",
         len(train_frames[0]),
@@ -341,7 +458,8 @@ def train_side(
     job = SideTrainingJob(config, train_frames, sequences, device)
     run = TrainingLoop(job, side_run_dir(out), device=device, progress=progress).run(resume=resume)
     miou, ious = evaluate(job.branch, job.head, val_images, val_masks, config.batch_size)
-    logger.info("held-out mIoU %.4f (background %.4f, transparent object %.4f)", miou, ious[0], ious[1])
+    target = BRANCHES[config.branch].target
+    logger.info("held-out mIoU %.4f (background %.4f, %s %.4f)", miou, ious[0], target, ious[1])
     result = SideTrainResult(
         miou=miou,
         iou=ious,
@@ -354,7 +472,14 @@ def train_side(
     job.branch.freeze()
     head_state = {f"seg_head.{k}": v for k, v in job.head.state_dict().items()}
     result.seconds = time.perf_counter() - started
+    extra_meta = {"depth_preprocessing": depth.to_dict()} if depth is not None else {}
     result.path = job.branch.to("cpu").save(
-        out, extra=head_state, branch=config.branch, train_config=asdict(config), result=result.to_dict()
+        out,
+        extra=head_state,
+        branch=config.branch,
+        train_config=asdict(config),
+        result=result.to_dict(),
+        command=config.command(root, out),
+        **extra_meta,
     )
     return result
