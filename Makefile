@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo install clean
+.PHONY: test demo demo-rgbd install clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -20,5 +20,8 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/fusion-adapter demo
 
+demo-rgbd: $(STAMP)
+	$(BIN)/fusion-adapter demo --recipe adapters/tomp_tiny-depth-camouflage.toml --out demo-rgbd-output
+
 clean:
-	rm -rf $(VENV) demo-output .pytest_cache
+	rm -rf $(VENV) demo-output demo-rgbd-output .pytest_cache

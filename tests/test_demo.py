@@ -41,3 +41,18 @@ def test_demo_refuses_a_recipe_whose_data_it_cannot_render(tmp_path, capsys):
     assert stopped.value.code == 2
     assert "trains on ['lasot'], which the demo does not render" in capsys.readouterr().err
     assert not (tmp_path / "demo").exists()
+
+
+def test_the_rgbd_demo_scores_camouflaged_and_ordinary_sequences_with_the_f_score(tmp_path, capsys):
+    out = tmp_path / "demo"
+    recipe = Path(__file__).parent / "data" / "demo-rgbd-tiny.toml"
+    assert main(["demo", "--preset", "rgbd-camo-tiny", "--recipe", str(recipe), "--out", str(out),
+                 "--workers", "1"]) == 0
+    numbers = json.loads((out / "results.json").read_text())
+    for tracker in numbers.values():
+        assert set(tracker) == {"camouflaged", "ordinary"}
+        for scores in tracker.values():
+            assert {"suc", "pre", "npre", "f"} <= set(scores) and all(0 <= v <= 100 for v in scores.values())
+    assert (out / "results" / "fused-seed0" / "CamoGlassBall_2_confidence.txt").is_file()
+    printed = capsys.readouterr().out
+    assert "camouflaged SUC" in printed and "F-score" in printed

@@ -67,3 +67,14 @@ def test_export_example_matches_pytorch_in_onnxruntime(tmp_path) -> None:
     report = example.main(out_dir=tmp_path)
     assert report.onnx_path == tmp_path / "adapter.onnx" and report.onnx_path.stat().st_size > 0
     assert report.max_abs_difference <= 1e-4
+
+
+def test_rgbd_example_tracks_stacked_frames_frozen_and_fused(tmp_path, capsys) -> None:
+    example = load_example("track_rgbd")
+    report = example.main(out_dir=tmp_path, preset="rgbd-camo-tiny")
+    assert set(report.suc) == {"frozen", "fused"} and set(report.fscore) == {"frozen", "fused"}
+    assert all(0 <= v <= 100 for v in [*report.suc.values(), *report.fscore.values()])
+    assert (report.results["fused"] / "CamoOpaqueBox_2_confidence.txt").is_file()
+    assert "'modality': 'depth'" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        example.parse_args(["--adapter", str(tmp_path)])

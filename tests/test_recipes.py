@@ -33,6 +33,8 @@ def test_the_required_recipes_exist():
         "tomp50-trans2seg-ffn",
         "tomp_tiny-synthetic",
         *(f"tomp_tiny-synthetic-{a}" for a in TINY_ABLATIONS),
+        "tomp_tiny-depth-camouflage",
+        "tomp_tiny-camouflage-rgb",
     } <= names
 
 
@@ -62,6 +64,15 @@ def test_each_demo_ablation_changes_only_its_own_setting(ablation):
     base_data, variant_data = base.to_dict(), variant.to_dict()
     for key in ("data", "augment", "tracker", "side", "seed"):
         assert variant_data[key] == base_data[key]
+
+
+def test_the_rgb_camouflage_recipe_is_the_depth_recipe_with_another_side_branch():
+    """The second demo's two rows are comparable: only the side branch differs."""
+    depth, rgb = (load_recipe(ADAPTERS / f"{n}.toml").to_dict() for n in ("tomp_tiny-depth-camouflage",
+                                                                        "tomp_tiny-camouflage-rgb"))
+    assert (depth["side"]["name"], rgb["side"]["name"]) == ("depth_tiny", "camouflage_tiny")
+    assert {k: v for k, v in depth.items() if k not in ("name", "description", "side")} == {
+        k: v for k, v in rgb.items() if k not in ("name", "description", "side")}
 
 
 @pytest.mark.parametrize("path", RECIPES, ids=lambda p: p.stem)

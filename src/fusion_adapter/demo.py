@@ -209,25 +209,14 @@ def score(splits: dict[str, list], results: dict[str, Path], longterm: bool = Fa
                 "npre": round(overall.norm_precision, 2),
             }
         if longterm:
-            for name, folder in results.items():
-                numbers[name][split].update(_longterm_numbers(sequences, folder))
+            scored = fa.eval.evaluate_longterm(sequences, results)
+            for name in results:
+                lt = scored[name]
+                numbers[name][split].update(
+                    {"f": round(100 * lt.fscore, 2), "lt_pr": round(100 * lt.precision, 2),
+                     "lt_re": round(100 * lt.recall, 2)}
+                )
     return numbers
-
-
-def _longterm_numbers(sequences: list, folder: Path) -> dict[str, float]:
-    """The long-term F-score, precision and recall (percent) of the results in ``folder`` on ``sequences``."""
-    import fusion_adapter as fa
-    from fusion_adapter.eval.results import read_confidences
-    from fusion_adapter.eval.runner import confidence_path, read_results, results_path
-
-    result = fa.eval.longterm(
-        [read_results(results_path(folder, s.name)) for s in sequences],
-        [read_confidences(confidence_path(folder, s.name)) for s in sequences],
-        [s.gt_boxes for s in sequences],
-        image_sizes=[s.frame(0).shape[1::-1] for s in sequences],
-    )
-    return {"f": round(100 * result.fscore, 2), "lt_pr": round(100 * result.precision, 2),
-            "lt_re": round(100 * result.recall, 2)}
 
 
 def run(args: argparse.Namespace) -> int:

@@ -102,6 +102,10 @@ PRESETS: dict[str, SynthPreset] = {
     # the data of the depth and camouflage side branches and of the RGB-D demo.
     "rgbd-camo-mini": SynthPreset("rgbd-camo-mini", 160, 120, 2, 2, 30, 60, depth=True, camouflaged_per_class=2,
                                   layout="depthtrack", mask="target"),
+    # rgbd-camo-mini cut to seconds (one glass and one opaque class), for the test of the RGB-D demo.
+    "rgbd-camo-tiny": SynthPreset("rgbd-camo-tiny", 96, 72, 2, 2, 6, 8, transparent_classes=("GlassBall",),
+                                  opaque_classes=("OpaqueBox",), depth=True, camouflaged_per_class=2,
+                                  layout="depthtrack", mask="target"),
 }
 
 
