@@ -30,7 +30,6 @@ import numpy as np
 from ..errors import FusionAdapterError
 from .dataset import Dataset, DatasetError, apply_split
 from .readers import (
-    _SEPARATOR,
     IMAGE_SUFFIXES,
     _check_on_error,
     _collect,
@@ -39,6 +38,7 @@ from .readers import (
     _read_text,
     _warned,
     check_init_box,
+    parse_boxes,
 )
 from .sequence import FrameReadError, TrackingSequence, decode_image_file
 
@@ -54,8 +54,30 @@ def _positive(value: Any, what: str) -> float:
     return float(value)
 
 
+class _Preprocessing:
+    """What the depth and infrared options share: a ``form`` ("gray": one channel, else three) and dict form."""
+
+    form: str
+    forms: ClassVar[tuple[str, str]]  # ("gray", the three-channel form)
+
+    def _check_form(self) -> None:
+        if self.form not in self.forms:
+            raise FusionAdapterError(
+                f"{type(self).__name__} form must be {' or '.join(map(repr, self.forms))}, got {self.form!r}"
+            )
+
+    @property
+    def channels(self) -> int:
+        """How many channels the prepared frame has (1 grey, 3 for the other form)."""
+        return 1 if self.form == "gray" else 3
+
+    def to_dict(self) -> dict[str, Any]:
+        """The options as JSON-ready values (``type(options)(**d)`` rebuilds them)."""
+        return asdict(self)
+
+
 @dataclass(frozen=True)
-class DepthPreprocessing:
+class DepthPreprocessing(_Preprocessing):
     """How a depth frame (millimetres, 0 = hole) becomes uint8 channels: clip, normalise per frame, grey or JET.
 
     ``clip_mm=None`` clips each frame at min(3 x the median of its valid depths, ``max_mm``); ``normalise``
@@ -68,6 +90,7 @@ class DepthPreprocessing:
     normalise: bool = True
     form: Literal["gray", "jet"] = "gray"
 
+    forms: ClassVar[tuple[str, str]] = ("gray", "jet")
     modality: ClassVar[str] = "depth"
     sensor: ClassVar[str] = "depth"
 
@@ -77,17 +100,7 @@ class DepthPreprocessing:
         object.__setattr__(self, "max_mm", _positive(self.max_mm, "max_mm"))
         if not isinstance(self.normalise, bool):
             raise FusionAdapterError(f"DepthPreprocessing normalise must be True or False, got {self.normalise!r}")
-        if self.form not in ("gray", "jet"):
-            raise FusionAdapterError(f"DepthPreprocessing form must be 'gray' or 'jet', got {self.form!r}")
-
-    @property
-    def channels(self) -> int:
-        """How many channels the prepared depth has (1 grey, 3 JET)."""
-        return 1 if self.form == "gray" else 3
-
-    def to_dict(self) -> dict[str, Any]:
-        """The options as JSON-ready values (``DepthPreprocessing(**d)`` rebuilds them)."""
-        return asdict(self)
+        self._check_form()
 
     def read_file(self, path: Path, label: str) -> np.ndarray:
         """Decode a 16-bit depth PNG and prepare it; FrameReadError naming ``label`` (frame and sequence) and the fix
@@ -107,26 +120,17 @@ class DepthPreprocessing:
 
 
 @dataclass(frozen=True)
-class ThermalPreprocessing:
+class ThermalPreprocessing(_Preprocessing):
     """How an infrared frame becomes uint8 channels: one grey channel, or the three channels as stored (RGB order)."""
 
     form: Literal["gray", "rgb"] = "gray"
 
+    forms: ClassVar[tuple[str, str]] = ("gray", "rgb")
     modality: ClassVar[str] = "thermal"
     sensor: ClassVar[str] = "infrared"
 
     def __post_init__(self) -> None:
-        if self.form not in ("gray", "rgb"):
-            raise FusionAdapterError(f"ThermalPreprocessing form must be 'gray' or 'rgb', got {self.form!r}")
-
-    @property
-    def channels(self) -> int:
-        """How many channels the prepared infrared frame has (1 grey, 3 as stored)."""
-        return 1 if self.form == "gray" else 3
-
-    def to_dict(self) -> dict[str, Any]:
-        """The options as JSON-ready values (``ThermalPreprocessing(**d)`` rebuilds them)."""
-        return asdict(self)
+        self._check_form()
 
     def read_file(self, path: Path, label: str) -> np.ndarray:
         """Decode an infrared image into H x W x ``channels`` uint8."""
@@ -219,41 +223,12 @@ def aux_channels(sequence: TrackingSequence) -> int:
     return int(aux["channels"]) if aux else 0
 
 
-def _parse_boxes_with_absence(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """x,y,w,h per line where a row of four NaN marks an absent target (VOT, DepthTrack): kept NaN, flagged absent.
-
-    ``readers.parse_boxes`` refuses NaN (its datasets flag absence in separate files), hence this variant.
-    """
-    lines = _read_text(path, "ground-truth file").splitlines()
-    while lines and not lines[-1].strip():
-        lines.pop()
-    if not lines:
-        raise DatasetError("the ground-truth file is empty; it needs one x,y,w,h line per frame", path)
-    boxes = np.empty((len(lines), 4), dtype=np.float64)
-    for number, line in enumerate(lines, start=1):
-        fields = [f for f in _SEPARATOR.split(line.strip()) if f]
-        if len(fields) != 4:
-            raise DatasetError(f"expected 4 numbers (x,y,w,h), found {len(fields)} in {line.strip()!r}", path, number)
-        try:
-            values = [float(f) for f in fields]
-        except ValueError:
-            raise DatasetError(f"not a number in {line.strip()!r}", path, number) from None
-        nan = [math.isnan(v) for v in values]
-        if any(nan) and not all(nan):
-            raise DatasetError(f"NaN in part of {line.strip()!r}; an absent target is a row of four NaN", path, number)
-        if any(math.isinf(v) for v in values):
-            raise DatasetError(f"infinite value in {line.strip()!r}", path, number)
-        if values[2] < 0 or values[3] < 0:
-            raise DatasetError(f"negative width or height in {line.strip()!r}", path, number)
-        boxes[number - 1] = values
-    return boxes, np.isnan(boxes).all(axis=1)
-
-
 def _read_boxes(path: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
     """A sequence's ground truth with absence flags; the first frame must have a box (trackers start from it)."""
     if not path.is_file():
         raise DatasetError(f"sequence {name}: no ground-truth file {path.name} {_SKIP_HINT}", path.parent)
-    boxes, absent = _parse_boxes_with_absence(path)
+    boxes = parse_boxes(path, allow_absent=True)
+    absent = np.isnan(boxes).all(axis=1)
     if absent[0]:
         raise DatasetError(
             "the first frame's row is NaN (target absent); a tracker is initialised with the first frame's box, "
@@ -560,7 +535,7 @@ def _rgbt234_infrared_boxes(folder: Path, count: int) -> dict[str, Any]:
     path = folder / "infrared.txt"
     if not path.is_file():
         raise DatasetError(f"sequence {folder.name}: no infrared ground truth infrared.txt {_SKIP_HINT}", folder)
-    boxes, _ = _parse_boxes_with_absence(path)
+    boxes = parse_boxes(path, allow_absent=True)
     if len(boxes) != count:
         raise DatasetError(
             f"has {len(boxes)} boxes but visible.txt has {count}; the two ground truths must pair up frame by frame "

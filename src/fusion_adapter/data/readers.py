@@ -50,8 +50,12 @@ def _read_text(path: Path, what: str) -> str:
         raise DatasetError(f"cannot read the {what} ({exc.strerror or exc})", path) from None
 
 
-def parse_boxes(path: str | Path) -> np.ndarray:
-    """Read an x,y,w,h box per line (comma, tab or space separated) and check every line."""
+def parse_boxes(path: str | Path, *, allow_absent: bool = False) -> np.ndarray:
+    """Read an x,y,w,h box per line (comma, tab or space separated) and check every line.
+
+    NaN is refused unless ``allow_absent``: then a row of four NaN (an absent target, as VOT and DepthTrack
+    mark it) is kept as NaN, and a row NaN in part is still refused.
+    """
     path = Path(path)
     lines = _read_text(path, "ground-truth file").splitlines()
     while lines and not lines[-1].strip():
@@ -67,8 +71,11 @@ def parse_boxes(path: str | Path) -> np.ndarray:
             values = [float(f) for f in fields]
         except ValueError:
             raise DatasetError(f"not a number in {line.strip()!r}", path, number) from None
-        if any(math.isnan(v) for v in values):
+        nan = [math.isnan(v) for v in values]
+        if any(nan) and not allow_absent:
             raise DatasetError(f"NaN in {line.strip()!r}; mark absent frames in the flag files instead", path, number)
+        if any(nan) and not all(nan):
+            raise DatasetError(f"NaN in part of {line.strip()!r}; an absent target is a row of four NaN", path, number)
         if any(math.isinf(v) for v in values):
             raise DatasetError(f"infinite value in {line.strip()!r}", path, number)
         if values[2] < 0 or values[3] < 0:

@@ -8,13 +8,15 @@ toolkit's PR / NPR / SR and MPR / MSR.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from ..cli import usage_error
 
 if TYPE_CHECKING:
     from ..data.dataset import Dataset
+    from .report import Table
     from .results import Evaluation, MetricEvaluation
 
 METRICS: tuple[str, ...] = ("ope", "longterm", "lasher", "rgbt234")
@@ -116,16 +118,27 @@ def run(args: argparse.Namespace) -> int:
         force=args.force,
         pad=args.pad_results,
     )
+    return _report(args, evaluation, (summary_table, attribute_table), sequence_table, write_report)
+
+
+def _report(
+    args: argparse.Namespace,
+    evaluation: Any,
+    tables: Sequence[Callable[[Any], Table]],
+    sequence_table: Callable[[Any], Table],
+    write: Callable[[Any, Path], dict[str, Path]],
+) -> int:
+    """Print what was left out or let through, the ``tables`` (and ``sequence_table`` with --per-sequence), and
+    ``write`` the report to --out; shared by every --metric."""
     _print_adjustments(evaluation)
-    print()
-    print(summary_table(evaluation).to_text())
-    print()
-    print(attribute_table(evaluation).to_text())
+    for table in tables:
+        print()
+        print(table(evaluation).to_text())
     if args.per_sequence:
         print()
         print(sequence_table(evaluation).to_text())
     if args.out:
-        paths = write_report(evaluation, args.out)
+        paths = write(evaluation, args.out)
         print(f"\nwrote {len(paths)} files to {args.out}: {', '.join(sorted(p.name for p in paths.values()))}")
     return 0
 
@@ -158,13 +171,4 @@ def _run_metric(args: argparse.Namespace, metric: str, dataset: Dataset) -> int:
         )
     else:
         evaluation = evaluate_rgbt(dataset, dict(args.results), convention=metric, **common)
-    _print_adjustments(evaluation)
-    print()
-    print(metric_summary_table(evaluation).to_text())
-    if args.per_sequence:
-        print()
-        print(metric_sequence_table(evaluation).to_text())
-    if args.out:
-        paths = write_metric_report(evaluation, args.out)
-        print(f"\nwrote {len(paths)} files to {args.out}: {', '.join(sorted(p.name for p in paths.values()))}")
-    return 0
+    return _report(args, evaluation, (metric_summary_table,), metric_sequence_table, write_metric_report)

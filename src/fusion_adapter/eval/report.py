@@ -11,8 +11,10 @@ from __future__ import annotations
 import csv
 import io
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -124,6 +126,36 @@ def _pyplot():  # type: ignore[no-untyped-def]
     return plt
 
 
+def _ranked_plot(
+    plt: Any,
+    path: Path,
+    curves: Sequence[tuple[str, Any, Any]],
+    *,
+    xlabel: str,
+    ylabel: str,
+    xlim: tuple[float, float],
+    ylim: tuple[float, float],
+    title: str,
+    legend: str,
+    loc: str,
+    marks: Sequence[tuple[float, float]] = (),
+) -> Path:
+    """Draw ``curves`` (legend label, x, y; best first) on one figure, a dot per curve at ``marks``, save it."""
+    figure, axes = plt.subplots(figsize=(6, 4.5), dpi=120)
+    for index, (label, xs, ys) in enumerate(curves):
+        line = axes.plot(xs, ys, linewidth=2, label=label)
+        if marks:
+            axes.plot([marks[index][0]], [marks[index][1]], "o", color=line[0].get_color())
+    axes.set(xlabel=xlabel, ylabel=ylabel, xlim=xlim, ylim=ylim)
+    axes.set_title(title)
+    axes.grid(True, alpha=0.3)
+    axes.legend(loc=loc, title=legend, fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
 def plot_curves(evaluation: Evaluation, out_dir: str | Path) -> dict[str, Path]:
     """Draw success, precision and normalized-precision plots, best first, scores in the legend."""
     plt = _pyplot()
@@ -141,20 +173,16 @@ def plot_curves(evaluation: Evaluation, out_dir: str | Path) -> dict[str, Path]:
     }  # fmt: skip
     paths = {}
     for key, (thresholds, score, xlabel, ylabel, label, title) in specs.items():
-        curve = f"{key}_curve"
-        figure, axes = plt.subplots(figsize=(6, 4.5), dpi=120)
         ranked = sorted(evaluation.trackers, key=lambda t: getattr(t.overall, score), reverse=True)
-        for tracker in ranked:
-            axes.plot(thresholds, getattr(tracker.overall, curve), linewidth=2,
-                      label=f"[{getattr(tracker.overall, score):.1f}] {tracker.name}")  # fmt: skip
-        axes.set(xlabel=xlabel, ylabel=ylabel, xlim=(thresholds[0], thresholds[-1]), ylim=(0, 100))
-        axes.set_title(f"{title} of OPE on {evaluation.dataset}")
-        axes.grid(True, alpha=0.3)
-        axes.legend(loc="lower left" if key == "success" else "lower right", title=label, fontsize=8)
-        figure.tight_layout()
-        paths[key] = out_dir / f"{key}.png"
-        figure.savefig(paths[key])
-        plt.close(figure)
+        curves = [
+            (f"[{getattr(t.overall, score):.1f}] {t.name}", thresholds, getattr(t.overall, f"{key}_curve"))
+            for t in ranked
+        ]
+        paths[key] = _ranked_plot(
+            plt, out_dir / f"{key}.png", curves, xlabel=xlabel, ylabel=ylabel,
+            xlim=(thresholds[0], thresholds[-1]), ylim=(0, 100), title=f"{title} of OPE on {evaluation.dataset}",
+            legend=label, loc="lower left" if key == "success" else "lower right",
+        )  # fmt: skip
     return paths
 
 
@@ -270,21 +298,17 @@ def plot_metric_curves(evaluation: MetricEvaluation, out_dir: str | Path) -> dic
     out_dir.mkdir(parents=True, exist_ok=True)
     paths: dict[str, Path] = {}
     if evaluation.metric == "longterm":
-        figure, axes = plt.subplots(figsize=(6, 4.5), dpi=120)
         ranked = sorted(evaluation.results.items(), key=lambda item: item[1].fscore, reverse=True)  # type: ignore[union-attr]
+        curves, marks = [], []
         for name, result in ranked:
             assert isinstance(result, LongTermResult)
-            line = axes.plot(result.recall_curve, result.precision_curve, linewidth=2,
-                             label=f"[{result.fscore:.3f}] {name}")  # fmt: skip
-            axes.plot([result.recall], [result.precision], "o", color=line[0].get_color())
-        axes.set(xlabel="Recall", ylabel="Precision", xlim=(0, 1), ylim=(0, 1))
-        axes.set_title(f"Tracking precision-recall on {evaluation.dataset}")
-        axes.grid(True, alpha=0.3)
-        axes.legend(loc="lower left", title="F-score", fontsize=8)
-        figure.tight_layout()
-        paths["precision_recall"] = out_dir / "precision_recall.png"
-        figure.savefig(paths["precision_recall"])
-        plt.close(figure)
+            curves.append((f"[{result.fscore:.3f}] {name}", result.recall_curve, result.precision_curve))
+            marks.append((result.recall, result.precision))
+        paths["precision_recall"] = _ranked_plot(
+            plt, out_dir / "precision_recall.png", curves, xlabel="Recall", ylabel="Precision", xlim=(0, 1),
+            ylim=(0, 1), title=f"Tracking precision-recall on {evaluation.dataset}", legend="F-score",
+            loc="lower left", marks=marks,
+        )  # fmt: skip
         return paths
     rgbt234 = evaluation.metric == "rgbt234"
     specs = {  # key: thresholds, curve, score, x label, y label, legend title
@@ -297,18 +321,15 @@ def plot_metric_curves(evaluation: MetricEvaluation, out_dir: str | Path) -> dic
         specs["norm_precision"] = (NORM_PRECISION_THRESHOLDS, "norm_precision_curve", "norm_precision",
                                    "Normalized location error threshold", "Normalized precision", "NPR")  # fmt: skip
     for key, (thresholds, curve, score, xlabel, ylabel, label) in specs.items():
-        figure, axes = plt.subplots(figsize=(6, 4.5), dpi=120)
         ranked = sorted(evaluation.results.items(), key=lambda item: getattr(item[1], score), reverse=True)
-        for name, result in ranked:
-            axes.plot(thresholds, getattr(result, curve), linewidth=2, label=f"[{getattr(result, score):.3f}] {name}")
-        axes.set(xlabel=xlabel, ylabel=ylabel, xlim=(thresholds[0], thresholds[-1]), ylim=(0, 1))
-        axes.set_title(f"{ylabel} plot on {evaluation.dataset} ({label})")
-        axes.grid(True, alpha=0.3)
-        axes.legend(loc="lower left" if key == "success" else "lower right", title=label, fontsize=8)
-        figure.tight_layout()
-        paths[key] = out_dir / f"{key}.png"
-        figure.savefig(paths[key])
-        plt.close(figure)
+        curves = [
+            (f"[{getattr(result, score):.3f}] {name}", thresholds, getattr(result, curve)) for name, result in ranked
+        ]
+        paths[key] = _ranked_plot(
+            plt, out_dir / f"{key}.png", curves, xlabel=xlabel, ylabel=ylabel,
+            xlim=(thresholds[0], thresholds[-1]), ylim=(0, 1), title=f"{ylabel} plot on {evaluation.dataset} ({label})",
+            legend=label, loc="lower left" if key == "success" else "lower right",
+        )  # fmt: skip
     return paths
 
 

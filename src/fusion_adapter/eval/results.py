@@ -85,40 +85,16 @@ def evaluate(
     unless ``pad`` (or ``force``) lets the convention pad or cut them. What was let through is listed in
     ``Evaluation.adjusted``.
     """
-    if not results:
-        raise FusionAdapterError("evaluate needs at least one result set: {'name': results_dir}")
-    sequences = list(dataset)
-    if not sequences:
-        raise FusionAdapterError("the dataset has no sequences to evaluate")
-    partial = [s.name for s in sequences if not s.has_full_groundtruth]
-    if partial:
-        raise FusionAdapterError(
-            f"{len(partial)} sequence(s) lack per-frame ground truth (e.g. {partial[0]}); GOT-10k test "
-            "annotations are withheld, so score those results on the official server"
-        )
-    folders = {name: Path(folder) for name, folder in results.items()}
-    missing = {
-        name: [s.name for s in sequences if not results_path(folder, s.name).is_file()]
-        for name, folder in folders.items()
-    }
-    missing = {name: names for name, names in missing.items() if names}
-    if missing and not skip_missing:
-        name, names = next(iter(missing.items()))
-        raise MissingFileError(
-            f"result set {name!r} has no results for {len(names)} sequence(s), e.g. "
-            f"{results_path(folders[name], names[0])}; run the tracker on them or pass skip_missing=True"
-        )
-    left_out = {n for names in missing.values() for n in names}
-    scored = [s for s in sequences if s.name not in left_out]
-    if not scored:
-        raise FusionAdapterError("no sequence has results in every result set; nothing to compare")
+    scored, folders, predictions, missing, adjusted = _gather(
+        dataset,
+        results,
+        skip_missing=skip_missing,
+        force=force,
+        pad=pad,
+        caller="evaluate",
+        partial_hint="GOT-10k test annotations are withheld, so score those results on the official server",
+    )
     counts = {a: sum(a in s.attributes for s in scored) for a in ATTRIBUTES}
-    predictions: dict[str, dict[str, np.ndarray]] = {}
-    adjusted: dict[str, list[str]] = {}
-    for name, folder in folders.items():
-        predictions[name], notes = _checked_results(name, folder, scored, force=force, pad=pad)
-        if notes:
-            adjusted[name] = notes
     trackers = []
     for name, folder in folders.items():
         per_sequence = {}
@@ -277,18 +253,29 @@ def _gather(
     skip_missing: bool,
     force: bool,
     pad: bool,
-) -> tuple[list[TrackingSequence], dict[str, Path], dict[str, dict[str, np.ndarray]], dict, dict]:
-    """The checks of :func:`evaluate`: results for every sequence (or skip_missing), fitting the benchmark."""
+    caller: str = "evaluation",
+    partial_hint: str = "these metrics need a box (or an absent mark) for every frame",
+) -> tuple[
+    list[TrackingSequence],
+    dict[str, Path],
+    dict[str, dict[str, np.ndarray]],
+    dict[str, list[str]],
+    dict[str, list[str]],
+]:
+    """The checks every evaluation makes: results for every sequence (or skip_missing), fitting the benchmark.
+
+    Returns the scored sequences, folders, predictions, missing and adjusted; ``caller`` and ``partial_hint``
+    word the errors for no result set and for sequences without per-frame ground truth.
+    """
     if not results:
-        raise FusionAdapterError("evaluation needs at least one result set: {'name': results_dir}")
+        raise FusionAdapterError(f"{caller} needs at least one result set: {{'name': results_dir}}")
     sequences = list(dataset)
     if not sequences:
         raise FusionAdapterError("the dataset has no sequences to evaluate")
     partial = [s.name for s in sequences if not s.has_full_groundtruth]
     if partial:
         raise FusionAdapterError(
-            f"{len(partial)} sequence(s) lack per-frame ground truth (e.g. {partial[0]}); these metrics need a box "
-            "(or an absent mark) for every frame"
+            f"{len(partial)} sequence(s) lack per-frame ground truth (e.g. {partial[0]}); {partial_hint}"
         )
     folders = {name: Path(folder) for name, folder in results.items()}
     missing = {
