@@ -30,9 +30,11 @@ from .trans2seg import (
     load_trans2seg,
     load_trans2seg_weights,
 )
+from .weights import BranchLoadReport, read_state_dict
 
 __all__ = [
     "AUX_SCALE",
+    "BranchLoadReport",
     "DepthLoadReport",
     "DepthResNetBranch",
     "DepthResNetConfig",
@@ -52,6 +54,7 @@ __all__ = [
     "load_depth_resnet_weights",
     "load_trans2seg",
     "load_trans2seg_weights",
+    "read_state_dict",
     "run_sides",
     "side_dims",
     "side_input_of",

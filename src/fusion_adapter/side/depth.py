@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Literal
 
@@ -24,12 +24,11 @@ import torch
 
 from ..binding import IMAGENET_MEAN, IMAGENET_STD
 from ..errors import FusionAdapterError
-from ..fileio import atomic_write_bytes
 from ..nn.resnet import BasicBlock, Bottleneck, ResNet
 from ..registry import register_side_branch
 from ..weights import bundled_weights
 from .base import FeatureInfo, SideBranch
-from .trans2seg import read_state_dict
+from .weights import BranchLoadReport, read_state_dict, save_branch_weights
 
 logger = logging.getLogger(__name__)
 
@@ -141,56 +140,20 @@ class DepthResNetBranch(SideBranch):
 
     def save(self, path: str | Path, extra: Mapping[str, torch.Tensor] | None = None, **metadata: Any) -> Path:
         """Write the weights (plus ``extra`` tensors, e.g. a ``seg_head.*`` head), config and aux normalisation."""
-        from safetensors.torch import save
-
-        tensors = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
-        tensors.update({k: v.detach().contiguous().cpu() for k, v in (extra or {}).items()})
         meta = {
             "format": WEIGHTS_FORMAT,
             "config": json.dumps(self.config.to_dict()),
             "aux": json.dumps({"channels": self.aux_channels, **self.aux_normalisation}),
+            **metadata,
         }
-        meta.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()})
-        path = Path(path)
-        atomic_write_bytes(path, save(tensors, metadata=meta))
-        return path
+        return save_branch_weights(self, path, meta, extra)
 
 
 @dataclass
-class DepthLoadReport:
-    """What a checkpoint load did: keys loaded, ignored on purpose (by reason), missing, unexpected, mis-shaped."""
+class DepthLoadReport(BranchLoadReport):
+    """What a depth checkpoint load did (see :class:`~.weights.BranchLoadReport`), and whether conv1 was averaged."""
 
-    loaded: list[str] = field(default_factory=list)
-    ignored: dict[str, list[str]] = field(default_factory=dict)
-    missing: list[str] = field(default_factory=list)
-    unexpected: list[str] = field(default_factory=list)
-    mismatched: dict[str, tuple[tuple[int, ...], tuple[int, ...]]] = field(default_factory=dict)
     conv1_averaged: bool = False
-
-    @property
-    def ok(self) -> bool:
-        """True when every model key was loaded and nothing unknown or mis-shaped was found."""
-        return not (self.missing or self.unexpected or self.mismatched)
-
-    def __str__(self) -> str:
-        lines = [f"loaded {len(self.loaded)} tensors"]
-        if self.conv1_averaged:
-            lines.append("conv1 averaged over its 3 RGB input channels into the branch's 1 channel")
-        for reason, keys in sorted(self.ignored.items()):
-            lines.append(f"ignored {len(keys)} {reason} keys on purpose")
-        if self.missing:
-            lines.append(f"missing {len(self.missing)} keys the model needs: {_preview(self.missing)}")
-        if self.unexpected:
-            lines.append(f"unexpected {len(self.unexpected)} keys: {_preview(self.unexpected)}")
-        if self.mismatched:
-            shown = ", ".join(f"{k}: checkpoint {a} vs model {b}" for k, (a, b) in list(self.mismatched.items())[:3])
-            lines.append(f"shape mismatch in {len(self.mismatched)} keys ({shown})")
-        return "; ".join(lines)
-
-
-def _preview(keys: Sequence[str], limit: int = 6) -> str:
-    shown = ", ".join(keys[:limit])
-    return shown + (f", ... (+{len(keys) - limit} more)" if len(keys) > limit else "")
 
 
 def _map_key(key: str) -> tuple[str | None, str | None]:
@@ -232,6 +195,7 @@ def load_depth_resnet_weights(
     if conv1 in mapped and mapped[conv1].dim() == 4 and mapped[conv1].shape[1] == 3 and own[conv1].shape[1] == 1:
         mapped[conv1] = mapped[conv1].mean(dim=1, keepdim=True)
         report.conv1_averaged = True
+        report.notes.append("conv1 averaged over its 3 RGB input channels into the branch's 1 channel")
     for key, tensor in mapped.items():
         if tuple(tensor.shape) != tuple(own[key].shape):
             report.mismatched[key] = (tuple(tensor.shape), tuple(own[key].shape))

@@ -18,7 +18,7 @@ import json
 import logging
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -27,12 +27,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import FusionAdapterError, MissingFileError
-from ..fileio import atomic_write_bytes
+from ..errors import FusionAdapterError
 from ..nn.resnet import Bottleneck, ResNet
 from ..registry import register_side_branch
 from ..weights import bundled_weights
 from .base import IMAGENET_MEAN, IMAGENET_STD, FeatureInfo, SideBranch
+from .weights import BranchLoadReport, read_state_dict, save_branch_weights
 
 logger = logging.getLogger(__name__)
 
@@ -238,90 +238,18 @@ class Trans2SegBranch(SideBranch):
         return self.vit(self.backbone_features(x))
 
     def save(self, path: str | Path, extra: Mapping[str, torch.Tensor] | None = None, **metadata: Any) -> Path:
-        """Write the weights (plus ``extra`` tensors, e.g. a ``seg_head.*`` head) and config as safetensors, atomically."""
-        from safetensors.torch import save
-
-        tensors = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
-        tensors.update({k: v.detach().contiguous().cpu() for k, v in (extra or {}).items()})
-        meta = {"format": WEIGHTS_FORMAT, "config": json.dumps(self.config.to_dict())}
-        meta.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()})
-        path = Path(path)
-        atomic_write_bytes(path, save(tensors, metadata=meta))
-        return path
+        """Write the weights (plus ``extra`` tensors, e.g. a ``seg_head.*`` head) and config as safetensors."""
+        meta = {"format": WEIGHTS_FORMAT, "config": json.dumps(self.config.to_dict()), **metadata}
+        return save_branch_weights(self, path, meta, extra)
 
 
-@dataclass
-class Trans2SegLoadReport:
-    """What a checkpoint load did: keys loaded, ignored on purpose (and why), missing, unexpected."""
+class Trans2SegLoadReport(BranchLoadReport):
+    """What a Trans2Seg checkpoint load did (see :class:`~.weights.BranchLoadReport`)."""
 
-    loaded: list[str] = field(default_factory=list)
-    ignored: dict[str, list[str]] = field(default_factory=dict)
-    missing: list[str] = field(default_factory=list)
-    unexpected: list[str] = field(default_factory=list)
-    mismatched: dict[str, tuple[tuple[int, ...], tuple[int, ...]]] = field(default_factory=dict)
-
-    @property
-    def ok(self) -> bool:
-        """True when every model key was loaded and nothing unknown or mis-shaped was found."""
-        return not (self.missing or self.unexpected or self.mismatched)
-
-    def __str__(self) -> str:
-        lines = [f"loaded {len(self.loaded)} tensors"]
-        if self.ignored.get("decoder"):
-            lines.append(
-                f"ignored {len(self.ignored['decoder'])} decoder/segmentation-head keys on purpose "
-                "(the side branch is backbone + encoder only)"
-            )
-        if self.ignored.get("classifier"):
-            lines.append(f"ignored {len(self.ignored['classifier'])} ImageNet classifier keys (encoder.fc)")
-        if self.missing:
-            lines.append(f"missing {len(self.missing)} keys the model needs: {_preview(self.missing)}")
-        if self.unexpected:
-            lines.append(f"unexpected {len(self.unexpected)} keys: {_preview(self.unexpected)}")
-        if self.mismatched:
-            shown = ", ".join(f"{k}: checkpoint {a} vs model {b}" for k, (a, b) in list(self.mismatched.items())[:3])
-            lines.append(f"shape mismatch in {len(self.mismatched)} keys ({shown})")
-        return "; ".join(lines)
-
-
-def _preview(keys: Sequence[str], limit: int = 6) -> str:
-    shown = ", ".join(keys[:limit])
-    return shown + (f", ... (+{len(keys) - limit} more)" if len(keys) > limit else "")
-
-
-def read_state_dict(source: str | Path | Mapping[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """Tensors and metadata from a safetensors file, a weights-only torch file or a mapping."""
-    if isinstance(source, Mapping):
-        state, metadata = dict(source), {}
-    else:
-        path = Path(source)
-        if not path.is_file():
-            raise MissingFileError(f"checkpoint {str(path)!r} does not exist")
-        if path.suffix == ".safetensors":
-            from safetensors import safe_open
-
-            with safe_open(str(path), framework="pt") as handle:
-                metadata = dict(handle.metadata() or {})
-                state = {key: handle.get_tensor(key) for key in handle.keys()}
-        else:
-            try:
-                state = torch.load(str(path), map_location="cpu", weights_only=True)
-            except Exception as exc:
-                raise FusionAdapterError(
-                    f"{str(path)!r} is not a weights-only torch checkpoint ({exc}); save the state dict alone "
-                    "(torch.save(model.state_dict(), path)) or convert it to .safetensors"
-                ) from exc
-            metadata = {}
-            if not isinstance(state, Mapping):
-                raise FusionAdapterError(f"{str(path)!r} holds a {type(state).__name__}, not a state dict of tensors")
-    for wrapper in ("state_dict", "model", "net"):
-        if isinstance(state.get(wrapper), Mapping):
-            state = dict(state[wrapper])
-            break
-    state = {k: v for k, v in state.items() if isinstance(v, torch.Tensor)}
-    if not state:
-        raise FusionAdapterError("the checkpoint holds no tensors; expected a Trans2Seg state dict")
-    return state, metadata
+    REASONS = {
+        "decoder": "decoder/segmentation-head keys on purpose (the side branch is backbone + encoder only)",
+        "classifier": "ImageNet classifier keys (encoder.fc)",
+    }
 
 
 def _is_square_grid_embedding(tensor: torch.Tensor, dim: int) -> bool:
