@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -228,3 +229,5 @@ def test_the_runner_gives_each_tracker_the_channels_it_reads(tmp_path):
         fa.eval.run_tracker(fused.online_tracker(), rgb_only, tmp_path / "rgb", progress=False)
     frozen_boxes = np.loadtxt(tmp_path / "frozen" / "Cup_1.txt")
     assert frozen_boxes.shape == (4, 4)
+    record = json.loads((tmp_path / "fused" / "Cup_1_record.json").read_text())
+    assert record["aux"] == dataset[0].meta["aux"] and record["aux"]["modality"] == "depth"

@@ -53,7 +53,7 @@ IDENTITY_DEFAULTS: dict[str, Any] = {"precision": "float32", "tracker_precision"
 #: Record keys the runner fills per sequence; a caller's provenance may not use them.
 SEQUENCE_KEYS = frozenset(
     {"format", "format_version", "library_version", "sequence", "frames", "first_box", "dataset", "dataset_name",
-     "dataset_root", "split", "sequence_path", "results_sha256", "written_at"}
+     "dataset_root", "split", "sequence_path", "aux", "results_sha256", "written_at"}
 )  # fmt: skip
 
 
@@ -237,6 +237,7 @@ def sequence_record(sequence: TrackingSequence, run: Mapping[str, Any], dataset:
         "dataset_root": None if root is None else str(Path(root).resolve()),
         "split": getattr(dataset, "split", None),
         "sequence_path": None if sequence.path is None else str(Path(sequence.path).resolve()),
+        "aux": sequence.meta.get("aux"),  # the second sensor's channels and their preprocessing (None: RGB only)
         **run,
         "written_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
