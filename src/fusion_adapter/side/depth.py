@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -28,7 +28,7 @@ from ..nn.resnet import BasicBlock, Bottleneck, ResNet
 from ..registry import register_side_branch
 from ..weights import bundled_weights
 from .base import FeatureInfo, SideBranch
-from .weights import BranchLoadReport, read_state_dict, save_branch_weights
+from .weights import BranchLoadReport, ConfigRecord, read_state_dict, save_branch_weights
 
 logger = logging.getLogger(__name__)
 
@@ -42,7 +42,7 @@ _PREFIX = "backbone."
 
 
 @dataclass(frozen=True)
-class DepthResNetConfig:
+class DepthResNetConfig(ConfigRecord):
     """The ResNet's block type, blocks per stage (layer4's count is kept for the name only) and width."""
 
     block: Literal["basic", "bottleneck"] = "basic"
@@ -52,21 +52,6 @@ class DepthResNetConfig:
     def __post_init__(self) -> None:
         if self.block not in _BLOCKS:
             raise FusionAdapterError(f"block must be one of {sorted(_BLOCKS)}, got {self.block!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready dict (stored in the metadata of saved weights)."""
-        data = asdict(self)
-        data["layers"] = list(self.layers)
-        return data
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> DepthResNetConfig:
-        """Build from a dict, ignoring keys this version does not know."""
-        known = {f.name for f in fields(cls)}
-        values = {k: v for k, v in data.items() if k in known}
-        if "layers" in values:
-            values["layers"] = tuple(int(n) for n in values["layers"])
-        return cls(**values)
 
 
 RESNET18 = DepthResNetConfig("basic", (2, 2, 2, 2), 64)

@@ -18,7 +18,7 @@ import json
 import logging
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +32,7 @@ from ..nn.resnet import Bottleneck, ResNet
 from ..registry import register_side_branch
 from ..weights import bundled_weights
 from .base import IMAGENET_MEAN, IMAGENET_STD, FeatureInfo, SideBranch
-from .weights import BranchLoadReport, read_state_dict, save_branch_weights
+from .weights import BranchLoadReport, ConfigRecord, read_state_dict, save_branch_weights
 
 logger = logging.getLogger(__name__)
 
@@ -47,7 +47,7 @@ _BACKBONE_ONLY_PREFIXES = ("conv1.", "bn1.", "layer1.", "layer2.", "layer3.", "l
 
 
 @dataclass(frozen=True)
-class Trans2SegConfig:
+class Trans2SegConfig(ConfigRecord):
     """Sizes of the backbone (ResNet with deep stem, output stride 16) and the transformer encoder."""
 
     layers: tuple[int, int, int, int] = (3, 4, 6, 3)
@@ -64,21 +64,6 @@ class Trans2SegConfig:
             raise FusionAdapterError(f"embed_dim {self.embed_dim} must be divisible by num_heads {self.num_heads}")
         if self.depth < 1 or self.pos_grid < 1:
             raise FusionAdapterError("depth and pos_grid must be positive")
-
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready dict (stored in the metadata of saved weights)."""
-        data = asdict(self)
-        data["layers"] = list(self.layers)
-        return data
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> Trans2SegConfig:
-        """Build from a dict, ignoring keys this version does not know (forward compatible)."""
-        known = {f.name for f in fields(cls)}
-        values = {k: v for k, v in data.items() if k in known}
-        if "layers" in values:
-            values["layers"] = tuple(int(n) for n in values["layers"])
-        return cls(**values)
 
 
 MEDIUM = Trans2SegConfig()

@@ -8,15 +8,30 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Self
 
 import torch
 from torch import nn
 
 from ..errors import FusionAdapterError, MissingFileError
 from ..fileio import atomic_write_bytes
+
+
+class ConfigRecord:
+    """Mixin of a branch's frozen-dataclass config: a JSON-ready dict for weight files, and back (tuples are
+    stored as lists; keys this version does not know are ignored, so newer files still load)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict (stored in the metadata of saved weights)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Self:
+        """Build from a dict, ignoring keys this version does not know (forward compatible)."""
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k in known})
 
 
 @dataclass
