@@ -14,7 +14,6 @@ ships weights trained by ``fusion-adapter train-side --branch depth_tiny`` on th
 from __future__ import annotations
 
 import json
-import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,9 +27,14 @@ from ..nn.resnet import BasicBlock, Bottleneck, ResNet
 from ..registry import register_side_branch
 from ..weights import bundled_weights
 from .base import FeatureInfo, SideBranch
-from .weights import BranchLoadReport, ConfigRecord, read_state_dict, save_branch_weights
-
-logger = logging.getLogger(__name__)
+from .weights import (
+    BranchLoadReport,
+    ConfigRecord,
+    install_weights,
+    map_checkpoint,
+    read_state_dict,
+    save_branch_weights,
+)
 
 WEIGHTS_FORMAT = "fusion_adapter.depth_resnet"
 #: ImageNet's mean/std averaged over RGB: the default normalisation of a one-channel depth branch.
@@ -167,15 +171,7 @@ def load_depth_resnet_weights(
     state, _ = read_state_dict(source)
     report = DepthLoadReport()
     own = branch.state_dict()
-    mapped: dict[str, torch.Tensor] = {}
-    for key, tensor in state.items():
-        target, reason = _map_key(key)
-        if target is None:
-            report.ignored.setdefault(reason or "other", []).append(key)
-        elif target not in own:
-            report.unexpected.append(key)
-        else:
-            mapped[target] = tensor
+    mapped = map_checkpoint(state, own, _map_key, report)
     conv1 = _PREFIX + "conv1.weight"
     if conv1 in mapped and mapped[conv1].dim() == 4 and mapped[conv1].shape[1] == 3 and own[conv1].shape[1] == 1:
         mapped[conv1] = mapped[conv1].mean(dim=1, keepdim=True)
@@ -204,11 +200,7 @@ def load_depth_resnet_weights(
             f"cannot load the ResNet checkpoint into {type(branch).__name__}: {report}.{hint} "
             "Pass strict=False to load the rest."
         )
-    branch.load_state_dict({k: v for k, v in mapped.items() if k not in report.mismatched}, strict=False)
-    if branch.frozen:
-        branch.freeze()
-    branch.load_report = report
-    logger.info("depth side branch: %s", report)
+    install_weights(branch, mapped, report, "depth")
     return report
 
 

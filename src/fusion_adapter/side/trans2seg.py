@@ -15,7 +15,6 @@ No official checkpoint was published; load the user's (:func:`load_trans2seg_wei
 from __future__ import annotations
 
 import json
-import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -32,9 +31,14 @@ from ..nn.resnet import Bottleneck, ResNet
 from ..registry import register_side_branch
 from ..weights import bundled_weights
 from .base import IMAGENET_MEAN, IMAGENET_STD, FeatureInfo, SideBranch
-from .weights import BranchLoadReport, ConfigRecord, read_state_dict, save_branch_weights
-
-logger = logging.getLogger(__name__)
+from .weights import (
+    BranchLoadReport,
+    ConfigRecord,
+    install_weights,
+    map_checkpoint,
+    read_state_dict,
+    save_branch_weights,
+)
 
 WEIGHTS_FORMAT = "fusion_adapter.trans2seg"
 _CHECKPOINT_VIT_PREFIX = "transformer_head.transformer.vit."
@@ -276,15 +280,7 @@ def load_trans2seg_weights(
     state, _ = read_state_dict(source)
     report = Trans2SegLoadReport()
     own = branch.state_dict()
-    mapped: dict[str, torch.Tensor] = {}
-    for key, tensor in state.items():
-        target, reason = _map_key(key)
-        if target is None:
-            report.ignored.setdefault(reason or "other", []).append(key)
-        elif target not in own:
-            report.unexpected.append(key)
-        else:
-            mapped[target] = tensor
+    mapped = map_checkpoint(state, own, _map_key, report)
     pos_key = "vit.pos_embed"
     adopt_pos = pos_key in mapped and _is_square_grid_embedding(mapped[pos_key], own[pos_key].shape[-1])
     for key, tensor in mapped.items():
@@ -302,11 +298,7 @@ def load_trans2seg_weights(
         )
     if adopt_pos and mapped[pos_key].shape != own[pos_key].shape:
         branch.vit.pos_embed = nn.Parameter(mapped[pos_key].clone(), requires_grad=branch.vit.pos_embed.requires_grad)
-    branch.load_state_dict({k: v for k, v in mapped.items() if k not in report.mismatched}, strict=False)
-    if branch.frozen:
-        branch.freeze()
-    branch.load_report = report
-    logger.info("Trans2Seg side branch: %s", report)
+    install_weights(branch, mapped, report, "Trans2Seg")
     return report
 
 

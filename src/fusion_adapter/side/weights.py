@@ -7,7 +7,8 @@ ResNets): one reader of safetensors / weights-only torch files, one load report,
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+import logging
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar, Self
@@ -17,6 +18,8 @@ from torch import nn
 
 from ..errors import FusionAdapterError, MissingFileError
 from ..fileio import atomic_write_bytes
+
+logger = logging.getLogger(__name__)
 
 
 class ConfigRecord:
@@ -69,6 +72,36 @@ class BranchLoadReport:
             shown = ", ".join(f"{k}: checkpoint {a} vs model {b}" for k, (a, b) in list(self.mismatched.items())[:3])
             lines.append(f"shape mismatch in {len(self.mismatched)} keys ({shown})")
         return "; ".join(lines)
+
+
+def map_checkpoint(
+    state: Mapping[str, torch.Tensor],
+    own: Mapping[str, torch.Tensor],
+    map_key: Callable[[str], tuple[str | None, str | None]],
+    report: BranchLoadReport,
+) -> dict[str, torch.Tensor]:
+    """The checkpoint's tensors under the branch's key names; ``map_key`` gives (our key, None) or (None, why
+    it is ignored), and ``report`` records the ignored and the unexpected keys."""
+    mapped: dict[str, torch.Tensor] = {}
+    for key, tensor in state.items():
+        target, reason = map_key(key)
+        if target is None:
+            report.ignored.setdefault(reason or "other", []).append(key)
+        elif target not in own:
+            report.unexpected.append(key)
+        else:
+            mapped[target] = tensor
+    return mapped
+
+
+def install_weights(branch: nn.Module, mapped: Mapping[str, torch.Tensor], report: BranchLoadReport, name: str) -> None:
+    """Load the checked tensors (all but the mis-shaped ones) into ``branch``, keep it frozen if it was, and keep
+    ``report`` as ``branch.load_report``."""
+    branch.load_state_dict({k: v for k, v in mapped.items() if k not in report.mismatched}, strict=False)
+    if getattr(branch, "frozen", False):
+        branch.freeze()
+    branch.load_report = report
+    logger.info("%s side branch: %s", name, report)
 
 
 def preview(keys: Sequence[str], limit: int = 6) -> str:
