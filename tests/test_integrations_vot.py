@@ -111,18 +111,19 @@ class _Broken(_Still):
 class _Session:
     """serve() in a thread of this process, on pipes handed over through TRAX_IN / TRAX_OUT."""
 
-    def __init__(self, tracker, monkeypatch) -> None:
+    def __init__(self, tracker, monkeypatch, **serve_options) -> None:
         self.server_in, self.client_out = os.pipe()
         self.client_in, self.server_out = os.pipe()
         monkeypatch.setenv("TRAX_IN", str(self.server_in))
         monkeypatch.setenv("TRAX_OUT", str(self.server_out))
         self.result: dict[str, object] = {}
+        self.serve_options = serve_options
         self.thread = threading.Thread(target=self._run, args=(tracker,), daemon=True)
         self.thread.start()
 
     def _run(self, tracker) -> None:
         try:
-            self.result["frames"] = serve(tracker, name="still")
+            self.result["frames"] = serve(tracker, name="still", **self.serve_options)
         except Exception as exc:  # noqa: BLE001 (the test inspects what the server raised)
             self.result["error"] = exc
 
@@ -213,13 +214,63 @@ def test_a_malformed_message_gets_a_trax_error_and_lines_that_are_no_message_are
         session.close()
 
 
-def test_vot_command_refuses_channels_it_cannot_serve_yet(tmp_path, capsys):
-    refused = [("color,depth", "issue 15"), ("thermal", "unknown TraX channel"), ("ir", "--channels color")]
+def test_vot_command_refuses_channels_it_cannot_serve(tmp_path, capsys):
+    refused = [("color,depth,ir", "two second sensors"), ("thermal", "unknown TraX channel"),
+               ("ir", "--channels color")]
     for channels, message in refused:
         with pytest.raises(SystemExit) as stopped:
             main(["vot", "--adapter", str(tmp_path), "--channels", channels])
         assert stopped.value.code == 2
         assert message in capsys.readouterr().err
+
+
+class _StillRGBD(_Still):
+    """A tracker whose side branches read one aux channel: it keeps the frames it was given."""
+
+    aux_channels = 1
+
+    def initialize(self, image, box):
+        self.frames = [image]
+        super().initialize(image, box)
+
+    def track(self, image):
+        self.frames.append(image)
+        return super().track(image)
+
+
+def test_rgbd_sessions_stack_the_depth_channel_as_the_readers_do(tmp_path, monkeypatch):
+    import cv2
+
+    from fusion_adapter.data.multimodal import DepthPreprocessing, prepare_depth
+
+    colour, depth_mm = tmp_path / "00000001.jpg", tmp_path / "00000001.png"
+    cv2.imwrite(str(colour), np.full((24, 32, 3), 90, np.uint8))
+    depth = np.full((24, 32), 3000, np.uint16)
+    depth[8:16, 10:20] = 1200
+    cv2.imwrite(str(depth_mm), depth)
+    tracker = _StillRGBD()
+    session = _Session(tracker, monkeypatch, channels=("color", "depth"))
+    try:
+        client = _client((session.client_out, session.client_in), [])
+        assert client.channels == ["color", "depth"]
+        images = {"color": FileImage.create(str(colour)), "depth": FileImage.create(str(depth_mm))}
+        client.initialize(images, [(_rectangle((10, 8, 10, 8)), {})], {})
+        client.frame(images, {}, [])
+        small = tmp_path / "small.png"
+        cv2.imwrite(str(small), depth[:12, :16])
+        with pytest.raises(trax.TraxException, match="depth image is 16x12 but the color image 32x24"):
+            client.frame({"color": FileImage.create(str(colour)), "depth": FileImage.create(str(small))}, {}, [])
+        assert isinstance(session.finished()["error"], TraxSessionError)
+    finally:
+        session.close()
+    assert [f.shape for f in tracker.frames] == [(24, 32, 4), (24, 32, 4)]
+    np.testing.assert_array_equal(tracker.frames[1][:, :, 3:], prepare_depth(depth, DepthPreprocessing()))
+    with pytest.raises(fa.FusionAdapterError, match="read 1 aux channel.*--channels color,depth"):
+        serve(_StillRGBD(), name="still")
+    with pytest.raises(fa.FusionAdapterError, match="read RGB only"):
+        serve(_Still(), channels=("color", "ir"), name="still")
+    with pytest.raises(fa.FusionAdapterError, match="3 channel.*--depth-form"):
+        serve(_StillRGBD(), channels=("color", "depth"), aux=DepthPreprocessing(form="jet"), name="still")
 
 
 @pytest.mark.skipif(

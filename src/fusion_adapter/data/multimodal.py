@@ -105,15 +105,18 @@ class DepthPreprocessing(_Preprocessing):
     def read_file(self, path: Path, label: str) -> np.ndarray:
         """Decode a 16-bit depth PNG and prepare it; FrameReadError naming ``label`` (frame and sequence) and the fix
         for a multi-channel or 8-bit file."""
-        depth = decode_image_file(path, cv2.IMREAD_UNCHANGED, what=f"depth {label}")
+        return self.prepare(decode_image_file(path, cv2.IMREAD_UNCHANGED, what=f"depth {label}"), f"{label} ({path})")
+
+    def prepare(self, depth: np.ndarray, label: str) -> np.ndarray:
+        """A decoded depth frame (H x W uint16 millimetres) checked and prepared (:func:`prepare_depth`)."""
         if depth.ndim == 3 and depth.shape[2] != 1:
             raise FrameReadError(
-                f"depth {label} ({path}) has {depth.shape[2]} channels; a depth frame is one channel of millimetres "
+                f"depth {label} has {depth.shape[2]} channels; a depth frame is one channel of millimetres "
                 "(a 16-bit PNG): use the sensor's raw depth images, not a colourised rendering"
             )
         if depth.dtype != np.uint16:
             raise FrameReadError(
-                f"depth {label} ({path}) is {depth.dtype.itemsize * 8}-bit ({depth.dtype}) where 16-bit millimetres "
+                f"depth {label} is {depth.dtype.itemsize * 8}-bit ({depth.dtype}) where 16-bit millimetres "
                 "are expected; an 8-bit copy has lost the depth scale: use the dataset's original 16-bit PNGs"
             )
         return prepare_depth(depth, self)
@@ -138,6 +141,17 @@ class ThermalPreprocessing(_Preprocessing):
         if self.form == "gray":
             return decode_image_file(path, cv2.IMREAD_GRAYSCALE, what=what)[..., None]
         return cv2.cvtColor(decode_image_file(path, cv2.IMREAD_COLOR, what=what), cv2.COLOR_BGR2RGB)
+
+    def prepare(self, image: np.ndarray, label: str) -> np.ndarray:
+        """A decoded infrared frame (H x W, H x W x 1 or RGB H x W x 3, uint8) as H x W x ``channels`` uint8."""
+        if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
+            raise FrameReadError(
+                f"infrared {label} is {image.dtype} of shape {image.shape}; send 8-bit grey or RGB infrared images"
+            )
+        grey = image.reshape(image.shape[0], image.shape[1], -1)
+        if self.form == "gray":
+            return grey if grey.shape[2] == 1 else cv2.cvtColor(grey, cv2.COLOR_RGB2GRAY)[..., None]
+        return np.repeat(grey, 3, axis=2) if grey.shape[2] == 1 else grey
 
 
 def prepare_depth(depth_mm: np.ndarray, options: DepthPreprocessing | None = None) -> np.ndarray:

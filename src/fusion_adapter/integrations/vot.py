@@ -9,11 +9,15 @@ which answers the toolkit's TraX requests until it quits:
   of the score map), which long-term and RGB-D analyses threshold;
 * ``quit``: the loop ends, exit status 0.
 
-The ``color`` channel is read from a file path, a memory image or an encoded buffer. Other channels
-(``depth``, ``ir``) wait for the second-sensor support of the modalities issue; until it lands only
-``color`` is served. A request the tracker cannot answer (an unreadable image, a box without area,
-several objects) ends the session with a TraX quit message whose reason says why, so the client gets
-a TraX error instead of waiting; a malformed message makes the TraX library report an error, and the
+Every channel is read from a file path, a memory image or an encoded buffer. With ``depth`` or ``ir``
+beside ``color`` (``channels=("color", "depth")``) each request's frames are stacked as the second-sensor
+readers stack them (H x W x (3 + C): RGB, then the depth prepared by ``aux`` (a ``DepthPreprocessing``;
+16-bit millimetres in) or the infrared by a ``ThermalPreprocessing``), for a tracker whose side branches
+read those C aux channels (``tracker.aux_channels``); the two must agree before the session starts.
+
+A request the tracker cannot answer (an unreadable image, a box without area, several objects) ends the
+session with a TraX quit message whose reason says why, so the client gets a TraX error instead of
+waiting; a malformed message makes the TraX library report an error, and the
 loop ends with :class:`TraxSessionError`.
 """
 
@@ -32,15 +36,20 @@ from . import require
 __all__ = [
     "SERVED_CHANNELS",
     "SUPPORTED_CHANNELS",
+    "AUX_CHANNELS",
     "TraxSessionError",
     "check_channels",
+    "check_tracker_channels",
     "protect_protocol_stream",
     "serve",
 ]
 
-#: Channels a TraX client may send; SERVED_CHANNELS are the ones this tracker reads today.
+#: Channels a TraX client may send; the tracker reads color, plus at most one second sensor.
 SUPPORTED_CHANNELS = ("color", "depth", "ir")
+#: What :func:`serve` asks for unless told otherwise.
 SERVED_CHANNELS = ("color",)
+#: The second-sensor channels and the modality their frames carry in a stacked frame.
+AUX_CHANNELS = {"depth": "depth", "ir": "thermal"}
 
 
 class TraxSessionError(FusionAdapterError, RuntimeError):
@@ -52,7 +61,7 @@ class _RequestError(FusionAdapterError):
 
 
 def check_channels(channels: Sequence[str]) -> tuple[str, ...]:
-    """The TraX channels to ask the client for; refuses names TraX lacks and channels not served yet."""
+    """The TraX channels to ask the client for: color, and at most one of depth and ir (one second sensor)."""
     wanted = tuple(dict.fromkeys(c.strip() for c in channels if c.strip()))
     unknown = [c for c in wanted if c not in SUPPORTED_CHANNELS]
     if unknown:
@@ -61,14 +70,34 @@ def check_channels(channels: Sequence[str]) -> tuple[str, ...]:
         )
     if "color" not in wanted:
         raise FusionAdapterError("the tracker needs the color channel; pass --channels color")
-    later = [c for c in wanted if c not in SERVED_CHANNELS]
-    if later:
+    sensors = [c for c in wanted if c in AUX_CHANNELS]
+    if len(sensors) > 1:
         raise FusionAdapterError(
-            f"the {', '.join(later)} channel(s) would feed the adapter's second modality, which needs the "
-            "second-sensor support of the modalities issue (issue 15); it has not landed, so this tracker "
-            "serves the color channel only: use --channels color"
+            f"the channels {', '.join(sensors)} are two second sensors; a stacked frame carries one: pass "
+            "--channels color,depth or --channels color,ir"
         )
     return wanted
+
+
+def check_tracker_channels(tracker: Any, channels: Sequence[str], aux: Any = None) -> None:
+    """Refuse a session whose channels do not give ``tracker`` the aux channels its side branches read."""
+    reads = int(getattr(tracker, "aux_channels", 0))
+    sensors = [c for c in channels if c in AUX_CHANNELS]
+    if reads and not sensors:
+        raise FusionAdapterError(
+            f"the tracker's side branches read {reads} aux channel(s) of a second sensor; serve it with "
+            "--channels color,depth (or color,ir)"
+        )
+    if sensors and not reads:
+        raise FusionAdapterError(
+            f"the tracker's side branches read RGB only, so the {sensors[0]} channel would go unused; serve it "
+            "with --channels color"
+        )
+    if sensors and aux is not None and aux.channels != reads:
+        raise FusionAdapterError(
+            f"the {sensors[0]} frames are prepared as {aux.channels} channel(s) ({aux.form}) but the side branches "
+            f"read {reads}; choose the form they were trained on (--depth-form gray: 1, jet: 3)"
+        )
 
 
 def protect_protocol_stream() -> None:
@@ -86,6 +115,7 @@ def serve(
     tracker: Any,
     *,
     channels: Sequence[str] = SERVED_CHANNELS,
+    aux: Any = None,
     name: str = "fusion-adapter",
     description: str = "",
     metadata: dict[str, str] | None = None,
@@ -93,13 +123,25 @@ def serve(
 ) -> int:
     """Answer TraX requests with ``tracker`` (``initialize(image, box)`` / ``track(image) -> (box, score)``).
 
+    ``aux`` prepares the depth or ir channel (default ``DepthPreprocessing()`` / ``ThermalPreprocessing()``).
     Returns the number of frames tracked when the client quits; raises :class:`TraxSessionError` when
     the session breaks (after telling the client why, when it still can).
     """
     trax = require("trax", package="vot-trax", extra="vot")
     from trax.server import Server
 
+    from ..data.multimodal import DepthPreprocessing, ThermalPreprocessing
+
     channels = check_channels(channels)
+    sensor = next((c for c in channels if c in AUX_CHANNELS), None)
+    if sensor is not None and aux is None:
+        aux = DepthPreprocessing() if sensor == "depth" else ThermalPreprocessing()
+    check_tracker_channels(tracker, channels, aux)
+
+    def frame(images: dict[str, Any] | None) -> np.ndarray:
+        color = _read_color(images)
+        return color if sensor is None else _stack(color, _read_aux(images, sensor, aux), sensor)
+
     say = log or (lambda message: None)
     formats = [trax.Image.PATH, trax.Image.MEMORY, trax.Image.BUFFER]
     try:
@@ -123,7 +165,7 @@ def serve(
                 return frames
             if request.type == trax.TraxStatus.INITIALIZE:
                 box = _initial_box(request.objects)
-                tracker.initialize(_read_color(request.image), box)
+                tracker.initialize(frame(request.image), box)
                 initialised = True
                 server.status([(trax.Rectangle.create(*box), {"confidence": 1.0})])
             elif request.type == trax.TraxStatus.FRAME:
@@ -134,7 +176,7 @@ def serve(
                         "a frame request carried new objects; this tracker follows one object, so re-initialise "
                         "it with an initialize request"
                     )
-                output = tracker.track(_read_color(request.image))
+                output = tracker.track(frame(request.image))
                 box, score = output if _is_box_and_score(output) else (output, 1.0)
                 x, y, w, h = (float(v) for v in np.asarray(box, dtype=np.float64).reshape(4))
                 server.status([(trax.Rectangle.create(x, y, w, h), {"confidence": float(score)})])
@@ -214,6 +256,46 @@ def _read_color(images: dict[str, Any] | None) -> np.ndarray:
     except FrameReadError as exc:
         raise _RequestError(str(exc)) from None
     raise _RequestError(f"the color image came as {kind}; send a file path, a memory image or a buffer")
+
+
+def _read_aux(images: dict[str, Any] | None, channel: str, aux: Any) -> np.ndarray:
+    """The ``channel`` image of a request (depth: 16-bit millimetres; ir: 8-bit) prepared by ``aux``."""
+    from pathlib import Path
+
+    import cv2
+    import trax
+
+    from ..data.sequence import FrameReadError
+
+    image = (images or {}).get(channel)
+    if image is None:
+        raise _RequestError(f"the request has no {channel} image; the tracker reads the color and {channel} channels")
+    kind = _kind(image)
+    try:
+        if kind == trax.Image.PATH:
+            return aux.read_file(Path(image.path()), "image")
+        if kind == trax.Image.MEMORY:
+            return aux.prepare(np.asarray(image.array()), "memory image")
+        if kind == trax.Image.BUFFER:
+            decoded = cv2.imdecode(np.frombuffer(image.buffer(), np.uint8), cv2.IMREAD_UNCHANGED)
+            if decoded is None:
+                raise _RequestError(f"the {channel} buffer could not be decoded; send a PNG")
+            if decoded.ndim == 3 and decoded.shape[2] == 3:
+                decoded = cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB)
+            return aux.prepare(decoded, "image buffer")
+    except FrameReadError as exc:
+        raise _RequestError(str(exc)) from None
+    raise _RequestError(f"the {channel} image came as {kind}; send a file path, a memory image or a buffer")
+
+
+def _stack(color: np.ndarray, sensor_frame: np.ndarray, channel: str) -> np.ndarray:
+    """RGB and the prepared second-sensor frame as one H x W x (3 + C) frame, checked for the same size."""
+    if sensor_frame.shape[:2] != color.shape[:2]:
+        raise _RequestError(
+            f"the {channel} image is {sensor_frame.shape[1]}x{sensor_frame.shape[0]} but the color image "
+            f"{color.shape[1]}x{color.shape[0]}; send registered frames of one size"
+        )
+    return np.concatenate([color, sensor_frame], axis=2)
 
 
 def _kind(item: Any) -> str:

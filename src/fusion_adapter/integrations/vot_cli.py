@@ -26,7 +26,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--channels",
         default="color",
-        help="comma-separated TraX channels to read (default color; depth and ir wait for second-sensor support)",
+        help="comma-separated TraX channels to read: color, plus depth or ir for an adapter whose side branch reads "
+        "a second sensor (default color)",
+    )
+    parser.add_argument(
+        "--depth-form", default="gray", choices=("gray", "jet"),
+        help="how depth frames are prepared for the side branch: one grey channel or a JET colour map (default gray)",
     )
     parser.add_argument("--device", default=None, help="torch device for the fused network, e.g. cuda (default: cpu)")
     parser.add_argument("--name", default=None, help="tracker name announced to the client (default: from the adapter)")
@@ -34,9 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..cli import usage_error
+    from ..data.multimodal import DepthPreprocessing
     from ..errors import FusionAdapterError
     from . import fused_for_tracking
-    from .vot import check_channels, protect_protocol_stream, serve
+    from .vot import check_channels, check_tracker_channels, protect_protocol_stream, serve
 
     try:
         channels = check_channels(args.channels.split(","))
@@ -50,6 +56,11 @@ def run(args: argparse.Namespace) -> int:
         network_kwargs["pretrained"] = True
     fused = fused_for_tracking(args.adapter, device=args.device, **network_kwargs)
     tracker = fused.online_tracker()
+    aux = DepthPreprocessing(form=args.depth_form) if "depth" in channels else None
+    try:
+        check_tracker_channels(tracker, channels, aux)
+    except FusionAdapterError as exc:
+        usage_error(str(exc))
     name = args.name or f"{fused.tracker_name}+{args.adapter.resolve().name}"
 
     def log(message: str) -> None:
@@ -58,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
     frames = serve(
         tracker,
         channels=channels,
+        aux=aux,
         name=name,
         description=f"{fused.tracker_name} fused with the adapter in {args.adapter.resolve()}",
         metadata={"adapter": str(args.adapter.resolve())},
