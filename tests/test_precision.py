@@ -166,7 +166,7 @@ def test_caches_keep_their_precision_and_never_mix(tiny_parts, images):
         with pytest.raises(fa.FusionAdapterError, match="precision changed .* never reused"):
             net.head.feature_extractor(backbone)  # fp32 side features are not used for bf16
         backbone = net.feature_extractor(images)["layer3"]
-        assert {s[0].dtype for s in hooks.side_cache._items.values()} == {torch.bfloat16}  # kept as computed
+        assert {s.features[0].dtype for s in hooks.side_cache._items.values()} == {torch.bfloat16}  # as computed
         computed = hooks.fused_computed
         bf16 = net.head.feature_extractor(backbone)
         again = net.head.feature_extractor(backbone.clone())

@@ -137,6 +137,25 @@ def test_pytracking_style_network_handed_stacked_images_keeps_its_memory_pairing
     fused.detach()
 
 
+def test_one_rgb_crop_with_two_depth_crops_fuses_each_with_its_own_depth():
+    """Regression: cached fused results were keyed by the backbone features (RGB) alone, so a second depth crop
+    of the same RGB crop got the first one's fused features back in eval mode."""
+    torch.manual_seed(5)
+    net, side = TinyTracker(), RecordingBranch("aux", 1)
+    fused = fa.attach(net, tiny_adapter(), side, spec=TINY_SPEC).eval()
+    rgb = torch.rand(1, 3, 32, 32)
+    near, far = torch.zeros(1, 1, 32, 32), torch.ones(1, 1, 32, 32)
+    with torch.no_grad():
+        outputs = [net(torch.cat([rgb, depth], 1)) for depth in (near, far, near)]
+        with fused.disabled():
+            main = net.head.feature_extractor(net.feature_extractor(rgb)["layer3"])
+        expected = [fused.adapter(main, [side(depth)]) for depth in (near, far)]
+    assert not torch.equal(outputs[0], outputs[1]) and torch.equal(outputs[0], outputs[2])
+    for output, depth_expected in zip(outputs[:2], expected):
+        torch.testing.assert_close(output, net.head.classifier(depth_expected))
+    fused.detach()
+
+
 def test_branches_declare_what_they_read_and_must_agree_on_the_aux_channels():
     assert fa.side.side_input_of(TinySide()) == ("rgb", 0)
     with pytest.raises(FusionAdapterError, match="side_input must be one of"):

@@ -45,7 +45,7 @@ import weakref
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
@@ -141,6 +141,13 @@ def check_attached(net: nn.Module) -> None:
     so that a tracker built on a fused model never goes on with the plain network."""
     if getattr(net, "attached", True) is False:
         raise StateError(DETACHED_MESSAGE)
+
+
+class _SideSample(NamedTuple):
+    """One sample's side features and the digest of the aux channels they were computed from (b"" for RGB)."""
+
+    features: tuple[torch.Tensor, ...]
+    source: bytes
 
 
 class _LRU:
@@ -297,7 +304,9 @@ class _FusionHooks:
         side_features = self._run_side(images, aux)
         self.side_cache.reserve(batch * (2 + _count_tensors(output)))
         self.fused_cache.reserve(batch)
-        samples = [tuple(f[i].clone() for f in side_features) for i in range(batch)]
+        # A sample's aux channels are part of its identity: one RGB crop with two depth crops fuses twice.
+        sources = fingerprints(aux) if aux is not None else [b""] * batch
+        samples = [_SideSample(tuple(f[i].clone() for f in side_features), sources[i]) for i in range(batch)]
         tag = self._precision_tag()
         for tensor in [images, *_iter_tensors(output)]:
             if tensor.dim() >= 1 and tensor.shape[0] == batch:
@@ -365,9 +374,10 @@ class _FusionHooks:
     def _fuse(self, main: torch.Tensor, digests: list[bytes]) -> torch.Tensor:
         reuse = not self.adapter.training and not torch.is_grad_enabled()
         state = self._state_token() if reuse else b""
-        keys = [digest + state for digest in digests]
-        cached = [self.fused_cache.get(key) for key in keys] if reuse else [None] * len(keys)
         tag = self._precision_tag()
+        entries = [self.side_cache.get(digest + tag) for digest in digests]
+        keys = [digest + (e.source if e is not None else b"") + state for digest, e in zip(digests, entries)]
+        cached = [self.fused_cache.get(key) for key in keys] if reuse else [None] * len(keys)
         # Without reuse every sample is computed; with it, each missing key once (a batch may repeat a frame).
         first_of: dict[bytes, int] = {}
         todo = []
@@ -380,10 +390,9 @@ class _FusionHooks:
             return torch.stack(cached)
         sides = []
         for i in todo:
-            sample = self.side_cache.get(digests[i] + tag)
-            if sample is None:
+            if entries[i] is None:
                 raise ContractError(self._unpaired_message())
-            sides.append(sample)
+            sides.append(entries[i].features)
         side_batches = [torch.stack([s[k] for s in sides]) for k in range(len(sides[0]))]
         index = torch.tensor(todo, device=main.device)
         computed = self._run_adapter(main.index_select(0, index), side_batches)
