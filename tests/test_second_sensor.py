@@ -250,3 +250,22 @@ def test_the_runner_gives_each_tracker_the_channels_it_reads(tmp_path):
     assert frozen_boxes.shape == (4, 4)
     record = json.loads((tmp_path / "fused" / "Cup_1_record.json").read_text())
     assert record["aux"] == dataset[0].meta["aux"] and record["aux"]["modality"] == "depth"
+
+
+def test_track_and_eval_commands_read_second_sensor_benchmarks_with_splits_and_forms(tmp_path, capsys):
+    from fusion_adapter.cli import main
+
+    root = _write_depthtrack(tmp_path / "rgbd")
+    _write_depthtrack(root, "Camo_1")
+    common = ["--dataset", "depthtrack", "--dataset-root", str(root), "--split", "names:Camo*"]
+    assert main(["track", "--tracker", "tomp_tiny", *common, "--depth-form", "jet", "--out",
+                 str(tmp_path / "frozen")]) == 0
+    assert sorted(p.name for p in (tmp_path / "frozen").glob("*.txt")) == ["Camo_1.txt", "Camo_1_confidence.txt",
+                                                                          "Camo_1_time.txt"]
+    record = json.loads((tmp_path / "frozen" / "Camo_1_record.json").read_text())
+    assert record["aux"]["preprocessing"]["form"] == "jet" and record["aux"]["channels"] == 3
+    assert main(["eval", *common, "--results", f"frozen={tmp_path / 'frozen'}", "--metric", "longterm"]) == 0
+    assert "F-score" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["eval", "--dataset", "totb", "--dataset-root", str(root), "--depth-form", "jet", "--results", "a=b"])
+    assert "--depth-form is for depthtrack and vot-rgbd, not totb" in capsys.readouterr().err

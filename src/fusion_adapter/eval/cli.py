@@ -39,7 +39,23 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", default="totb", choices=DATASETS, help="dataset layout (default: totb)")
     parser.add_argument("--split", help="named split: totem-train, totem-test, videos:1-10, ... (default: all)")
     parser.add_argument("--subset", help="GOT-10k subset folder: train, val or test")
+    parser.add_argument(
+        "--depth-form", choices=("gray", "jet"),
+        help="depthtrack / vot-rgbd: depth as one grey channel or a JET colour map (default gray)",
+    )
+    parser.add_argument(
+        "--infrared-form", choices=("gray", "rgb"),
+        help="lasher / rgbt234: infrared as one grey channel or three (default gray)",
+    )
     parser.add_argument("--on-error", default="raise", choices=("raise", "skip"), help="bad sequences: stop or skip")
+
+
+#: Dataset kinds without named splits (one folder, one video), and the kinds each second-sensor option is for.
+_UNSPLIT = ("folder", "video")
+_SENSOR_OPTIONS = {
+    "depth_form": ("depth", ("depthtrack", "vot-rgbd")),
+    "infrared_form": ("thermal", ("lasher", "rgbt234")),
+}
 
 
 def load_dataset_from_args(args: argparse.Namespace):  # -> Dataset
@@ -47,10 +63,17 @@ def load_dataset_from_args(args: argparse.Namespace):  # -> Dataset
     from ..data.readers import load_dataset
 
     options: dict[str, object] = {"on_error": args.on_error}
-    if args.dataset in ("totb", "lasot", "got10k"):
+    if args.dataset not in _UNSPLIT:
         options["split"] = args.split
     elif args.split:
-        usage_error(f"--split applies to totb, lasot and got10k, not {args.dataset}")
+        usage_error(f"--split applies to benchmarks of several sequences, not {args.dataset}")
+    for option, (reader_option, kinds) in _SENSOR_OPTIONS.items():
+        form = getattr(args, option, None)
+        if form is None:
+            continue
+        if args.dataset not in kinds:
+            usage_error(f"--{option.replace('_', '-')} is for {' and '.join(kinds)}, not {args.dataset}")
+        options[reader_option] = {"form": form}
     if args.subset:
         if args.dataset != "got10k":
             usage_error("--subset is for GOT-10k (train, val or test)")
