@@ -308,3 +308,20 @@ def test_vot_toolkit_evaluates_the_command_on_a_local_workspace(adapter_dir, bea
     reference.initialize(beaker.frame(0), beaker.init_box)
     expected = [1.0] + [float(reference.track(beaker.frame(i))[1]) for i in range(1, len(beaker))]
     assert served == pytest.approx(expected, rel=1e-6, abs=1e-7)
+
+
+def test_vot_command_builds_the_fused_tracker_in_the_precision_asked_for(tmp_path, monkeypatch):
+    asked: dict[str, object] = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake(directory, **options):
+        asked.update(options)
+        raise Stop
+
+    monkeypatch.setattr("fusion_adapter.integrations.fused_for_tracking", fake)
+    monkeypatch.setattr("fusion_adapter.integrations.vot.protect_protocol_stream", lambda: None)
+    with pytest.raises(Stop):
+        main(["vot", "--adapter", str(tmp_path), "--pretrained", "--precision", "bf16", "--autocast-tracker"])
+    assert asked["precision"] == "bf16" and asked["autocast_tracker"] is True and asked["pretrained"] is True

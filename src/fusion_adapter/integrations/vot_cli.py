@@ -17,6 +17,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from .. import precision as precisions
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--adapter", required=True, type=Path, help="adapter directory (from fa.save_adapter / train)")
@@ -34,6 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="how depth frames are prepared for the side branch: one grey channel or a JET colour map (default gray)",
     )
     parser.add_argument("--device", default=None, help="torch device for the fused network, e.g. cuda (default: cpu)")
+    precisions.add_arguments(parser)
     parser.add_argument("--name", default=None, help="tracker name announced to the client (default: from the adapter)")
 
 
@@ -54,7 +57,10 @@ def run(args: argparse.Namespace) -> int:
         network_kwargs["checkpoint"] = args.checkpoint
     if args.pretrained:
         network_kwargs["pretrained"] = True
-    fused = fused_for_tracking(args.adapter, device=args.device, **network_kwargs)
+    fused = fused_for_tracking(
+        args.adapter, device=args.device, precision=args.precision, autocast_tracker=args.autocast_tracker,
+        **network_kwargs,
+    )
     tracker = fused.online_tracker()
     aux = DepthPreprocessing(form=args.depth_form) if "depth" in channels else None
     try:
