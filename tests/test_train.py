@@ -128,6 +128,7 @@ def test_interrupted_and_resumed_run_matches_an_uninterrupted_one(root, tmp_path
 def test_ctrl_c_stops_after_the_step_and_resumes_exactly_inside_the_epoch(root, tmp_path):
     recipe = tiny_recipe(root)
     straight = train(recipe, tmp_path / "straight")
+    handler = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN in a job started in the background
     with pytest.raises(TrainingInterrupted, match="rerun with --resume") as caught:
         train(recipe, tmp_path / "run", sigint_at=4)  # the second batch of epoch 2
     assert caught.value.checkpoint == tmp_path / "run" / "checkpoints" / "interrupted.safetensors"
@@ -135,7 +136,7 @@ def test_ctrl_c_stops_after_the_step_and_resumes_exactly_inside_the_epoch(root, 
     assert [e for e, _ in list_checkpoints(tmp_path / "run" / "checkpoints")] == [1]
     _, state = load_checkpoint(caught.value.checkpoint)
     assert (state["progress"]["epoch"], state["progress"]["batch"], state["progress"]["step"]) == (1, 2, 4)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is removed again
+    assert signal.getsignal(signal.SIGINT) is handler  # the trainer's handler is removed again
     resumed = train(recipe, tmp_path / "run", resume=True)
     assert resumed.steps == 6 and resumed.final_losses == straight.final_losses
     a = load_file(tmp_path / "straight" / "adapter" / "adapter.safetensors")
