@@ -31,6 +31,7 @@ from .weights import (
     BranchLoadReport,
     ConfigRecord,
     install_weights,
+    library_metadata,
     map_checkpoint,
     read_state_dict,
     save_branch_weights,
@@ -206,12 +207,10 @@ def load_depth_resnet_weights(
 
 def load_depth_branch(path: str | Path, **kwargs: Any) -> DepthResNetBranch:
     """A branch rebuilt from a safetensors file this library wrote (its metadata holds config and aux channels)."""
-    _, metadata = read_state_dict(path)
-    if metadata.get("format") != WEIGHTS_FORMAT:
-        raise FusionAdapterError(
-            f"{str(path)!r} was not written by fusion-adapter (no '{WEIGHTS_FORMAT}' metadata); create the branch "
-            "with fa.side_branches.create('depth_resnet18', checkpoint=path) (or depth_resnet50) instead"
-        )
+    metadata = library_metadata(
+        path, WEIGHTS_FORMAT,
+        "create the branch with fa.side_branches.create('depth_resnet18', checkpoint=path) (or depth_resnet50) instead",
+    )
     aux = json.loads(metadata["aux"])
     options = {"aux_channels": int(aux["channels"]), "aux_mean": aux["mean"], "aux_std": aux["std"], **kwargs}
     branch = DepthResNetBranch(DepthResNetConfig.from_dict(json.loads(metadata["config"])), **options)

@@ -35,6 +35,7 @@ from .weights import (
     BranchLoadReport,
     ConfigRecord,
     install_weights,
+    library_metadata,
     map_checkpoint,
     read_state_dict,
     save_branch_weights,
@@ -314,12 +315,10 @@ def _build(
 
 def load_trans2seg(path: str | Path, **kwargs: Any) -> Trans2SegBranch:
     """A branch rebuilt from a safetensors file this library wrote (its metadata holds the config)."""
-    _, metadata = read_state_dict(path)
-    if metadata.get("format") != WEIGHTS_FORMAT:
-        raise FusionAdapterError(
-            f"{str(path)!r} was not written by fusion-adapter (no '{WEIGHTS_FORMAT}' metadata); create the branch "
-            "with fa.side_branches.create('trans2seg', checkpoint=path) and the matching config instead"
-        )
+    metadata = library_metadata(
+        path, WEIGHTS_FORMAT,
+        "create the branch with fa.side_branches.create('trans2seg', checkpoint=path) and the matching config instead",
+    )
     branch = Trans2SegBranch(Trans2SegConfig.from_dict(json.loads(metadata["config"])), **kwargs)
     load_trans2seg_weights(branch, path)
     return branch

@@ -145,6 +145,17 @@ def read_state_dict(source: str | Path | Mapping[str, torch.Tensor]) -> tuple[di
     return state, metadata
 
 
+def library_metadata(path: str | Path, weights_format: str, instead: str) -> dict[str, str]:
+    """The metadata of a weights file this library wrote in ``weights_format``; ``instead`` says what to do with
+    a file it did not write (e.g. create the branch from it as a plain checkpoint)."""
+    _, metadata = read_state_dict(path)
+    if metadata.get("format") != weights_format:
+        raise FusionAdapterError(
+            f"{str(path)!r} was not written by fusion-adapter (no '{weights_format}' metadata); {instead}"
+        )
+    return metadata
+
+
 def save_branch_weights(
     branch: nn.Module,
     path: str | Path,
