@@ -5,8 +5,10 @@ estimation, online updates) on a synthetic 480x640 sequence with random weights,
 tracker interleaved frame by frame (so load from other processes hits them alike), and prints median
 milliseconds per frame, frames per second, the ratio to the plain tracker and the time of ``initialize``.
 Fused variants use the default adapter sized for the binding (``FeatureFusionAdapter.for_tracker``) with
-the ``trans2seg_tiny`` side branch (``--side``), and are split into the side branch (its call in the
-image hook), the adapter (its call in the feature hook) and the tracker (the rest of the frame: backbone,
+the ``trans2seg_tiny`` side branch (``--side``; a branch that reads a second sensor, e.g. ``depth_tiny``,
+gets frames stacked with a synthetic grey depth channel, the plain tracker their RGB), and are split
+into the side branch (its call in the image hook), the adapter (its call in the feature hook) and the
+tracker (the rest of the frame: backbone,
 head, the tracker's own work and the hooks' bookkeeping); "fused - side / plain" is the cost of the
 adapter alone against the plain tracker. With random weights, which frames a ToMP tracker finds
 confident enough for its memory depends on the features, so plain and fused trackers would run their
@@ -41,16 +43,23 @@ VARIANTS = ("plain", "fused", "fused-bf16", "plain-bf16-whole", "fused-bf16-whol
 
 
 def synthetic_frames(count: int, height: int = 480, width: int = 640) -> tuple[list[np.ndarray], tuple[float, ...]]:
-    """A textured square moving over noise, and its first box."""
+    """A textured square moving over noise, and its first box; each frame H x W x 4: RGB, then a grey depth
+    channel (the square nearer than the background), which only trackers reading aux channels get."""
     rng = np.random.default_rng(0)
     texture = rng.integers(128, 256, (64, 64, 3), dtype=np.uint8)
     frames = []
     for t in range(count):
-        image = rng.integers(0, 80, (height, width, 3), dtype=np.uint8)
+        image = rng.integers(0, 80, (height, width, 4), dtype=np.uint8)
         x, y = 200 + 6 * t, 180 + 3 * t
-        image[y:y + 64, x:x + 64] = texture
+        image[y:y + 64, x:x + 64, :3] = texture
+        image[y:y + 64, x:x + 64, 3] = 240
         frames.append(image)
     return frames, (200.0, 180.0, 64.0, 64.0)
+
+
+def frame_for(tracker: object, frame: np.ndarray) -> np.ndarray:
+    """The channels ``tracker`` reads: RGB, plus the aux channels its side branches declare."""
+    return frame[:, :, :3 + int(getattr(tracker, "aux_channels", 0))]
 
 
 class PartTimer:
@@ -131,14 +140,14 @@ def measure(name: str, frames: list[np.ndarray], box, variants: list[str], side:
             steady(run.tracker)
     for run in runs:
         start = time.perf_counter()
-        run.tracker.initialize(frames[0], box)
+        run.tracker.initialize(frame_for(run.tracker, frames[0]), box)
         run.init = time.perf_counter() - start
         if run.fused is not None:
             run.timer.take()
     for index, frame in enumerate(frames[1:]):
         for run in runs:
             start = time.perf_counter()
-            run.tracker.track(frame)
+            run.tracker.track(frame_for(run.tracker, frame))
             elapsed = time.perf_counter() - start
             parts = run.timer.take() if run.fused is not None else {}
             if index >= warmup:
