@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..binding import IMAGENET
-from ..data.multimodal import DepthPreprocessing, prepare_depth
+from ..data.multimodal import DepthPreprocessing
 from ..errors import FusionAdapterError, MissingFileError
 from ..train.loop import Job, Optimization, TrainingLoop
 from .base import AUX_SCALE, SideBranch, side_input_of
@@ -144,19 +144,12 @@ def _pick(frames: tuple[tuple[Path, Path], ...], limit: int | None) -> list[tupl
 
 def _read_input(path: Path, depth: DepthPreprocessing | None) -> torch.Tensor | None:
     """(1,C,H,W) float 0..255: the RGB image, or the depth frame (16-bit mm) prepared as the readers prepare it."""
-    if depth is None:
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            return None
-        return kornia.color.bgr_to_rgb(kornia.image.image_to_tensor(bgr, keepdim=False).float())
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
+    if depth is not None:
+        return kornia.image.image_to_tensor(depth.read_file(path, f"frame {path.stem}"), keepdim=False).float()
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
         return None
-    if raw.dtype != np.uint16:
-        raise FusionAdapterError(
-            f"depth frame {path} is {raw.dtype} where 16-bit millimetres are expected; use the dataset's original PNGs"
-        )
-    return kornia.image.image_to_tensor(prepare_depth(raw, depth), keepdim=False).float()
+    return kornia.color.bgr_to_rgb(kornia.image.image_to_tensor(bgr, keepdim=False).float())
 
 
 def load_frames(
@@ -187,7 +180,7 @@ def tracker_normalise(images: torch.Tensor) -> torch.Tensor:
     return IMAGENET(images.float() / 255.0)
 
 
-def branch_input(branch: nn.Module, images: torch.Tensor) -> torch.Tensor:
+def training_input(branch: nn.Module, images: torch.Tensor) -> torch.Tensor:
     """What ``branch`` reads from uint8-valued inputs (0..255): tracker-normalised RGB, or aux x ``AUX_SCALE``."""
     if side_input_of(branch)[0] == "aux":
         return (images.float() * AUX_SCALE).clamp(0.0, 1.0)
@@ -235,7 +228,7 @@ def evaluate(
     device = next(head.parameters()).device
     confusion = torch.zeros(2, 2, dtype=torch.long)
     for start in range(0, len(images), batch_size):
-        x = branch_input(branch, images[start : start + batch_size].to(device))
+        x = training_input(branch, images[start : start + batch_size].to(device))
         truth = masks[start : start + batch_size].to(device).long().flatten()
         pred = (head(branch(x), x.shape[-2:]) > 0).long().flatten()
         confusion += torch.bincount(truth * 2 + pred, minlength=4).view(2, 2).cpu()
@@ -415,7 +408,7 @@ class SideTrainingJob(Job):
         inputs = self.images[batch].to(self.device).float() / 255.0
         mask = self.masks[batch].to(self.device).float()
         inputs, mask = self.augment(inputs, mask)
-        x = branch_input(self.branch, (inputs * 255.0).clamp(0, 255))
+        x = training_input(self.branch, (inputs * 255.0).clamp(0, 255))
         return {"total": segmentation_loss(self.head(self.branch(x), x.shape[-2:]), (mask > 0.5).float())}
 
 
