@@ -193,3 +193,23 @@ def test_cli_renders_in_parallel_identically_and_draws_a_contact_sheet(
     assert "known presets" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="no sequences"):
         contact_sheet(tmp_path / "empty-dir", tmp_path / "x.png")
+
+
+def test_a_script_without_a_main_guard_gets_told_how_to_render_in_parallel(tmp_path):
+    """Regression: workers are spawned and import the calling script again; without `if __name__ == "__main__":`
+    they died at start and the caller saw a bare BrokenProcessPool."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "render.py"
+    script.write_text(
+        "from fusion_adapter.data.synthetic import render_benchmark\n"
+        f"render_benchmark({str(tmp_path / 'out')!r}, preset='tiny', classes=['Beaker', 'Bulb'], workers=2,"
+        " progress=False)\n"
+    )
+    src = Path(__file__).resolve().parents[1] / "src"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(src), os.environ.get("PYTHONPATH")) if p)}
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode != 0
+    assert 'if __name__ == "__main__":' in done.stderr and "workers=1" in done.stderr

@@ -10,6 +10,7 @@ import shutil
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -252,12 +253,19 @@ def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset 
             bar.update()
     else:
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(workers, len(missing)), mp_context=context) as pool:
-            futures = [pool.submit(_render_one, preset, seed, key, root) for key in missing]
-            for future in as_completed(futures):
-                entry = future.result()
-                entries[entry["path"]] = entry
-                bar.update()
+        try:
+            with ProcessPoolExecutor(max_workers=min(workers, len(missing)), mp_context=context) as pool:
+                futures = [pool.submit(_render_one, preset, seed, key, root) for key in missing]
+                for future in as_completed(futures):
+                    entry = future.result()
+                    entries[entry["path"]] = entry
+                    bar.update()
+        except BrokenProcessPool:
+            raise FusionAdapterError(
+                "a rendering worker process died before it finished (the sequences finished so far are kept). In a "
+                "script, call render_benchmark under `if __name__ == \"__main__\":`: workers are started with "
+                "'spawn' and import the script again; or pass workers=1"
+            ) from None
     bar.close()
     partial = root / PARTIAL
     if partial.exists() and not any(partial.iterdir()):
