@@ -269,3 +269,28 @@ def test_track_and_eval_commands_read_second_sensor_benchmarks_with_splits_and_f
     with pytest.raises(SystemExit):
         main(["eval", "--dataset", "totb", "--dataset-root", str(root), "--depth-form", "jet", "--results", "a=b"])
     assert "--depth-form is for depthtrack and vot-rgbd, not totb" in capsys.readouterr().err
+
+
+def test_an_infrared_sequence_feeds_a_depth_resnet_as_its_aux_channel(tmp_path):
+    """RGB-T works through the same contract: LasHeR's infrared channel reaches an aux branch."""
+    import cv2
+
+    folder = tmp_path / "lasher" / "walker"
+    (folder / "visible").mkdir(parents=True)
+    (folder / "infrared").mkdir()
+    rng = np.random.default_rng(2)
+    for i in range(3):
+        cv2.imwrite(str(folder / "visible" / f"v{i:06d}.jpg"), rng.integers(0, 256, (72, 96, 3), dtype=np.uint8))
+        cv2.imwrite(str(folder / "infrared" / f"i{i:06d}.jpg"), np.full((72, 96), 60 + 50 * i, np.uint8))
+    (folder / "init.txt").write_text("30,20,30,24\n" * 3)
+    dataset = fa.data.load_lasher(tmp_path / "lasher")
+    net = fa.trackers.create("tomp_tiny", pretrained=True)
+    thermal = fa.side_branches.create("depth_tiny", pretrained=True)  # any aux branch of one channel
+    fused = fa.attach(net, fa.FeatureFusionAdapter.for_tracker("tomp_tiny", thermal), thermal, tracker="tomp_tiny")
+    seen = []
+    handle = thermal.register_forward_pre_hook(lambda module, args: seen.append(args[0].detach().clone()))
+    fa.eval.run_tracker(fused.online_tracker(), list(dataset), tmp_path / "fused", progress=False)
+    handle.remove()
+    assert seen and all(crop.shape[1] == 1 for crop in seen)
+    assert abs(float(seen[-1].mean()) - 160 / 255) < 0.02  # the last frame's infrared, as uint8 / 255
+    fused.detach()
