@@ -24,7 +24,7 @@ modulation vectors come from the first frame (:func:`iounet_modulation`) and are
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
@@ -59,6 +59,11 @@ class BoxRefinementParams:
     box_refinement_step_decay: float = 1.0
     box_refinement_space: str = "default"
     iounet_k: int = 3
+
+    @classmethod
+    def of(cls, settings: object) -> BoxRefinementParams:
+        """The refinement settings a tracker's flat parameter object holds under these names (pytracking's)."""
+        return cls(**{f.name: getattr(settings, f.name) for f in fields(cls)})
 
     def __post_init__(self) -> None:
         if self.box_refinement_space not in BOX_REFINEMENT_SPACES:

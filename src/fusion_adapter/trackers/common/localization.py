@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
@@ -41,6 +41,11 @@ class LocalizationParams:
     hard_negative_threshold: float = 0.5
     target_neighborhood_scale: float = 2.2
     displacement_scale: float = 0.8
+
+    @classmethod
+    def of(cls, settings: object) -> LocalizationParams:
+        """The thresholds a tracker's flat parameter object holds under these names (pytracking's)."""
+        return cls(**{f.name: getattr(settings, f.name) for f in fields(cls)})
 
 
 @dataclass(frozen=True)

@@ -3,12 +3,13 @@
 Sampling (sample size, search area, border handling), first-frame augmentation and the sample memory,
 localisation on the score map and IoU-Net box refinement work the same in both families; a family's
 parameter dataclass derives from :class:`OnlineTrackerParams`, adds its own classifier settings and
-redeclares the fields whose defaults differ (its augmentation, memory size, update interval).
+redeclares the fields whose defaults differ from dimp50's (ATOM: its augmentation, memory size, update
+interval).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 from ...errors import FusionAdapterError
 from .augmentation import DIMP_AUGMENTATION, AugmentationParams
@@ -18,10 +19,14 @@ from .patches import BORDER_MODES
 
 __all__ = ["OnlineTrackerParams"]
 
+# The flat fields below are pytracking's parameter-file names; their defaults are these settings' own.
+_LOCALIZE, _REFINE = LocalizationParams(), BoxRefinementParams()
+
 
 @dataclass
 class OnlineTrackerParams:
-    """Settings shared by DiMP's and ATOM's online trackers (defaults: where pytracking's files agree).
+    """Settings shared by DiMP's and ATOM's online trackers (defaults: pytracking's dimp50 file, where ATOM's
+    differs ATOMTrackerParams redeclares the field).
 
     ``image_sample_size`` None means the network's crop size. pytracking's dimp50 and ATOM files set no
     border mode, i.e. 'replicate'.
@@ -41,26 +46,26 @@ class OnlineTrackerParams:
     init_samples_minimum_weight: float | None = 0.25
     # Localisation.
     advanced_localization: bool = True
-    target_not_found_threshold: float = 0.25
-    distractor_threshold: float = 0.8
-    hard_negative_threshold: float = 0.5
-    target_neighborhood_scale: float = 2.2
-    displacement_scale: float = 0.8
+    target_not_found_threshold: float = _LOCALIZE.target_not_found_threshold
+    distractor_threshold: float = _LOCALIZE.distractor_threshold
+    hard_negative_threshold: float = _LOCALIZE.hard_negative_threshold
+    target_neighborhood_scale: float = _LOCALIZE.target_neighborhood_scale
+    displacement_scale: float = _LOCALIZE.displacement_scale
     hard_negative_learning_rate: float = 0.02
     update_scale_when_uncertain: bool = True
     target_inside_ratio: float = 0.2
     # IoU-Net box refinement.
     use_iou_net: bool = True
     iounet_augmentation: bool = False
-    iounet_k: int = 3
-    num_init_random_boxes: int = 9
-    box_jitter_pos: float = 0.1
-    box_jitter_sz: float = 0.5
-    maximal_aspect_ratio: float = 6.0
-    box_refinement_iter: int = 5
-    box_refinement_step_length: float | tuple[float, float] = 1.0
-    box_refinement_step_decay: float = 1.0
-    box_refinement_space: str = "default"
+    iounet_k: int = _REFINE.iounet_k
+    num_init_random_boxes: int = _REFINE.num_init_random_boxes
+    box_jitter_pos: float = _REFINE.box_jitter_pos
+    box_jitter_sz: float = _REFINE.box_jitter_sz
+    maximal_aspect_ratio: float = _REFINE.maximal_aspect_ratio
+    box_refinement_iter: int = _REFINE.box_refinement_iter
+    box_refinement_step_length: float | tuple[float, float] = _REFINE.box_refinement_step_length
+    box_refinement_step_decay: float = _REFINE.box_refinement_step_decay
+    box_refinement_space: str = _REFINE.box_refinement_space
     seed: int = 0
     device: str | None = None
 
@@ -87,9 +92,9 @@ class OnlineTrackerParams:
     @property
     def localization(self) -> LocalizationParams:
         """The thresholds of :func:`.localization.localize`."""
-        return LocalizationParams(**{f.name: getattr(self, f.name) for f in fields(LocalizationParams)})
+        return LocalizationParams.of(self)
 
     @property
     def box_refinement(self) -> BoxRefinementParams:
         """The settings of :func:`.iou_refine.refine_box`."""
-        return BoxRefinementParams(**{f.name: getattr(self, f.name) for f in fields(BoxRefinementParams)})
+        return BoxRefinementParams.of(self)

@@ -42,7 +42,6 @@ from torch import nn
 
 from ...binding import IMAGENET
 from ...errors import FusionAdapterError
-from ..common.augmentation import DIMP_AUGMENTATION, AugmentationParams
 from ..common.memory import SampleMemory
 from ..common.online import OnlineTracker
 from ..common.params import OnlineTrackerParams
@@ -54,14 +53,12 @@ __all__ = ["DiMPTracker", "DiMPTrackerParams", "create_dimp_tracker"]
 class DiMPTrackerParams(OnlineTrackerParams):
     """Online-tracking settings (defaults = pytracking's ``dimp50`` parameter file).
 
-    The sampling, memory, localisation and IoU-Net settings are :class:`..common.params.OnlineTrackerParams`;
+    The sampling, memory, localisation and IoU-Net settings are :class:`..common.params.OnlineTrackerParams`
+    (whose defaults are dimp50's: its augmentation, ``train_skipping`` 20, ``sample_memory_size`` 50);
     ``image_sample_size`` None means the network's crop size (18 * 16 = 288 for DiMP-50/18). super-DiMP uses
     ``border_mode='inside_major'`` with ``patch_max_scale_change=1.5``.
     """
 
-    augmentation: AugmentationParams = DIMP_AUGMENTATION
-    train_skipping: int = 20
-    sample_memory_size: int = 50
     net_opt_iter: int = 10
     net_opt_update_iter: int = 2
     net_opt_hn_iter: int = 1

@@ -38,6 +38,8 @@ from ..common.localization import LocalizationParams, localize
 from ..common.patches import sample_patch
 from .training import SEARCH_AREA_FACTOR, gaussian_labels, ltrb_targets
 
+_LOCALIZE = LocalizationParams()  # the localisation defaults, which ToMP's parameter file shares
+
 
 @dataclass
 class ToMPTrackerParams:
@@ -46,11 +48,11 @@ class ToMPTrackerParams:
     search_area_scale: float = SEARCH_AREA_FACTOR
     sample_memory_size: int = 2
     conf_ths: float = 0.9
-    target_not_found_threshold: float = 0.25
-    distractor_threshold: float = 0.8
-    hard_negative_threshold: float = 0.5
-    target_neighborhood_scale: float = 2.2
-    displacement_scale: float = 0.8
+    target_not_found_threshold: float = _LOCALIZE.target_not_found_threshold
+    distractor_threshold: float = _LOCALIZE.distractor_threshold
+    hard_negative_threshold: float = _LOCALIZE.hard_negative_threshold
+    target_neighborhood_scale: float = _LOCALIZE.target_neighborhood_scale
+    displacement_scale: float = _LOCALIZE.displacement_scale
     search_area_rescaling_at_occlusion: bool = True
     border_mode: str = "inside_major"
     patch_max_scale_change: float = 1.5
@@ -252,8 +254,7 @@ class ToMPTracker:
             self.target_sz / scale,
             (float(previous[1]), float(previous[0])),
             self.stride,
-            LocalizationParams(p.target_not_found_threshold, p.distractor_threshold, p.hard_negative_threshold,
-                               p.target_neighborhood_scale, p.displacement_scale),
+            LocalizationParams.of(p),
         )
         return result.flag, result.peak
 
