@@ -6,7 +6,6 @@ import json
 
 import pytest
 import torch
-from torch import nn
 
 import fusion_adapter as fa
 from fusion_adapter.checkpoint import CONFIG_FILE, WEIGHTS_FILE
@@ -180,13 +179,13 @@ def test_a_hand_saved_adapter_rebuilds_its_trained_side_branch(tmp_path):
 def test_load_fused_refuses_frozen_weights_other_than_the_training_runs(tmp_path):
     """Regression: load_fused(dir) without pretrained=True built a randomly initialised tomp_tiny (another one in
     every process) and fused it silently, although adapter.json records the digest of the frozen parts."""
-    from fusion_adapter.train.state import combined_digest, frozen_checksums
+    from fusion_adapter.state_dict import combined_digest, frozen_part_checksums
 
     torch.manual_seed(0)
     net = fa.trackers.create("tomp_tiny", pretrained=True)
     side = fa.side_branches.create("trans2seg_tiny", pretrained=True)
     adapter = fa.FeatureFusionAdapter(64, (128,), d_model=32, num_layers=1, nhead=4, dim_feedforward=64)
-    digest = combined_digest(frozen_checksums({"net": net, "side": nn.ModuleList([side])}))
+    digest = combined_digest(frozen_part_checksums(net, side))
     fa.save_adapter(tmp_path, adapter, tracker="tomp_tiny", side=side, frozen_sha256=digest)
     with pytest.raises(ValueError, match=r"not the ones this adapter was trained with.*pretrained=True"):
         fa.load_fused(tmp_path)

@@ -31,6 +31,7 @@ from .errors import FusionAdapterError, MissingFileError
 from .fileio import atomic_write_files
 from .registry import TrackerBinding, resolve_binding
 from .spec import HookSpec
+from .state_dict import combined_digest, frozen_part_checksums
 
 if TYPE_CHECKING:
     from .attach import FusedModel
@@ -272,15 +273,12 @@ def _check_frozen_parts(
     info: AdapterInfo, net: nn.Module, side: nn.Module | list[nn.Module], directory: str | os.PathLike, net_given: bool,
 ) -> None:
     """Refuse a network or side branches whose frozen weights differ from those the adapter was trained on."""
-    from .train.state import combined_digest, frozen_checksums
-
     recorded = info.extra.get("frozen_sha256")
     if not recorded:
         return  # adapters saved outside the trainer record no digest
     steps = (info.extra.get("recipe") or {}).get("steps") or []
     finetuned = sorted({path for step in steps for path in step.get("finetune", [])})
-    branches = nn.ModuleList([side] if isinstance(side, nn.Module) else list(side))
-    found = combined_digest(frozen_checksums({"net": net, "side": branches}, [f"net.{p}" for p in finetuned]))
+    found = combined_digest(frozen_part_checksums(net, side, finetuned))
     if found != recorded:
         source = "the net= you passed" if net_given else f"the {info.tracker} network built from the arguments given"
         raise FusionAdapterError(

@@ -3,13 +3,16 @@
 Every weight file the library reads goes through :func:`load_state_dict_strict`, which lists every
 missing, unexpected and mis-shaped key in one error, and restores keys of tensors a module shares
 (safetensors stores a shared tensor once, under one name: :func:`unique_state_dict`). Fine-tuned
-tracker parts (an end-to-end step's output) load with :func:`load_parameters`.
+tracker parts (an end-to-end step's output) load with :func:`load_parameters`. :func:`frozen_part_checksums`
+digests the frozen parts of a fused tracker, which training records (``frozen_sha256``) and ``load_fused``
+checks.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import torch
@@ -137,3 +140,44 @@ def load_parameters(module: nn.Module, state: Mapping[str, torch.Tensor], source
         for name, value in state.items():
             own[name].copy_(value)
     return sorted(state)
+
+
+def tensor_digest(tensor: torch.Tensor) -> str:
+    """SHA-256 of a tensor's dtype, shape and bytes."""
+    data = tensor.detach().contiguous().cpu()
+    h = hashlib.sha256(f"{data.dtype}{tuple(data.shape)}".encode())
+    h.update(data.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def frozen_checksums(modules: dict[str, nn.Module], exclude: Iterable[str] = ()) -> dict[str, str]:
+    """Digest of every parameter and buffer of ``modules`` (``prefix.name``), except names under ``exclude``."""
+    skipped = tuple(exclude)
+    digests = {}
+    for prefix, module in modules.items():
+        for name, tensor in [
+            *module.named_parameters(remove_duplicate=False),
+            *module.named_buffers(remove_duplicate=False),
+        ]:
+            full = f"{prefix}.{name}"
+            if any(full == s or full.startswith(s + ".") for s in skipped):
+                continue
+            digests[full] = tensor_digest(tensor)
+    return digests
+
+
+def combined_digest(digests: dict[str, str]) -> str:
+    """One SHA-256 over a name -> digest mapping (order independent)."""
+    h = hashlib.sha256()
+    for name in sorted(digests):
+        h.update(f"{name}={digests[name]};".encode())
+    return h.hexdigest()
+
+
+def frozen_part_checksums(
+    net: nn.Module, side: nn.Module | Sequence[nn.Module], finetuned: Iterable[str] = ()
+) -> dict[str, str]:
+    """Digests of a fused tracker's frozen parts: the network (``net.*``, its ``finetuned`` modules left out)
+    and the side branches (``side.0.*``, ...), as training records them in adapter.json's ``frozen_sha256``."""
+    branches = nn.ModuleList([side] if isinstance(side, nn.Module) and not isinstance(side, nn.ModuleList) else side)
+    return frozen_checksums({"net": net, "side": branches}, [f"net.{path}" for path in finetuned])

@@ -1,17 +1,14 @@
-"""Training state that is not weights: random-generator states (exact resume) and frozen-tensor checksums.
+"""Training state that is not weights: random-generator states (exact resume).
 
 The training loop (``loop.py``) stores these in its safetensors checkpoints.
 """
 
 from __future__ import annotations
 
-import hashlib
 import random
-from collections.abc import Iterable
 
 import numpy as np
 import torch
-from torch import nn
 
 from ..errors import FusionAdapterError
 
@@ -71,35 +68,3 @@ def restore_rng(payload: torch.Tensor) -> None:
     )
     if torch.cuda.is_available():
         torch.cuda.set_rng_state(payload[offset:].clone())
-
-
-def tensor_digest(tensor: torch.Tensor) -> str:
-    """SHA-256 of a tensor's dtype, shape and bytes."""
-    data = tensor.detach().contiguous().cpu()
-    h = hashlib.sha256(f"{data.dtype}{tuple(data.shape)}".encode())
-    h.update(data.reshape(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
-
-
-def frozen_checksums(modules: dict[str, nn.Module], exclude: Iterable[str] = ()) -> dict[str, str]:
-    """Digest of every parameter and buffer of ``modules`` (``prefix.name``), except names under ``exclude``."""
-    skipped = tuple(exclude)
-    digests = {}
-    for prefix, module in modules.items():
-        for name, tensor in [
-            *module.named_parameters(remove_duplicate=False),
-            *module.named_buffers(remove_duplicate=False),
-        ]:
-            full = f"{prefix}.{name}"
-            if any(full == s or full.startswith(s + ".") for s in skipped):
-                continue
-            digests[full] = tensor_digest(tensor)
-    return digests
-
-
-def combined_digest(digests: dict[str, str]) -> str:
-    """One SHA-256 over a name -> digest mapping (order independent)."""
-    h = hashlib.sha256()
-    for name in sorted(digests):
-        h.update(f"{name}={digests[name]};".encode())
-    return h.hexdigest()

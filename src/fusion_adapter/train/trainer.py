@@ -42,11 +42,10 @@ from ..data.sampling import TripletSampler
 from ..errors import ExistingRunError, StateError, UnknownNameError
 from ..fileio import atomic_write_bytes
 from ..spec import resolve_submodule
-from ..state_dict import load_parameters, read_safetensors
+from ..state_dict import combined_digest, frozen_part_checksums, load_parameters, read_safetensors
 from . import distributed as ddp
 from .loop import Job, NonFiniteLossError, Optimization, Progress, TrainingLoop, format_losses
 from .recipe import Recipe, RecipeError, check_data_roots
-from .state import combined_digest, frozen_checksums
 
 logger = logging.getLogger("fusion_adapter.train")
 
@@ -180,7 +179,7 @@ class TwoStepTrainer(Job):
         finetuned = sorted({path for step in recipe.steps for path in step.finetune})
         for path in finetuned:
             self._module(path)
-        self.frozen_exclude = [f"net.{p}" for p in finetuned]
+        self.finetuned = finetuned
         self._samplers: dict[int, TripletSampler] = {}
         self._frozen_before: dict[str, str] = {}
         # The adapter (and side branch) train in the recipe's precision: autocast over float32 master weights
@@ -387,7 +386,7 @@ class TwoStepTrainer(Job):
         )
 
     def _frozen_checksums(self) -> dict[str, str]:
-        return frozen_checksums({"net": self.fused.net, "side": self.fused.side}, self.frozen_exclude)
+        return frozen_part_checksums(self.fused.net, self.fused.side, self.finetuned)
 
     def _frozen_digest(self) -> str:
         if not self._frozen_before:
