@@ -201,3 +201,14 @@ def test_checkpoint_files_are_readable_by_others(saved):
     _, directory = saved
     for path in directory.iterdir():
         assert path.stat().st_mode & 0o044 == 0o044, path
+
+
+def test_adapters_trained_by_earlier_releases_still_verify():
+    """Regression: SideBranch gained aux-normalisation buffers for every branch, which changed the frozen digest of
+    RGB branches, so load_fused refused adapters trained before (this one: dimp_tiny-synthetic, seed 0)."""
+    from fusion_adapter.state_dict import combined_digest, frozen_part_checksums
+
+    net = fa.trackers.create("dimp_tiny", pretrained=True)
+    side = fa.side_branches.create("trans2seg_tiny", pretrained=True)
+    recorded = "fd03784044b485504c1db233a048c6bb3dca376bae989c1448e17d3a6ebed21c"
+    assert combined_digest(frozen_part_checksums(net, side)) == recorded

@@ -109,8 +109,9 @@ class SideBranch(nn.Module):
         aux_std_t = _per_channel(aux_std, self.aux_channels, "aux_std")
         if (aux_std_t <= 0).any():
             raise FusionAdapterError(f"aux_std values must be positive, got {aux_std!r}")
-        self.register_buffer("_aux_mean", aux_mean_t.view(1, -1, 1, 1), persistent=False)
-        self.register_buffer("_aux_std", aux_std_t.view(1, -1, 1, 1), persistent=False)
+        if self.aux_channels:  # an RGB branch keeps exactly its tensors, so recorded frozen digests stay valid
+            self.register_buffer("_aux_mean", aux_mean_t.view(1, -1, 1, 1), persistent=False)
+            self.register_buffer("_aux_std", aux_std_t.view(1, -1, 1, 1), persistent=False)
         self._frozen = False
 
     @property
