@@ -161,3 +161,21 @@ def save_tiny_fused_adapter(directory: Path, seed: int = 0) -> Path:
     side = fa.side_branches.create("trans2seg_tiny", pretrained=True)
     adapter = fa.FeatureFusionAdapter.for_tracker("tomp_tiny", side, **TINY_ADAPTER_OPTIONS)
     return fa.save_adapter(directory, adapter, tracker="tomp_tiny", side=side)
+
+
+def objective_batch(objective, sequences: int = 2, seed: int = 0, frames: list[int] | None = None) -> dict:
+    """A training batch of random crops of an objective's size and frame counts, boxes near the crop centre, and
+    ``meta`` naming ``frames`` (default 1..train+test frames) of each sequence (its proposals' seed)."""
+    generator = torch.Generator().manual_seed(seed)
+    size = objective.crop_size
+    box = torch.tensor([size * 0.4, size * 0.35, size * 0.2, size * 0.25])
+    train, test = objective.num_train_frames, objective.num_test_frames
+    frames = list(range(1, train + test + 1)) if frames is None else frames
+    return {
+        "train_images": torch.randn(train, sequences, 3, size, size, generator=generator),
+        "test_images": torch.randn(test, sequences, 3, size, size, generator=generator),
+        "train_boxes": box + torch.randn(train, sequences, 4, generator=generator),
+        "test_boxes": box + 3 * torch.randn(test, sequences, 4, generator=generator),
+        "meta": [{"dataset": "synthetic", "sequence": f"seq{i}", "frames": frames, "index": i}
+                 for i in range(sequences)],
+    }

@@ -9,20 +9,11 @@ import fusion_adapter as fa
 from fusion_adapter.trackers.atom.training import ATOMObjective, atom_crop, batch_seed
 from fusion_adapter.trackers.common.proposals import box_iou
 from fusion_adapter.trackers.dimp.training import batch_seed as dimp_batch_seed
+from tests.helpers import objective_batch
 
 
 def _batch(objective: ATOMObjective, sequences: int = 2, seed: int = 0) -> dict:
-    generator = torch.Generator().manual_seed(seed)
-    size = objective.crop_size
-    box = torch.tensor([size * 0.4, size * 0.35, size * 0.2, size * 0.25])
-    return {
-        "train_images": torch.randn(1, sequences, 3, size, size, generator=generator),
-        "test_images": torch.randn(1, sequences, 3, size, size, generator=generator),
-        "train_boxes": box + torch.randn(1, sequences, 4, generator=generator),
-        "test_boxes": box + 3 * torch.randn(1, sequences, 4, generator=generator),
-        "meta": [{"dataset": "synthetic", "sequence": f"seq{i}", "frames": [1, 9], "index": i}
-                 for i in range(sequences)],
-    }
+    return objective_batch(objective, sequences, seed, frames=[1, 9])
 
 
 def _adapter(main_dim: int) -> fa.FeatureFusionAdapter:

@@ -16,21 +16,11 @@ from fusion_adapter.trackers.dimp.training import (
     sample_proposals,
     score_labels,
 )
+from tests.helpers import objective_batch
 
 
 def _batch(objective: DiMPObjective, sequences: int = 2, seed: int = 0) -> dict:
-    generator = torch.Generator().manual_seed(seed)
-    size = objective.crop_size
-    box = torch.tensor([size * 0.4, size * 0.35, size * 0.2, size * 0.25])
-    frames = objective.num_train_frames
-    return {
-        "train_images": torch.randn(frames, sequences, 3, size, size, generator=generator),
-        "test_images": torch.randn(objective.num_test_frames, sequences, 3, size, size, generator=generator),
-        "train_boxes": box + torch.randn(frames, sequences, 4, generator=generator),
-        "test_boxes": box + 3 * torch.randn(objective.num_test_frames, sequences, 4, generator=generator),
-        "meta": [{"dataset": "synthetic", "sequence": f"seq{i}", "frames": [1, 2, 3, 4, 5, 6], "index": i}
-                 for i in range(sequences)],
-    }
+    return objective_batch(objective, sequences, seed)
 
 
 def test_objective_protocol_and_released_settings():
