@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import re
+import subprocess
+import sys
 import warnings
 
 import pytest
@@ -17,11 +21,14 @@ import torch.nn.functional as F
 import fusion_adapter as fa
 from fusion_adapter import precision as precisions
 from fusion_adapter.cli import main
+from fusion_adapter.nn import linear as linear_module
 from fusion_adapter.train import RecipeError, TwoStepTrainer, build_fused
 from tests.helpers import tiny_recipe
 from tests.tiny_models import TINY_SPEC, tiny_adapter
 
 COSINE = 0.999  # the stated tolerance: per map, bf16 against fp32
+# What a bf16 run logs; on a CPU without fast bf16 it also says why: "precision: bf16 (CPU lacks ...) for the ..."
+BF16_LINE = re.compile(r"precision: bf16( \(.*\))? for the adapter and side branch")
 
 
 def cosine_per_map(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -84,8 +91,41 @@ def test_bf16_on_a_cpu_without_fast_bf16_warns_once(fast_cpu):
 def test_this_machines_detection_is_consistent():
     fast, reason = precisions.cpu_fast("bf16")
     flags = precisions.cpu_flags()
-    assert fast == (bool({"amx_bf16", "avx512_bf16"} & flags) and torch.backends.mkldnn.is_available())
+    assert fast == (bool({"amx_bf16", "avx512_bf16"} & flags) and linear_module.fused_bf16_available())
     assert reason and precisions.cpu_fast("bf16") == (fast, reason)  # detected once
+
+
+@pytest.mark.parametrize(("relu", "residual"), [(False, False), (True, False), (False, True)])
+def test_bf16_linear_takes_the_portable_path_where_onednn_cannot_run_bf16(monkeypatch, relu, residual):
+    """An AVX2-only CPU (or an ONEDNN_MAX_CPU_ISA cap) has no fused bf16 kernel: linear() computes F.linear's
+    values there instead of raising 'could not create a primitive descriptor'."""
+    torch.manual_seed(0)
+    x, weight, bias = (torch.randn(*shape).bfloat16() for shape in ((5, 16), (8, 16), (8,)))
+    extra = torch.randn(5, 8).bfloat16() if residual else None
+    expected = F.linear(x, weight, bias)
+    expected = expected.relu() if relu else expected + extra if residual else expected
+    monkeypatch.setattr(linear_module, "fused_bf16_available", lambda: False)
+    assert torch.equal(linear_module.linear(x, weight, bias, relu=relu, residual=extra), expected)
+
+
+def test_onednn_capped_at_avx2_runs_bf16_on_the_portable_path_and_auto_picks_fp32():
+    """Under the switches of the CI's portability pass, whatever this CPU is: no fused kernel, bf16 still runs."""
+    script = (
+        "import torch, fusion_adapter as fa\n"
+        "from fusion_adapter import precision as p\n"
+        "from fusion_adapter.nn import linear\n"
+        "assert not linear.fused_bf16_available()\n"
+        "assert p.resolve('auto').name == 'fp32', p.resolve('auto')\n"
+        "adapter = fa.FeatureFusionAdapter(main_dim=16, side_dims=(8,), d_model=16, num_layers=1, nhead=4,"
+        " dim_feedforward=32).eval()\n"
+        "with torch.no_grad(), torch.autocast('cpu', dtype=torch.bfloat16):\n"
+        "    out = adapter(torch.randn(1, 16, 4, 4), [torch.randn(1, 8, 4, 4)])\n"
+        "assert torch.isfinite(out).all()\n"
+    )
+    env = {**os.environ, "ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"}
+    env.pop("FUSION_ADAPTER_CPU_FAST", None)
+    run = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
 
 
 @pytest.mark.parametrize(
@@ -258,7 +298,7 @@ def test_trainer_in_bf16_resumes_exactly_and_keeps_the_frozen_weights(synthetic_
     assert all(v.dtype == torch.float32 and torch.equal(v, b[k]) for k, v in a.items())  # float32 master weights
     assert resumed.final_losses == straight.final_losses
     log = (tmp_path / "resumed" / "train.log").read_text()
-    assert "precision: bf16 for the adapter and side branch" in log and "(unchanged)" in log
+    assert BF16_LINE.search(log) and "(unchanged)" in log
     with pytest.raises(RecipeError, match="precision"):
         train(tmp_path / "resumed", resume=True, recipe=tiny_recipe(synthetic_tiny, precision="fp32"))
 
@@ -273,7 +313,7 @@ def test_track_records_the_precision_and_refuses_to_mix_precisions(synthetic_tin
     args = ["track", "--adapter", str(tmp_path / "adapter"), "--dataset-root", str(synthetic_tiny),
             "--split", "classes:Beaker&videos:1", "--out", str(out)]  # fmt: skip
     assert main([*args, "--precision", "bf16"]) == 0
-    assert "precision: bf16 for the adapter and side branch" in capsys.readouterr().out
+    assert BF16_LINE.search(capsys.readouterr().out)
     record = json.loads((out / "Beaker_1_record.json").read_text())
     assert (record["precision"], record["precision_requested"], record["tracker_precision"]) == (
         "bfloat16", "bf16", "float32"

@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from .errors import FusionAdapterError
+from .nn.linear import fused_bf16_available
 
 logger = logging.getLogger("fusion_adapter")
 
@@ -111,8 +112,10 @@ def cpu_fast(name: str) -> tuple[bool, str]:
     """Whether this CPU runs ``name`` (bf16/fp16) faster than float32, and what that was read from; detected once.
 
     torch's own report (``torch.backends.cpu.get_cpu_capability()``) names the vector ISA (e.g. AVX512)
-    but not whether bf16 is native, so the CPU flags decide; ``FUSION_ADAPTER_CPU_FAST`` (a comma list of
-    precisions, or ``none``) overrides the detection for machines whose flags are hidden.
+    but not whether bf16 is native, so the CPU flags decide, and for bf16 oneDNN must also be able to run it
+    (:func:`~fusion_adapter.nn.linear.fused_bf16_available`: not under an ``ONEDNN_MAX_CPU_ISA`` cap below
+    the flags); ``FUSION_ADAPTER_CPU_FAST`` (a comma list of precisions, or ``none``) overrides the detection
+    for machines whose flags are hidden.
     """
     capability = torch.backends.cpu.get_cpu_capability()
     override = os.environ.get("FUSION_ADAPTER_CPU_FAST")
@@ -122,6 +125,8 @@ def cpu_fast(name: str) -> tuple[bool, str]:
     found = [flag for flag in CPU_FAST_FLAGS.get(name, ()) if flag in cpu_flags()]
     usable = bool(found) and torch.backends.mkldnn.is_available()
     where = f"{platform.machine() or 'CPU'}, torch capability {capability}"
+    if usable and name == "bf16" and not fused_bf16_available():
+        return False, f"CPU has {'/'.join(found)} but oneDNN cannot run bf16 here, e.g. under ONEDNN_MAX_CPU_ISA ({where})"
     if usable:
         return True, f"CPU has {'/'.join(found)} ({where})"
     return False, f"CPU lacks {' and '.join(CPU_FAST_FLAGS.get(name, ('native ' + name,)))} ({where})"
