@@ -14,14 +14,20 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP)
 
+# The second pass reruns the tests of every precision path as on an AVX2-only CPU (no AVX-512, no AMX), whatever
+# CPU this is: ATen's kernels dispatched at AVX2, oneDNN capped at AVX2, no CPU counted as fast in bf16.
+PORTABLE_ENV := ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 FUSION_ADAPTER_CPU_FAST=none
+PORTABLE_TESTS := tests/test_precision.py tests/test_adapter.py tests/test_attach.py tests/test_train.py
+
 test: $(STAMP)
 	$(BIN)/python -m pytest
+	$(PORTABLE_ENV) $(BIN)/python -m pytest $(PORTABLE_TESTS)
 
 demo: $(STAMP)
 	$(BIN)/fusion-adapter demo
 
 demo-rgbd: $(STAMP)
-	$(BIN)/fusion-adapter demo --recipe adapters/tomp_tiny-depth-camouflage.toml --out demo-rgbd-output
+	$(BIN)/fusion-adapter demo --recipe tomp_tiny-depth-camouflage --out demo-rgbd-output
 
 clean:
 	rm -rf $(VENV) demo-output demo-rgbd-output .pytest_cache

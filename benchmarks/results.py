@@ -23,7 +23,8 @@ import statistics
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-ADAPTERS = Path(__file__).resolve().parents[1] / "adapters"
+from fusion_adapter.recipes import bundled_recipes, recipe_path
+
 DEFAULT_RECIPES = [
     "tomp_tiny-synthetic",
     "tomp_tiny-synthetic-one-step",
@@ -42,11 +43,11 @@ def train_and_track(recipe: str, seed: int, out: Path) -> None:
     from fusion_adapter import demo
 
     torch.set_num_threads(1)
-    benchmark, recipe_path = out / "synthetic", ADAPTERS / f"{recipe}.toml"
-    splits = demo.demo_splits(benchmark, demo=demo.demo_benchmark(recipe_path))
-    roots = demo.data_roots(recipe_path, benchmark, out / "tracker-pretraining")
-    adapter = demo.train_adapter(recipe_path, roots, seed, out / "runs" / f"{recipe}-seed{seed}")
-    demo.track_fused(recipe_path, adapter, splits, out / "results" / f"{recipe}-seed{seed}", workers=1)
+    benchmark, recipe_file = out / "synthetic", recipe_path(recipe)
+    splits = demo.demo_splits(benchmark, demo=demo.demo_benchmark(recipe_file))
+    roots = demo.data_roots(recipe_file, benchmark, out / "tracker-pretraining")
+    adapter = demo.train_adapter(recipe_file, roots, seed, out / "runs" / f"{recipe}-seed{seed}")
+    demo.track_fused(recipe_file, adapter, splits, out / "results" / f"{recipe}-seed{seed}", workers=1)
 
 
 def summarize(numbers: dict[str, dict], recipes: list[str], seeds: list[int], tracker: str, benchmark) -> str:
@@ -80,13 +81,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("runs/results"), help="output folder")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="adapter training seeds")
-    parser.add_argument("--recipes", nargs="+", default=DEFAULT_RECIPES, help="recipe names in adapters/")
+    parser.add_argument("--recipes", nargs="+", default=DEFAULT_RECIPES, help="bundled recipe names")
     parser.add_argument("--jobs", type=int, default=2, help="trainings run side by side")
     args = parser.parse_args()
-    missing = [r for r in args.recipes if not (ADAPTERS / f"{r}.toml").is_file()]
+    missing = [r for r in args.recipes if r not in bundled_recipes()]
     if missing:
-        known = sorted(p.stem for p in ADAPTERS.glob("*.toml"))
-        parser.error(f"no recipe adapters/{missing[0]}.toml; known recipes: {known}")
+        parser.error(f"no bundled recipe {missing[0]!r}; known recipes: {bundled_recipes()}")
 
     import torch
 
@@ -94,19 +94,19 @@ def main() -> None:
     from fusion_adapter.fileio import atomic_write_text
     from fusion_adapter.train import load_recipe
 
-    trackers = {load_recipe(ADAPTERS / f"{r}.toml").tracker.name for r in args.recipes}
+    trackers = {load_recipe(r).tracker.name for r in args.recipes}
     if len(trackers) != 1:
         parser.error(f"the recipes of a sweep share one frozen baseline and so one tracker; got {sorted(trackers)}")
-    benchmarks = {demo.demo_benchmark(ADAPTERS / f"{r}.toml") for r in args.recipes}
+    benchmarks = {demo.demo_benchmark(recipe_path(r)) for r in args.recipes}
     if len(benchmarks) != 1:
         parser.error(f"the recipes of a sweep share one benchmark; got {sorted(b.preset for b in benchmarks)}")
     benchmark = benchmarks.pop()
     torch.set_num_threads(1)
     splits = demo.demo_splits(args.out / "synthetic", demo=benchmark)
     for recipe in args.recipes:   # render once, before the trainings start side by side
-        demo.data_roots(ADAPTERS / f"{recipe}.toml", args.out / "synthetic", args.out / "tracker-pretraining")
+        demo.data_roots(recipe_path(recipe), args.out / "synthetic", args.out / "tracker-pretraining")
     baseline = args.out / "results" / "baseline"
-    demo.track_baseline(ADAPTERS / f"{args.recipes[0]}.toml", splits, baseline, workers=args.jobs)
+    demo.track_baseline(recipe_path(args.recipes[0]), splits, baseline, workers=args.jobs)
     runs = [(recipe, seed) for recipe in args.recipes for seed in args.seeds]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         for future in [pool.submit(train_and_track, r, s, args.out) for r, s in runs]:

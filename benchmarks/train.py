@@ -1,7 +1,7 @@
 """Cost of one training step (tomp_tiny + trans2seg_tiny by default): frozen vs all trainable, fp32 vs bf16.
 
     python benchmarks/train.py --batch 8 --steps 6 --threads 2 [--precisions fp32 bf16] [--setups frozen full]
-    python benchmarks/train.py --recipe adapters/tomp50-trans2seg.toml --batch 2 --steps 3   # the paper's sizes
+    python benchmarks/train.py --recipe tomp50-trans2seg --batch 2 --steps 3   # the paper's sizes
 
 "frozen" is what the trainer does (only the adapter has gradients and optimizer state); "full" leaves
 every parameter of tracker, side branch and adapter trainable (the naive setup), with the same
@@ -28,7 +28,7 @@ import sys
 import time
 from pathlib import Path
 
-RECIPE = Path(__file__).resolve().parents[1] / "adapters" / "tomp_tiny-synthetic.toml"
+RECIPE = "tomp_tiny-synthetic"
 
 
 def _rss_mib() -> float:
@@ -38,7 +38,7 @@ def _rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def measure(setup: str, precision: str, batch: int, steps: int, device: str, recipe_path: Path) -> dict:
+def measure(setup: str, precision: str, batch: int, steps: int, device: str, recipe_path: str) -> dict:
     """Time ``steps`` optimizer steps (after one warm-up step) and record the peak memory of the setup."""
     import torch
 
@@ -116,7 +116,7 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=6, help="timed steps per setup (default 6)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    parser.add_argument("--recipe", type=Path, default=RECIPE, help=f"recipe to build (default {RECIPE.name})")
+    parser.add_argument("--recipe", default=RECIPE, help=f"recipe to build: a bundled name or a file (default {RECIPE})")
     parser.add_argument("--setups", nargs="+", default=["frozen", "full"], choices=("frozen", "full"))
     parser.add_argument("--precisions", nargs="+", default=["fp32"],
                         choices=("fp32", "bf16", "fp16", "auto", "bf16-whole", "fp16-whole"))  # fmt: skip
@@ -136,11 +136,11 @@ def main() -> int:
             for precision in args.precisions:
                 command = [sys.executable, __file__, "--worker", setup, precision, "--batch", str(args.batch),
                            "--steps", str(args.steps), "--threads", str(args.threads), "--device", args.device,
-                           "--recipe", str(args.recipe)]  # fmt: skip
+                           "--recipe", args.recipe]  # fmt: skip
                 load = os.getloadavg()[0]
                 done = subprocess.run(command, capture_output=True, text=True, check=True)
                 rows.append({"round": round_, "load": load, **json.loads(done.stdout.strip().splitlines()[-1])})
-    print(f"{args.recipe.name}, batch {args.batch}, {args.device}, {args.threads} thread(s), median of "
+    print(f"{Path(args.recipe).stem}, batch {args.batch}, {args.device}, {args.threads} thread(s), median of "
           f"{args.steps} steps")  # fmt: skip
     print("| round | setup | precision | trainable params | step s | triplets/s | peak MiB | step MiB | load |")
     print("|---|---|---|---|---|---|---|---|---|")

@@ -4,7 +4,7 @@ Renders the synthetic RGB-D benchmark (DepthTrack layout, camouflaged targets), 
 H x W x 4 frames (RGB + grey depth), attaches an adapter that fuses the bundled ``depth_tiny`` into the
 bundled ``tomp_tiny``, tracks the test sequences frozen and fused, and scores both with OPE's SUC and the
 long-term F-score. Pass ``--adapter`` to use a trained adapter (e.g. from ``fusion-adapter demo --recipe
-adapters/tomp_tiny-depth-camouflage.toml``); without it a fresh, untrained adapter shows the plumbing.
+tomp_tiny-depth-camouflage``); without it a fresh, untrained adapter shows the plumbing.
 Run: ``python examples/track_rgbd.py [--adapter demo-rgbd/adapter-seed0/adapter]``.
 """
 

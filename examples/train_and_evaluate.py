@@ -1,7 +1,7 @@
 """Train a fusion adapter with the two-step recipe, then score the frozen and the fused tracker.
 
 Renders the synthetic TOTB-format benchmark, trains the adapter of
-``adapters/tomp_tiny-synthetic.toml`` (bundled tomp_tiny + trans2seg_tiny; only the adapter trains),
+the bundled recipe ``tomp_tiny-synthetic`` (bundled tomp_tiny + trans2seg_tiny; only the adapter trains),
 tracks the evaluation sequences with the frozen tracker (the fused one under ``disabled()``) and with
 the fused tracker, and prints SUC / PRE / NPRE side by side. Run (a few minutes on a CPU):
 
@@ -21,7 +21,7 @@ from fusion_adapter.data.synthetic import PRESETS, render_benchmark
 from fusion_adapter.demo import PRETRAINING_PRESET, data_roots
 from fusion_adapter.train import Recipe, TwoStepTrainer, build_fused, load_recipe
 
-RECIPE = Path(__file__).resolve().parents[1] / "adapters" / "tomp_tiny-synthetic.toml"
+RECIPE = "tomp_tiny-synthetic"
 
 
 def shrink(
@@ -42,7 +42,7 @@ def shrink(
 def main(
     out_dir: Path = Path("train-eval-output"),
     preset: str = "totb-mini",
-    recipe_path: Path = RECIPE,
+    recipe_path: str | Path = RECIPE,
     pretraining_preset: str = PRETRAINING_PRESET,
     benchmark: Path | None = None,
     eval_split: str = "totem-test",
@@ -94,7 +94,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("train-eval-output"), help="output folder")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="totb-mini", help="synthetic benchmark size")
-    parser.add_argument("--recipe", type=Path, default=RECIPE, help="adapter recipe (default: tomp_tiny-synthetic)")
+    parser.add_argument("--recipe", default=RECIPE, help="adapter recipe, a bundled name or a file (default: tomp_tiny-synthetic)")
     parser.add_argument("--pretraining-preset", choices=sorted(PRESETS), default=PRETRAINING_PRESET,
                         help="preset of the tracker-pretraining sequences the recipe trains on")
     parser.add_argument("--eval-split", default="totem-test", help="sequences to score (docs/datasets.md splits)")

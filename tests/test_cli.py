@@ -48,8 +48,8 @@ def test_user_errors_print_one_line_and_exit_1_while_debug_shows_the_traceback(t
     missing = tmp_path / "missing.toml"
     assert main(["train", str(missing)]) == 1
     err = capsys.readouterr().err
-    assert err.startswith("error: recipe") and "does not exist" in err and "Traceback" not in err
-    with pytest.raises(FileNotFoundError, match="does not exist"):
+    assert err.startswith("error: recipe") and "is neither a file nor a bundled recipe" in err and "Traceback" not in err
+    with pytest.raises(FileNotFoundError, match="neither a file nor a bundled recipe"):
         main(["train", str(missing), "--debug"])
     assert main(["eval", "--dataset-root", str(tmp_path / "nowhere"), "--results", str(tmp_path)]) == 1
     assert capsys.readouterr().err.startswith("error: ")

@@ -1,19 +1,24 @@
-"""Every recipe in adapters/ loads, validates and sizes an adapter for its tracker and side branch."""
+"""Every bundled recipe loads by name, validates and sizes an adapter for its tracker and side branch; bases."""
 
 from __future__ import annotations
 
 import dataclasses
 from functools import cache
-from pathlib import Path
 
 import pytest
 import tomllib
 
 import fusion_adapter as fa
-from fusion_adapter.train import RecipeError, check_data_roots, load_recipe, recipe_from_dict
+from fusion_adapter.train import (
+    RecipeError,
+    bundled_recipes,
+    check_data_roots,
+    load_recipe,
+    recipe_from_dict,
+    recipe_path,
+)
 
-ADAPTERS = Path(__file__).resolve().parents[1] / "adapters"
-RECIPES = sorted(ADAPTERS.glob("*.toml"))
+RECIPES = bundled_recipes()
 
 
 @cache
@@ -24,7 +29,7 @@ def side_channels(name: str) -> tuple[int, ...]:
 
 
 def test_the_required_recipes_exist():
-    names = {p.stem for p in RECIPES}
+    names = set(RECIPES)
     assert {
         "tomp50-trans2seg",
         "tomp50-trans2seg-one-step",
@@ -41,7 +46,7 @@ def test_the_required_recipes_exist():
 TINY_ABLATIONS = {
     "one-step": ({}, [False]),
     "no-query": ({"use_query": False}, [True, False]),
-    "no-projection": ({"projection": "none", "projection_dim": None}, [True, False]),   # phi's width goes too
+    "no-projection": ({"projection": "none"}, [True, False]),  # the base's projection_dim stays, unused
     "ffn": ({"fusion": "ffn", "ffn_layers": 8}, [True, False]),
     "side-only": ({}, [True]),
 }
@@ -50,8 +55,8 @@ TINY_ABLATIONS = {
 @pytest.mark.parametrize("ablation", TINY_ABLATIONS)
 def test_each_demo_ablation_changes_only_its_own_setting(ablation):
     """The demo's ablation rows are comparable: same data, augmentation and step sizes as the demo recipe."""
-    base = load_recipe(ADAPTERS / "tomp_tiny-synthetic.toml")
-    variant = load_recipe(ADAPTERS / f"tomp_tiny-synthetic-{ablation}.toml")
+    base = load_recipe("tomp_tiny-synthetic")
+    variant = load_recipe(f"tomp_tiny-synthetic-{ablation}")
     adapter_changes, side_only_steps = TINY_ABLATIONS[ablation]
     expected = {k: v for k, v in {**base.adapter, **adapter_changes}.items() if v is not None}
     assert variant.adapter == expected
@@ -68,17 +73,17 @@ def test_each_demo_ablation_changes_only_its_own_setting(ablation):
 
 def test_the_rgb_camouflage_recipe_is_the_depth_recipe_with_another_side_branch():
     """The second demo's two rows are comparable: only the side branch differs."""
-    depth, rgb = (load_recipe(ADAPTERS / f"{n}.toml").to_dict() for n in ("tomp_tiny-depth-camouflage",
-                                                                        "tomp_tiny-camouflage-rgb"))
+    depth, rgb = (load_recipe(n).to_dict() for n in ("tomp_tiny-depth-camouflage", "tomp_tiny-camouflage-rgb"))
     assert (depth["side"]["name"], rgb["side"]["name"]) == ("depth_tiny", "camouflage_tiny")
     assert {k: v for k, v in depth.items() if k not in ("name", "description", "side")} == {
         k: v for k, v in rgb.items() if k not in ("name", "description", "side")}
 
 
-@pytest.mark.parametrize("path", RECIPES, ids=lambda p: p.stem)
-def test_recipe_loads_and_sizes_its_adapter(path):
-    recipe = load_recipe(path)
-    assert recipe.name == path.stem
+@pytest.mark.parametrize("name", RECIPES)
+def test_recipe_loads_and_sizes_its_adapter(name):
+    recipe = load_recipe(name)
+    assert recipe.name == name
+    assert load_recipe(recipe_path(name)).to_dict() == recipe.to_dict()  # by name or by its file
     assert recipe.description
     binding = fa.trackers.get(recipe.tracker.name)
     assert recipe.side.name in fa.side_branches.list()
@@ -95,7 +100,7 @@ def test_recipe_loads_and_sizes_its_adapter(path):
 
 
 def test_the_paper_recipe_has_the_papers_settings():
-    recipe = load_recipe(ADAPTERS / "tomp50-trans2seg.toml")
+    recipe = load_recipe("tomp50-trans2seg")
     assert [s.side_only for s in recipe.steps] == [True, False]
     for step in recipe.steps:
         assert (step.lr, step.weight_decay, step.batch_size, step.epochs, step.samples_per_epoch) == (
@@ -109,14 +114,14 @@ def test_the_paper_recipe_has_the_papers_settings():
     config = recipe.adapter_config(fa.trackers.get("tomp50"), (256,))
     paper = fa.FeatureFusionAdapter.from_config(config)
     assert abs(sum(p.numel() for p in paper.parameters()) - 5.78e6) < 0.05e6
-    assert load_recipe(ADAPTERS / "tomp50-trans2seg-no-query.toml").adapter["use_query"] is False
-    assert load_recipe(ADAPTERS / "tomp50-trans2seg-no-projection.toml").adapter["projection"] == "none"
-    assert load_recipe(ADAPTERS / "tomp50-trans2seg-ffn.toml").adapter["fusion"] == "ffn"
-    assert [s.side_only for s in load_recipe(ADAPTERS / "tomp50-trans2seg-one-step.toml").steps] == [False]
+    assert load_recipe("tomp50-trans2seg-no-query").adapter["use_query"] is False
+    assert load_recipe("tomp50-trans2seg-no-projection").adapter["projection"] == "none"
+    assert load_recipe("tomp50-trans2seg-ffn").adapter["fusion"] == "ffn"
+    assert [s.side_only for s in load_recipe("tomp50-trans2seg-one-step").steps] == [False]
 
 
 def base_recipe() -> dict:
-    return tomllib.loads((ADAPTERS / "tomp_tiny-synthetic.toml").read_text())
+    return tomllib.loads(recipe_path("tomp_tiny-synthetic").read_text())
 
 
 def test_unknown_keys_are_named_with_the_valid_ones():
@@ -198,3 +203,33 @@ def test_datasets_sharing_a_source_take_one_data_root(tmp_path):
         ("synthetic-opaque", "synthetic", str(tmp_path)),
         ("tracker-pretraining", "tracker-pretraining", "pretrain"),
     ]
+
+
+def test_a_users_recipe_starts_from_a_bundled_one_and_states_only_what_differs(tmp_path):
+    own = tmp_path / "mine.toml"
+    own.write_text(
+        'base = "tomp_tiny-synthetic"\nname = "mine"\nseed = 3\n[adapter]\nnum_layers = 1\n'
+        '[[steps]]\nname = "only"\nepochs = 1\nsamples_per_epoch = 16\nbatch_size = 16\n'
+    )
+    base, mine = load_recipe("tomp_tiny-synthetic"), load_recipe(own)
+    assert (mine.name, mine.description, mine.seed) == ("mine", "", 3)  # name and description are its own
+    assert mine.adapter == {**base.adapter, "num_layers": 1}  # tables merge key by key
+    assert [s.name for s in mine.steps] == ["only"]  # arrays of tables are replaced whole
+    assert (mine.data, mine.augment, mine.tracker) == (base.data, base.augment, base.tracker)
+    chained = tmp_path / "sub" / "chained.toml"
+    chained.parent.mkdir()
+    chained.write_text('base = "../mine.toml"\nname = "chained"\n')  # a path relative to the file
+    assert load_recipe(chained).adapter == mine.adapter
+
+
+def test_bad_bases_and_unknown_recipe_names_explain_themselves(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"'tomp_tiny-synthetc' is neither a file nor a bundled recipe "
+                                                r"\(did you mean tomp_tiny-synthetic"):
+        load_recipe("tomp_tiny-synthetc")
+    (tmp_path / "a.toml").write_text('base = "b.toml"\nname = "a"\n')
+    (tmp_path / "b.toml").write_text('base = "a.toml"\nname = "b"\n')
+    with pytest.raises(RecipeError, match="recipe bases form a cycle: a.toml -> b.toml -> a.toml"):
+        load_recipe(tmp_path / "a.toml")
+    (tmp_path / "c.toml").write_text('base = 3\nname = "c"\n')
+    with pytest.raises(RecipeError, match="base must be a recipe name or a path"):
+        load_recipe(tmp_path / "c.toml")

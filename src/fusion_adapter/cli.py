@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "train": (
         "fusion_adapter.train.cli",
-        "train a fusion adapter from a recipe (adapters/*.toml); --resume continues a stopped run",
+        "train a fusion adapter from a recipe (a bundled name or a TOML file); --resume continues a stopped run",
     ),
     "train-side": (
         "fusion_adapter.side.cli",
@@ -53,7 +53,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "fusion_adapter.data.synthetic.cli",
         "render a synthetic benchmark of transparent and opaque objects (TOTB layout; RGB-D in DepthTrack's)",
     ),
-    "list": ("fusion_adapter.list_cli", "list registered trackers and side branches (wildcards allowed)"),
+    "list": ("fusion_adapter.list_cli", "list registered trackers, side branches and bundled recipes (wildcards allowed)"),
     "vot": (
         "fusion_adapter.integrations.vot_cli",
         "serve a fused tracker to the VOT toolkit as a TraX tracker (rectangles and a confidence per frame)",

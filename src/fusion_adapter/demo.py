@@ -6,7 +6,7 @@
    LaSOT); both are reused when already there,
 2. track its two test splits (transparent / opaque, or camouflaged / ordinary) with the recipe's frozen
    tracker (the bundled ``tomp_tiny`` for the default recipe),
-3. train an adapter with the two-step recipe (default ``adapters/tomp_tiny-synthetic.toml``) on the
+3. train an adapter with the two-step recipe (default: the bundled ``tomp_tiny-synthetic``) on the
    training sequences (only adapter weights move; the recipe's side branch stays frozen),
 4. track the same sequences with the fused tracker,
 5. print SUC / PRE / NPRE side by side (and the long-term F-score where targets leave the view), the
@@ -29,7 +29,7 @@ from pathlib import Path
 from . import precision as precisions
 from .errors import FusionAdapterError
 
-DEFAULT_RECIPE = Path(__file__).resolve().parents[2] / "adapters" / "tomp_tiny-synthetic.toml"
+DEFAULT_RECIPE = "tomp_tiny-synthetic"
 # Opaque sequences 1-3 of each class are tested; 4-6 join training, as LaSOT does in TOTEM.
 OPAQUE_TEST_SPLIT = "classes:Opaque*&videos:1-3"
 PRETRAINING_PRESET = "tomp-pretrain-mini"
@@ -95,8 +95,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--render-seed", type=int, default=0, help="seed of the rendered benchmark (default: 0)")
     parser.add_argument("--seed", type=int, default=0, help="training seed of the adapter (default: 0)")
     parser.add_argument(
-        "--recipe", type=Path, default=DEFAULT_RECIPE, help="adapter recipe (default: the repository's)"
-    )
+        "--recipe", default=DEFAULT_RECIPE,
+        help=f"adapter recipe: a bundled name (fusion-adapter list) or a TOML file (default: {DEFAULT_RECIPE})",
+    )  # fmt: skip
     parser.add_argument("--workers", type=int, default=2, help="tracking worker processes (default: 2)")
     precisions.add_arguments(parser, "the adapter (training and tracking; overrides the recipe's) and side branch")
 
@@ -225,13 +226,12 @@ def run(args: argparse.Namespace) -> int:
     import fusion_adapter as fa
     from fusion_adapter.eval.qualitative import qualitative_strip
     from fusion_adapter.fileio import atomic_write_text
-    from fusion_adapter.train import load_recipe
+    from fusion_adapter.train import load_recipe, recipe_path
 
     from .cli import usage_error
 
-    if not args.recipe.is_file():
-        usage_error(f"recipe {args.recipe} not found; pass --recipe adapters/tomp_tiny-synthetic.toml from a checkout")
     try:
+        args.recipe = recipe_path(args.recipe)
         demo = demo_benchmark(args.recipe)
     except FusionAdapterError as exc:
         usage_error(str(exc))
@@ -259,7 +259,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"[2/5] frozen {tracker_name} on {sum(map(len, splits.values()))} test sequences")
     track_baseline(args.recipe, splits, results["baseline"], args.workers, precision.name if whole else "fp32")
     run_dir = out / (f"adapter-seed{args.seed}" + (f"-{precision.name}" if precision.reduced else ""))
-    print(f"[3/5] training the adapter ({args.recipe.name}, seed {args.seed}) into {run_dir}")
+    print(f"[3/5] training the adapter ({args.recipe.stem}, seed {args.seed}) into {run_dir}")
     adapter = train_adapter(args.recipe, roots, args.seed, run_dir, precision.name)
     print("[4/5] fused tracker on the same sequences")
     track_fused(args.recipe, adapter, splits, results["fused"], args.workers, precision.name, args.autocast_tracker)

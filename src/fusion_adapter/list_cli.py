@@ -1,4 +1,4 @@
-"""``fusion-adapter list``: the registered tracker bindings and side branches."""
+"""``fusion-adapter list``: the registered tracker bindings and side branches, and the bundled recipes."""
 
 from __future__ import annotations
 
@@ -11,8 +11,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import fusion_adapter as fa
+    from fusion_adapter.recipes import bundled_recipes
 
-    for title, registry in (("trackers", fa.trackers), ("side branches", fa.side_branches)):
-        names = registry.list(args.pattern)
+    for title, names in (
+        ("trackers", fa.trackers.list(args.pattern)),
+        ("side branches", fa.side_branches.list(args.pattern)),
+        ("recipes", bundled_recipes(args.pattern)),
+    ):
         print(f"{title}: {', '.join(names) if names else '(none)'}")
     return 0

@@ -1,10 +1,11 @@
 """Training fusion adapters: recipes (TOML), the two-step trainer, distributed helpers.
 
-recipe = fa.train.load_recipe("adapters/tomp_tiny-synthetic.toml", data_roots={"synthetic": "synth"})
+recipe = fa.train.load_recipe("tomp_tiny-synthetic", data_roots={"synthetic": "synth"})   # or a TOML file
 fused = fa.train.build_fused(recipe)
 result = fa.TwoStepTrainer(fused, recipe, out_dir="runs/tiny").fit()
 """
 
+from ..recipes import bundled_recipes, recipe_path
 from .recipe import (
     DatasetSpec,
     DataSpec,
@@ -40,9 +41,11 @@ __all__ = [
     "TwoStepTrainer",
     "build_datasets",
     "build_fused",
+    "bundled_recipes",
     "check_data_roots",
     "load_finetuned",
     "load_recipe",
     "paper_steps",
     "recipe_from_dict",
+    "recipe_path",
 ]

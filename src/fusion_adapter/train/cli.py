@@ -1,4 +1,4 @@
-"""``fusion-adapter train RECIPE.toml``: train an adapter as a recipe says (torchrun for several processes).
+"""``fusion-adapter train RECIPE``: train an adapter as a recipe (a bundled name or a TOML file) says (torchrun too).
 
 Ctrl-C ends with one line naming the checkpoint the run continues from and the exact command that
 continues it (the same command line plus ``--resume``); the exit status is 130.
@@ -26,7 +26,9 @@ def _data_root(text: str) -> tuple[str, str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("recipe", type=Path, help="recipe TOML file, e.g. adapters/tomp50-trans2seg.toml")
+    parser.add_argument(
+        "recipe", help="a bundled recipe's name (fusion-adapter list shows them, e.g. tomp50-trans2seg) or a TOML file"
+    )
     parser.add_argument("--out", type=Path, metavar="DIR", help="output directory (default: runs/<recipe name>)")
     parser.add_argument("--resume", action="store_true", help="continue the newest checkpoint in --out exactly")
     parser.add_argument(

@@ -1,9 +1,16 @@
 """Training recipes: one TOML file per adapter (tracker x side branch x adapter options x steps x data).
 
-``load_recipe(path, data_roots={"totb": "/data/TOTB"})`` reads and validates a recipe. Every table
-maps onto a dataclass here; a key that no dataclass field matches is an error that names it and
-lists the valid keys, so a typo never trains with a silent default. Defaults are the paper's
-(TOTEM): AdamW lr 1e-4 and weight decay 1e-4, batch 18, 25 epochs of 4000 triplets per step.
+``load_recipe("tomp50-trans2seg", data_roots={"totb": "/data/TOTB"})`` reads and validates a recipe: a
+bundled one by name (the files of ``fusion_adapter/recipes/``, which travel with the package;
+:func:`bundled_recipes` lists them) or a TOML file by path. Every table maps onto a dataclass here; a key
+that no dataclass field matches is an error that names it and lists the valid keys, so a typo never trains
+with a silent default. Defaults are the paper's (TOTEM): AdamW lr 1e-4 and weight decay 1e-4, batch 18,
+25 epochs of 4000 triplets per step.
+
+A recipe may start from another: ``base = "tomp_tiny-synthetic"`` (a bundled name, or a path relative to
+the file) takes every key of that recipe, and the file's own keys replace them: tables merge key by key,
+everything else (values, lists, arrays of tables such as ``[[steps]]``) is replaced whole. ``name`` and
+``description`` are the file's own.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from ..data.processing import Augmentation
 from ..data.readers import DATASETS
 from ..errors import FusionAdapterError, MissingFileError
 from ..precision import PRECISIONS, PrecisionError, check_precision
+from ..recipes import recipe_path
 
 SCHEDULERS = ("constant", "step", "cosine")
 
@@ -323,17 +331,50 @@ def recipe_from_dict(data: dict[str, Any], data_roots: dict[str, str] | None = N
     return recipe
 
 
-def load_recipe(path: str | os.PathLike, data_roots: dict[str, str] | None = None) -> Recipe:
-    """Read and validate a recipe TOML file (see the module docstring)."""
-    path = Path(path)
-    if not path.is_file():
-        raise MissingFileError(f"recipe {path} does not exist; recipes live in adapters/*.toml")
+#: Keys a recipe does not take from its ``base``.
+_OWN_KEYS = ("name", "description")
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise RecipeError(f"{path} is not valid TOML: {exc}") from None
+
+
+def _merged(base: dict[str, Any], own: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``own``'s keys in place: tables merge key by key, everything else is replaced whole."""
+    merged = dict(base)
+    for key, value in own.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merged(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def read_recipe_file(path: Path, _chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A recipe file's TOML with its ``base`` chain resolved (see the module docstring)."""
+    path = path.resolve()
+    if path in _chain:
+        cycle = " -> ".join(p.name for p in (*_chain, path))
+        raise RecipeError(f"recipe bases form a cycle: {cycle}; one of them must not name the other as base")
+    data = _read_toml(path)
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise RecipeError(f"{path}: base must be a recipe name or a path (a string), got {base!r}")
+    inherited = {k: v for k, v in read_recipe_file(recipe_path(base, relative_to=path), (*_chain, path)).items()
+                 if k not in _OWN_KEYS}  # fmt: skip
+    return _merged(inherited, data)
+
+
+def load_recipe(recipe: str | os.PathLike, data_roots: dict[str, str] | None = None) -> Recipe:
+    """Read and validate a recipe: a bundled one by name, or a TOML file by path (see the module docstring)."""
+    path = recipe_path(recipe)
     try:
-        return recipe_from_dict(data, data_roots)
+        return recipe_from_dict(read_recipe_file(path), data_roots)
     except RecipeError as exc:
         raise RecipeError(f"{path}: {exc}") from None
 
