@@ -28,7 +28,7 @@ from .checkpoint import AdapterInfo, load_adapter, load_fused, save_adapter  # n
 from .errors import FusionAdapterError  # noqa: E402
 from .registry import SIDE_BRANCHES as side_branches  # noqa: E402
 from .registry import register_side_branch, register_tracker  # noqa: E402
-from .spec import HookSpec  # noqa: E402
+from .spec import HookSpec, TokenMap  # noqa: E402
 
 _LAZY_ATTRIBUTES = {
     "export_onnx": ("fusion_adapter.export", "export_onnx"),
@@ -47,6 +47,7 @@ __all__ = [
     "HookSpec",
     "ImageNormalization",
     "Objective",
+    "TokenMap",
     "TrackerBinding",
     "__version__",
     "attach",

@@ -56,7 +56,16 @@ from .errors import ContractError, FusionAdapterError, StateError
 from .precision import LowPrecisionWeights, Precision
 from .registry import TrackerBinding, resolve_binding
 from .side.base import aux_channels_of, declared_side_dims, run_sides
-from .spec import HookSpec, replace_output, resolve_submodule, select_output
+from .spec import (
+    HookSpec,
+    check_input,
+    describe_input,
+    replace_input,
+    replace_output,
+    resolve_submodule,
+    select_input,
+    select_output,
+)
 
 _SAMPLED_POSITIONS = 64
 _ATTACHED: weakref.WeakKeyDictionary[nn.Module, FusedModel] = weakref.WeakKeyDictionary()
@@ -229,12 +238,13 @@ class _FusionHooks:
                 "and feature_module at a module the network calls on that output; or fuse the image module's own "
                 "output (feature_module equal to image_module, with feature_key for one entry of it)"
             )
+        check_input(image_module, spec.image_input, spec.image_module)
         self._watched = [*adapter.parameters(), *self.feature_module.parameters()]
         self.aux_channels = aux_channels_of(side)
         self.handles = [
-            image_module.register_forward_pre_hook(self._strip_aux),
-            image_module.register_forward_hook(self._on_images),
-            self.feature_module.register_forward_hook(self._on_features),
+            image_module.register_forward_pre_hook(self._strip_aux, with_kwargs=True),
+            image_module.register_forward_hook(self._on_images, with_kwargs=True),
+            self.feature_module.register_forward_hook(self._on_features, with_kwargs=True),
         ]
 
     @property
@@ -268,11 +278,11 @@ class _FusionHooks:
         return getattr(self._local, "image_calls", 0), getattr(self._local, "feature_calls", 0)
 
     # --- hooks ---------------------------------------------------------------------------------
-    def _strip_aux(self, module: nn.Module, args: tuple) -> tuple | None:
+    def _strip_aux(self, module: nn.Module, args: tuple, kwargs: dict[str, Any]) -> tuple[tuple, dict] | None:
         """Before the image module: split stacked images (B,3+C,H,W) into the RGB the backbone sees and the aux
         channels the side branches read (kept for :meth:`_on_images`), also while fusion is disabled."""
         self._local.aux = None
-        images = args[0] if args else None
+        images = select_input(module, args, kwargs, self.spec.image_input)
         if not self.aux_channels or not isinstance(images, torch.Tensor) or images.dim() != 4:
             return None
         if images.shape[1] == 3:
@@ -283,20 +293,21 @@ class _FusionHooks:
                 f"{self.aux_channels} aux channel(s), so stacked images have 3 + {self.aux_channels}"
             )
         self._local.aux = images[:, 3:]
-        return (images[:, :3].contiguous(), *args[1:])
+        return replace_input(module, args, kwargs, self.spec.image_input, images[:, :3].contiguous())
 
-    def _on_images(self, module: nn.Module, args: tuple, output: Any) -> None:
+    def _on_images(self, module: nn.Module, args: tuple, kwargs: dict[str, Any], output: Any) -> None:
         aux, self._local.aux = getattr(self._local, "aux", None), None
         if not self.enabled:
             return
         self._local.image_calls = getattr(self._local, "image_calls", 0) + 1
-        if not args or not isinstance(args[0], torch.Tensor) or args[0].dim() != 4:
+        images = select_input(module, args, kwargs, self.spec.image_input)
+        if not isinstance(images, torch.Tensor) or images.dim() != 4:
+            where = describe_input(self.spec.image_input)
             raise FusionAdapterError(
-                f"fusion hook at {self.spec.image_module!r} expects images (B,3,H,W) as the first positional "
-                f"argument, got {type(args[0]).__name__ if args else 'no positional argument'}; "
-                "point HookSpec.image_module at the module that takes the images"
+                f"fusion hook at {self.spec.image_module!r} expects images (B,3,H,W) as {where}, got "
+                f"{type(images).__name__ if images is not None else 'no such argument'}; point HookSpec.image_module "
+                "at the module that takes the images (and HookSpec.image_input at the input the side branches see)"
             )
-        images = args[0]
         batch = images.shape[0]
         self._precision_switched = False
         if images.device.type != self.precision.device_type:  # the network moved (e.g. to CUDA) after attach
@@ -357,26 +368,39 @@ class _FusionHooks:
             self._low_weights = LowPrecisionWeights(self.adapter, precision.dtype)
         return self._low_weights(main, sides)
 
-    def _on_features(self, module: nn.Module, args: tuple, output: Any) -> Any:
+    def _on_features(self, module: nn.Module, args: tuple, kwargs: dict[str, Any], output: Any) -> Any:
         if not self.enabled:
             return None
         self._local.feature_calls = getattr(self._local, "feature_calls", 0) + 1
         main = select_output(output, self.spec)
-        if not args or not isinstance(args[0], torch.Tensor) or args[0].shape[0] != main.shape[0]:
+        # The sample key: the images themselves when the image module is fused, else the features it returned.
+        same = module is self.image_module
+        which = self.spec.image_input if same else None
+        source = select_input(module, args, kwargs, which)
+        if not isinstance(source, torch.Tensor) or source.dim() < 1 or source.shape[0] != main.shape[0]:
+            what = describe_input(which)
             raise FusionAdapterError(
-                f"fusion hook at {self.spec.feature_module!r}: its first positional argument must be the per-sample "
-                "backbone features (or images) the fused output comes from"
+                f"fusion hook at {self.spec.feature_module!r}: {what} must be the per-sample "
+                f"{'images' if same else 'backbone features (or images)'} the fused output comes from"
             )
-        digests = fingerprints(args[0])
-        fused = self._fuse(main, digests)
+        digests = fingerprints(source)
+        reuse = not self.adapter.training and not torch.is_grad_enabled()
+        context = _call_digests(args, kwargs, source, main.shape[0]) if reuse else [b""] * len(digests)
+        fused = self._fuse(main, digests, context)
         return replace_output(output, self.spec, fused)
 
-    def _fuse(self, main: torch.Tensor, digests: list[bytes]) -> torch.Tensor:
-        reuse = not self.adapter.training and not torch.is_grad_enabled()
+    def _fuse(self, main: torch.Tensor, digests: list[bytes], context: list[bytes] | None) -> torch.Tensor:
+        """Fused features of ``main``: the side features are found by ``digests`` (the samples' keys); a cached
+        result is reused when ``context`` (digests of the feature module's other inputs; None: not comparable)
+        matches too."""
+        reuse = context is not None and not self.adapter.training and not torch.is_grad_enabled()
         state = self._state_token() if reuse else b""
         tag = self._precision_tag()
         entries = [self.side_cache.get(digest + tag) for digest in digests]
-        keys = [digest + (e.source if e is not None else b"") + state for digest, e in zip(digests, entries)]
+        keys = [
+            digest + extra + (e.source if e is not None else b"") + state
+            for digest, extra, e in zip(digests, context or [b""] * len(digests), entries)
+        ]
         cached = [self.fused_cache.get(key) for key in keys] if reuse else [None] * len(keys)
         # Without reuse every sample is computed; with it, each missing key once (a batch may repeat a frame).
         first_of: dict[bytes, int] = {}
@@ -458,6 +482,25 @@ class _FusionHooks:
         self.handles.clear()
         self.side_cache.clear()
         self.fused_cache.clear()
+
+
+def _call_digests(args: tuple, kwargs: dict[str, Any], source: torch.Tensor, batch: int) -> list[bytes] | None:
+    """Per-sample digests of a call's inputs besides ``source`` (a one-stream backbone's template, its options), so
+    that a fused result is reused only for the same inputs; None when an input cannot be compared by value."""
+    parts: list[list[bytes]] = []
+    for name, value in [*enumerate(args), *sorted(kwargs.items())]:
+        if value is source:
+            continue
+        if isinstance(value, torch.Tensor):
+            per_sample = value.dim() >= 1 and value.shape[0] == batch
+            parts.append(fingerprints(value) if per_sample else fingerprints(value.unsqueeze(0)) * batch)
+        elif value is None or isinstance(value, (bool, int, float, str)) or (
+            isinstance(value, (list, tuple)) and all(isinstance(v, (bool, int, float, str)) for v in value)
+        ):
+            parts.append([f"{name}={value!r}".encode()] * batch)
+        else:
+            return None
+    return [b"".join(sample) for sample in zip(*parts)] if parts else [b""] * batch
 
 
 def _iter_tensors(value: Any) -> Iterator[torch.Tensor]:

@@ -21,7 +21,7 @@ import copy
 import io
 import logging
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,15 @@ from .fileio import atomic_output
 from .precision import check_precision
 from .registry import TrackerBinding, resolve_binding
 from .side.base import aux_channels_of, declared_side_dims, run_sides
-from .spec import HookSpec, resolve_submodule, select_entry, select_output
+from .spec import (
+    HookSpec,
+    call_with_input,
+    check_input,
+    fused_entry,
+    resolve_submodule,
+    select_entry,
+    select_output,
+)
 
 MAIN_INPUT = "main"
 IMAGES_INPUT = "images"
@@ -88,6 +96,11 @@ class FusedFeaturePath(nn.Module):
     module takes (needed when the backbone returns several layers). With ``sides`` (torch side branches)
     the module takes only images; without, it takes ``(images, side0, side1, ...)`` so that side features
     from elsewhere (an ONNX side model) can be fed in.
+
+    A one-stream backbone takes more than the images the side branches see (OSTrack's ``backbone(z=template,
+    x=search, ce_template_mask=...)``, ``image_input="x"``): ``backbone_inputs`` names its other inputs, which the
+    module then takes after the images, ``(images, z, ce_template_mask, side0, ...)``, and passes by keyword. With
+    ``HookSpec.feature_tokens`` the output is the token sequence the head reads, the map's tokens fused.
     """
 
     def __init__(
@@ -98,12 +111,21 @@ class FusedFeaturePath(nn.Module):
         *,
         sides: nn.Module | Sequence[nn.Module] | None = None,
         backbone_key: str | int | None = None,
+        backbone_inputs: Sequence[str] = (),
     ) -> None:
         super().__init__()
         if not isinstance(spec, HookSpec):
             spec = resolve_binding(spec).hook_spec
         self.spec = spec
         self.backbone = resolve_submodule(network, spec.image_module, "HookSpec.image_module")
+        check_input(self.backbone, spec.image_input, spec.image_module)
+        self.backbone_inputs = tuple(backbone_inputs)
+        for name in self.backbone_inputs:
+            if not isinstance(name, str) or name == spec.image_input:
+                raise FusionAdapterError(
+                    f"backbone_inputs names the backbone's other inputs by parameter name; got {name!r}"
+                )
+            check_input(self.backbone, name, spec.image_module)
         same = spec.feature_module == spec.image_module
         self.feature_module = (
             None if same else resolve_submodule(network, spec.feature_module, "HookSpec.feature_module")
@@ -121,38 +143,53 @@ class FusedFeaturePath(nn.Module):
         self.aux_channels = aux_channels_of(branches) if branches else 0
 
     @classmethod
-    def from_fused(cls, fused: nn.Module, *, backbone_key: str | int | None = None) -> FusedFeaturePath:
+    def from_fused(
+        cls, fused: nn.Module, *, backbone_key: str | int | None = None, backbone_inputs: Sequence[str] = ()
+    ) -> FusedFeaturePath:
         """The fused path of an attached model (``fa.attach``'s FusedModel): its net, adapter, sides, spec."""
         for name in ("net", "adapter", "side", "spec"):
             if not hasattr(fused, name):
                 raise TypeError(f"from_fused takes the FusedModel returned by fa.attach, got {type(fused).__name__}")
-        return cls(fused.net, fused.adapter, fused.spec, sides=list(fused.side), backbone_key=backbone_key)
+        return cls(
+            fused.net, fused.adapter, fused.spec, sides=list(fused.side), backbone_key=backbone_key,
+            backbone_inputs=backbone_inputs,
+        )  # fmt: skip
 
     @property
     def num_side_inputs(self) -> int:
         """Side maps the forward takes after the images (0 when the side branches are inside)."""
         return 0 if len(self.sides) else len(self.adapter.config.side_dims)
 
-    def main_features(self, images: torch.Tensor) -> torch.Tensor:
-        """The unfused features the tracker's head would see (hooks bypassed)."""
-        backbone_out = self.backbone.forward(images)
+    def _feature_output(self, images: torch.Tensor, inputs: Sequence[torch.Tensor]) -> Any:
+        """The feature module's output for RGB ``images`` and the backbone's other ``inputs`` (hooks bypassed)."""
+        others = dict(zip(self.backbone_inputs, inputs))
+        backbone_out = call_with_input(self.backbone, self.spec.image_input, images, others)
         if self.feature_module is None:
-            return select_output(backbone_out, self.spec)
+            return backbone_out
         head_in = select_entry(backbone_out, self.backbone_key, f"output of {self.spec.image_module!r}", "backbone_key")
-        return select_output(self.feature_module.forward(head_in), self.spec)
+        return self.feature_module.forward(head_in)
 
-    def forward(self, images: torch.Tensor, *side_features: torch.Tensor) -> torch.Tensor:
-        """Tracker images (B, 3 + aux channels, H, W) (and side maps, when the branches are not inside) -> fused
-        features; the aux channels of stacked images go to the branches that read them, as in fa.attach."""
-        if len(side_features) != self.num_side_inputs:
+    def main_features(self, images: torch.Tensor, *inputs: torch.Tensor) -> torch.Tensor:
+        """The unfused (B, C, h, w) features the tracker's head would see (hooks bypassed)."""
+        return select_output(self._feature_output(images, inputs), self.spec)
+
+    def forward(self, images: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:
+        """Tracker images (B, 3 + aux channels, H, W), the backbone's other inputs (``backbone_inputs``) and side
+        maps (when the branches are not inside) -> fused features (the token sequence with ``feature_tokens``);
+        the aux channels of stacked images go to the branches that read them, as in fa.attach."""
+        count = len(self.backbone_inputs)
+        inputs, side_features = rest[:count], rest[count:]
+        if len(inputs) != count or len(side_features) != self.num_side_inputs:
             raise FusionAdapterError(
-                f"FusedFeaturePath takes images and {self.num_side_inputs} side map(s), got {len(side_features)}"
+                f"FusedFeaturePath takes images, {count} backbone input(s) {list(self.backbone_inputs)} and "
+                f"{self.num_side_inputs} side map(s), got {len(rest)} tensor(s) after the images"
             )
         aux = images[:, 3:] if self.aux_channels else None
         images = images[:, :3] if self.aux_channels else images
-        main = self.main_features(images)
+        output = self._feature_output(images, inputs)
+        main = select_output(output, self.spec)
         sides = run_sides(list(self.sides), images, aux) if len(self.sides) else list(side_features)
-        return self.adapter(main, [_resample_to(side, main) for side in sides])
+        return fused_entry(output, self.spec, self.adapter(main, [_resample_to(side, main) for side in sides]))
 
 
 def _example_inputs(
@@ -271,15 +308,20 @@ def export_fused_path_onnx(
     image_size: tuple[int, int] = (288, 288),
     batch: int = 1,
     side_shapes: Sequence[Sequence[int]] | None = None,
+    backbone_inputs: Mapping[str, torch.Tensor] | None = None,
     opset: int | None = None,
     check: bool = True,
     atol: float = DEFAULT_ATOL,
     verbose: bool = False,
 ) -> Path:
-    """Write a :class:`FusedFeaturePath` as ONNX: inputs images (+ side0..), output fused; dynamic batch.
+    """Write a :class:`FusedFeaturePath` as ONNX: inputs images (+ the backbone's other inputs, side0..), output
+    fused; dynamic batch.
 
     The spatial size is fixed to ``image_size`` (tracker crops have one size). ``side_shapes`` gives the
-    (C, h, w) of each side map input when the side branches are not inside the module.
+    (C, h, w) of each side map input when the side branches are not inside the module. ``backbone_inputs``
+    gives an example tensor for each of the path's ``backbone_inputs`` (a one-stream tracker's template and CE
+    mask, e.g. ``{"z": template, "ce_template_mask": mask}``); each becomes an ONNX input of that name, its first
+    dimension dynamic when it is the batch.
     """
     _check_sizes("image_size", image_size, "the image height and width")
     _check_sizes("batch", (batch,), "the example batch size")
@@ -289,11 +331,23 @@ def export_fused_path_onnx(
         raise FusionAdapterError(
             f"this fused path takes {count} side map(s): pass side_shapes=[(C, h, w), ...] for them"
         )
+    examples = dict(backbone_inputs or {})
+    if set(examples) != set(path_module.backbone_inputs):
+        raise FusionAdapterError(
+            f"this fused path takes the backbone inputs {list(path_module.backbone_inputs)}: pass "
+            f"backbone_inputs={{name: example tensor}} for exactly those (got {sorted(examples)})"
+        )
     shapes = [(batch, 3 + path_module.aux_channels, *image_size)] + [(batch, *shape) for shape in (side_shapes or [])]
-    names = [IMAGES_INPUT, *side_input_names(count)]
-    inputs = _example_inputs(path_module, shapes)
+    images, *sides = _example_inputs(path_module, shapes)
+    device = images.device
+    extra = [examples[name].to(device) for name in path_module.backbone_inputs]
+    inputs = (images, *extra, *sides)
+    names = [IMAGES_INPUT, *path_module.backbone_inputs, *side_input_names(count)]
     batch_dim = torch.export.Dim("batch")
     dynamic = {name: {0: batch_dim} for name in names}
+    for name, tensor in zip(path_module.backbone_inputs, extra):
+        if tensor.dim() == 0 or tensor.shape[0] != batch:
+            dynamic[name] = {}
     with atomic_output(path) as staged:
         _export(path_module, inputs, staged, names, dynamic, opset, verbose)
         if check:
@@ -343,11 +397,12 @@ def onnx_session(path: str | Path, device: str = "cpu") -> Any:
 
 
 def run_onnx(session: Any, inputs: Sequence[torch.Tensor]) -> torch.Tensor:
-    """Run an exported model on torch tensors (fed to its inputs in order); returns the first output."""
-    feeds = {
-        spec.name: np.ascontiguousarray(tensor.detach().cpu().float().numpy())
-        for spec, tensor in zip(session.get_inputs(), inputs)
-    }
+    """Run an exported model on torch tensors (fed to its inputs in order: floating ones as float32, masks and
+    indexes in their own dtype); returns the first output."""
+    feeds = {}
+    for spec, tensor in zip(session.get_inputs(), inputs):
+        tensor = tensor.detach().cpu()
+        feeds[spec.name] = np.ascontiguousarray((tensor.float() if tensor.is_floating_point() else tensor).numpy())
     return torch.from_numpy(session.run(None, feeds)[0])
 
 
