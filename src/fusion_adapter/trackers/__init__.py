@@ -44,4 +44,4 @@ def unregister(name: str) -> None:
 
 
 # Each family registers its bindings when imported.
-from . import atom, dimp, tomp  # noqa: E402,F401  (atom*, dimp*, tomp*: see each family's __init__)
+from . import atom, dimp, ostrack, tomp  # noqa: E402,F401  (atom*, dimp*, ostrack*, tomp*: each family's __init__)

@@ -24,7 +24,7 @@ from .augmentation import (
     expanded_patch_size,
     feature_dropout,
 )
-from .frames import check_box, check_frame_size, frame_to_tensor
+from .frames import check_box, check_frame, check_frame_size, frame_to_tensor
 from .iou_refine import (
     BoxRefinementParams,
     IoUPredictor,
@@ -77,6 +77,7 @@ __all__ = [
     "best_proposal_iou",
     "box_iou",
     "check_box",
+    "check_frame",
     "check_frame_size",
     "expanded_patch_size",
     "feature_dropout",

@@ -18,11 +18,17 @@ import torch
 
 from ...errors import FusionAdapterError
 
-__all__ = ["check_box", "check_frame_size", "frame_to_tensor"]
+__all__ = ["check_box", "check_frame", "check_frame_size", "frame_to_tensor"]
 
 
 def frame_to_tensor(image: np.ndarray, device: torch.device | str, aux_channels: int = 0) -> torch.Tensor:
     """A checked frame as a float tensor (1, 3 + aux_channels, H, W) with values 0..255 on ``device``."""
+    tensor = torch.from_numpy(np.ascontiguousarray(check_frame(image, aux_channels))).to(device)
+    return tensor.permute(2, 0, 1).unsqueeze(0).float()
+
+
+def check_frame(image: np.ndarray, aux_channels: int = 0) -> np.ndarray:
+    """The checked frame as H x W x (3 + aux_channels) uint8 (grayscale replicated, RGBA without alpha)."""
     if not isinstance(image, np.ndarray):
         raise TypeError(f"frames must be numpy arrays (HxWx3 uint8 RGB), got {type(image).__name__}")
     if image.dtype != np.uint8:
@@ -40,8 +46,7 @@ def frame_to_tensor(image: np.ndarray, device: torch.device | str, aux_channels:
         image = _as_rgb(image)
     if image.shape[0] < 1 or image.shape[1] < 1:
         raise FusionAdapterError(f"empty frame of shape {image.shape}")
-    tensor = torch.from_numpy(np.ascontiguousarray(image)).to(device)
-    return tensor.permute(2, 0, 1).unsqueeze(0).float()
+    return image
 
 
 def _as_rgb(image: np.ndarray) -> np.ndarray:
