@@ -1,11 +1,12 @@
-"""Run fused trackers where the field evaluates them: the got10k toolkit, the VOT toolkit (TraX), pytracking.
+"""Run fused trackers where the field evaluates them: the got10k toolkit, the VOT toolkit (TraX), pytracking, OSTrack.
 
     from fusion_adapter.integrations import got10k, pytracking
     ExperimentGOT10k("GOT-10k", subset="val").run(got10k.tracker("runs/x/adapter", checkpoint="ToMP50.pth.tar"))
     params.net = pytracking.fused(params.net, "runs/x/adapter")    # in a pytracking parameter file
+    self.network = ostrack.fused(self.network, "runs/y/adapter")   # in an OSTrack tracker class
     # VOT toolkit, trackers.ini:  protocol = trax  /  command = fusion-adapter vot --adapter runs/x/adapter ...
 
-The same adapter directory serves all three. Each submodule imports its toolkit only when it is used,
+The same adapter directory serves all four. Each submodule imports its toolkit only when it is used,
 so this package imports without any of them; a missing toolkit is a :class:`ToolkitMissingError` that
 names the extra to install. Adapters loaded for tracking are put in eval mode (dropout off, fused
 memory frames reused), and :func:`warn_if_tracked_in_training_mode` warns when a fused model is run
@@ -38,7 +39,7 @@ __all__ = [
     "warn_if_tracked_in_training_mode",
 ]
 
-_SUBMODULES = ("got10k", "vot", "pytracking")
+_SUBMODULES = ("got10k", "vot", "pytracking", "ostrack")
 _HOOKED: weakref.WeakSet[Any] = weakref.WeakSet()  # adapters that carry the training-mode check
 _WARNED: weakref.WeakSet[Any] = weakref.WeakSet()  # adapters already warned about
 
@@ -165,7 +166,7 @@ def warn_if_tracked_in_training_mode(fused: FusedModel) -> None:
 
 
 def __getattr__(name: str) -> Any:
-    """``fusion_adapter.integrations.got10k`` / ``.vot`` / ``.pytracking`` import on first use."""
+    """``fusion_adapter.integrations.got10k`` / ``.vot`` / ``.pytracking`` / ``.ostrack`` import on first use."""
     if name in _SUBMODULES:
         return importlib.import_module(f"{__name__}.{name}")
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
