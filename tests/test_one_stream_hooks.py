@@ -183,3 +183,35 @@ def test_the_explicit_fused_path_takes_the_other_backbone_inputs_and_exports(tmp
     with torch.no_grad():
         expected = path(three[1], three[0])
     assert torch.allclose(run_onnx(session, [three[1], three[0]]), expected, atol=1e-4)
+
+
+class ListEncoder(nn.Module):
+    """SeqTrack's encoder layout: ``encoder(images_list)`` (templates, then the search image) -> ``[xz]``, the search
+    tokens first."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.backbone = JointBackbone()
+
+    def forward(self, images_list: list[torch.Tensor]) -> list[torch.Tensor]:
+        tokens, _ = self.backbone(z=images_list[0], x=images_list[-1])
+        return [torch.cat([tokens[:, 4:], tokens[:, :4]], dim=1)]
+
+
+def test_a_list_of_images_and_search_tokens_first_bind_with_the_same_spec():
+    torch.manual_seed(0)
+    net = nn.ModuleDict({"encoder": ListEncoder()}).eval()
+    spec = fa.HookSpec("encoder", "encoder", feature_key=0, image_input=("images_list", -1),
+                       feature_tokens=fa.TokenMap(start=0, height=4, width=4))  # fmt: skip
+    assert fa.HookSpec.from_dict(spec.to_dict()) == spec and spec.to_dict()["image_input"] == ["images_list", -1]
+    fused = fa.attach(net, tiny_adapter(main_dim=DIM, out_norm="none"), TinySide(), spec=spec).eval()
+    template, search = _images()
+    with torch.no_grad():
+        with fused.disabled():
+            plain = net.encoder([template, search])[0]
+        out = net.encoder([template, search])[0]
+        again = net.encoder([template, search])[0]
+        other = net.encoder([_images(seed=4)[0], search])[0]
+    assert torch.equal(out[:, 16:], plain[:, 16:]) and not torch.allclose(out[:, :16], plain[:, :16])
+    assert torch.equal(again, out) and fused.hooks.fused_reused == 2  # both samples of the same list: reused
+    assert not torch.equal(other[:, :16], out[:, :16])  # another template in the list: computed anew

@@ -488,7 +488,14 @@ def _call_digests(args: tuple, kwargs: dict[str, Any], source: torch.Tensor, bat
     """Per-sample digests of a call's inputs besides ``source`` (a one-stream backbone's template, its options), so
     that a fused result is reused only for the same inputs; None when an input cannot be compared by value."""
     parts: list[list[bytes]] = []
-    for name, value in [*enumerate(args), *sorted(kwargs.items())]:
+    inputs: list[tuple[Any, Any]] = [*enumerate(args), *sorted(kwargs.items())]
+    index = 0
+    while index < len(inputs):
+        name, value = inputs[index]
+        index += 1
+        if isinstance(value, (list, tuple)) and any(isinstance(v, torch.Tensor) for v in value):
+            inputs.extend((f"{name}[{i}]", v) for i, v in enumerate(value))  # a list of images (SeqTrack's)
+            continue
         if value is source:
             continue
         if isinstance(value, torch.Tensor):

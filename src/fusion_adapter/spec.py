@@ -88,8 +88,10 @@ class HookSpec:
 
     ``image_module``: a forward hook reads the images (B,3,H,W) the side branches see: its first positional
     argument, or the input ``image_input`` names (a parameter name, passed by keyword or by position, or a
-    positional index). ``feature_module``: a forward hook replaces its output by the fused features;
-    ``feature_key`` selects the entry when that output is a dict (a key) or a tuple/list (an index). The
+    positional index; ``(input, k)`` for entry k of a list of images passed there, SeqTrack's
+    ``encoder(images_list)`` with the search image last: ``("images_list", -1)``). ``feature_module``: a forward
+    hook replaces its output by the fused features; ``feature_key`` selects the entry when that output is a dict
+    (a key) or a tuple/list (an index). The
     selected entry is a (B,C,h,w) map, or with ``feature_tokens`` (a :class:`TokenMap`, or a dict of its fields)
     a (B,L,C) token sequence of which those tokens are fused as a map and the others pass through.
     """
@@ -97,7 +99,7 @@ class HookSpec:
     image_module: str
     feature_module: str
     feature_key: str | int | None = None
-    image_input: str | int | None = None
+    image_input: str | int | tuple[str | int, int] | None = None
     feature_tokens: TokenMap | None = None
 
     def __post_init__(self) -> None:
@@ -105,11 +107,17 @@ class HookSpec:
             value = getattr(self, name)
             if not isinstance(value, str):
                 raise TypeError(f"HookSpec.{name} must be a dotted module path (str), got {value!r}")
-        for name in ("feature_key", "image_input"):
-            value = getattr(self, name)
+        if isinstance(self.image_input, list):  # as JSON stores a pair
+            object.__setattr__(self, "image_input", tuple(self.image_input))
+        argument = self.image_input
+        if isinstance(argument, tuple):
+            if len(argument) != 2 or not isinstance(argument[1], int) or isinstance(argument[1], bool):
+                raise TypeError(f"HookSpec.image_input as a pair is (input, list index), got {self.image_input!r}")
+            argument = argument[0]
+        for name, value in (("feature_key", self.feature_key), ("image_input", argument)):
             if value is not None and (not isinstance(value, (str, int)) or isinstance(value, bool)):
                 raise TypeError(f"HookSpec.{name} must be a str, an int or None, got {value!r}")
-        if isinstance(self.image_input, int) and self.image_input < 0:
+        if isinstance(argument, int) and argument < 0:
             raise FusionAdapterError(f"HookSpec.image_input must be a positional index >= 0, got {self.image_input}")
         if isinstance(self.feature_tokens, Mapping):
             object.__setattr__(self, "feature_tokens", TokenMap(**self.feature_tokens))
@@ -122,7 +130,7 @@ class HookSpec:
         data: dict[str, Any] = {"image_module": self.image_module, "feature_module": self.feature_module,
                                 "feature_key": self.feature_key}  # fmt: skip
         if self.image_input is not None:
-            data["image_input"] = self.image_input
+            data["image_input"] = list(self.image_input) if isinstance(self.image_input, tuple) else self.image_input
         if self.feature_tokens is not None:
             data["feature_tokens"] = self.feature_tokens.to_dict()
         return data
@@ -174,15 +182,22 @@ def _signature_of(forward: Any) -> tuple[list[str], bool, bool]:
     )
 
 
-def describe_input(which: str | int | None) -> str:
+ImageInput = str | int | tuple[str | int, int] | None
+
+
+def describe_input(which: ImageInput) -> str:
     """How an error names the image input ``which`` (HookSpec.image_input)."""
     if which is None:
         return "its first positional argument"
+    if isinstance(which, tuple):
+        return f"entry {which[1]} of {describe_input(which[0])}"
     return f"its argument {which!r}" if isinstance(which, str) else f"its positional argument {which}"
 
 
-def check_input(module: nn.Module, which: str | int | None, path: str) -> None:
+def check_input(module: nn.Module, which: ImageInput, path: str) -> None:
     """Refuse an ``image_input`` that ``module.forward`` cannot take, listing the parameters it has."""
+    if isinstance(which, tuple):
+        which = which[0]
     if which is None:
         return
     positional, var_args, var_kwargs = _parameters(module)
@@ -206,9 +221,13 @@ def _position(module: nn.Module, which: str | int | None) -> int | None:
     return positional.index(which) if which in positional else None
 
 
-def select_input(module: nn.Module, args: tuple, kwargs: Mapping[str, Any], which: str | int | None) -> Any:
+def select_input(module: nn.Module, args: tuple, kwargs: Mapping[str, Any], which: ImageInput) -> Any:
     """The argument of the call ``module(*args, **kwargs)`` that ``which`` names (HookSpec.image_input; None: the
     first positional one), or None when the call does not pass it."""
+    if isinstance(which, tuple):
+        images = select_input(module, args, kwargs, which[0])
+        fits = isinstance(images, (list, tuple)) and -len(images) <= which[1] < len(images)
+        return images[which[1]] if fits else None
     if isinstance(which, str) and which in kwargs:
         return kwargs[which]
     position = _position(module, which)
@@ -216,9 +235,13 @@ def select_input(module: nn.Module, args: tuple, kwargs: Mapping[str, Any], whic
 
 
 def replace_input(
-    module: nn.Module, args: tuple, kwargs: dict[str, Any], which: str | int | None, value: Any
+    module: nn.Module, args: tuple, kwargs: dict[str, Any], which: ImageInput, value: Any
 ) -> tuple[tuple, dict[str, Any]]:
     """``(args, kwargs)`` of the call with the input :func:`select_input` reads replaced by ``value``."""
+    if isinstance(which, tuple):
+        images = list(select_input(module, args, kwargs, which[0]))
+        images[which[1]] = value
+        return replace_input(module, args, kwargs, which[0], images)
     if isinstance(which, str) and which in kwargs:
         return args, {**kwargs, which: value}
     position = _position(module, which)
@@ -227,8 +250,13 @@ def replace_input(
     return (*args[:position], value, *args[position + 1 :]), kwargs
 
 
-def call_with_input(module: nn.Module, which: str | int | None, value: Any, others: Mapping[str, Any]) -> Any:
+def call_with_input(module: nn.Module, which: ImageInput, value: Any, others: Mapping[str, Any]) -> Any:
     """``module.forward`` (no hooks) with ``value`` as its input ``which`` and ``others`` as keyword arguments."""
+    if isinstance(which, tuple):
+        raise FusionAdapterError(
+            f"HookSpec.image_input={which!r}: an explicit path passes the images as an argument of their own, not as "
+            "an entry of a list; export a module whose forward takes the search image"
+        )
     if isinstance(which, str):
         return module.forward(**{which: value}, **others)
     position = _position(module, which)
