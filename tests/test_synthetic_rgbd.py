@@ -33,11 +33,13 @@ SMALL = dataclasses.replace(get_preset("rgbd-camo-mini"), sequences_per_class=1,
                             camouflaged_per_class=1, min_frames=5, max_frames=6)
 NAMES = {"GlassBall_1", "CamoGlassBall_1", "OpaqueBox_1", "CamoOpaqueBox_1"}
 
-# Digests of the RGB renderer's output for existing presets, computed BEFORE depth and camouflage were added
-# (same code as _digest below, run on the previous renderer). A change here means existing presets changed.
-BEFORE = {
-    "tiny": "c15c1daf88f2df474ab264d82842d13d9ebd89b02a9a61cd0704aeec55b63c88",
-    "totb-mini": "c261069ec5342faf25290085d2e35d7a2ec1ca7d02d54a0ba1216bc469b3f8aa",
+# Digests of the RGB renderer's output for existing presets (_digest below). The frames were pinned before depth and
+# camouflage were added and pinned again when the renderer moved to its portable primitives (data/synthetic/
+# portable.py), whose bits are the same on every CPU (tests/test_synthetic_portable.py); the preset fields have not
+# changed since before depth and camouflage. A change here means existing presets render differently.
+PINNED = {
+    "tiny": "ea9d624ff7778f846bdf33fa421be3e421ea9ed9895870d65ad3a3aaefc4cea2",
+    "totb-mini": "354195a6c0c93dc2025e7a9ef1fee0d26c049e34f1d32623490fd8e5db482558",
     "presets": "dab72aea63a9caa67d4a5789073b467bba9cd093a706e5d5c4854a2b97844fa1",
 }
 
@@ -115,12 +117,12 @@ def pairs() -> dict[tuple[str, int], tuple]:
     return out
 
 
-def test_existing_presets_render_exactly_as_before_depth_and_camouflage() -> None:
-    assert _digest(get_preset("tiny"), ["GlassBall", "Bulb", "OpaqueBox"]) == BEFORE["tiny"]
+def test_existing_presets_render_their_pinned_frames_on_any_cpu() -> None:
+    assert _digest(get_preset("tiny"), ["GlassBall", "Bulb", "OpaqueBox"]) == PINNED["tiny"]
     mini = dataclasses.replace(get_preset("totb-mini"), min_frames=5, max_frames=5)
-    assert _digest(mini, ["WineGlass", "OpaqueMug"]) == BEFORE["totb-mini"]
+    assert _digest(mini, ["WineGlass", "OpaqueMug"]) == PINNED["totb-mini"]
     old = {k: get_preset(k).to_dict() for k in ["tiny", "totb-mini", "tomp-pretrain", "tomp-pretrain-mini"]}
-    assert hashlib.sha256(json.dumps(old, sort_keys=True).encode()).hexdigest() == BEFORE["presets"]
+    assert hashlib.sha256(json.dumps(old, sort_keys=True).encode()).hexdigest() == PINNED["presets"]
     assert not any(get_preset(k).extended for k in old) and get_preset("rgbd-camo-mini").extended
 
 

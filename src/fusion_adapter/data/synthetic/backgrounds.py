@@ -1,17 +1,17 @@
 """Procedural scenes and surface textures, made from noise, stripes, tiles and shapes (no image files).
 
-Everything is drawn with whole-image tensor operations; randomness comes from a numpy Generator so a
-seed gives the same picture on every platform.
+Everything is drawn with whole-image tensor operations built from ``portable``'s primitives, and randomness comes
+from a numpy Generator, so a seed gives the same picture, bit for bit, on every CPU.
 """
 
 from __future__ import annotations
 
 import math
 
-import kornia
 import numpy as np
 import torch
-import torch.nn.functional as F
+
+from . import portable as P
 
 Tensor = torch.Tensor
 
@@ -30,7 +30,7 @@ def noise(rng: np.random.Generator, h: int, w: int, cells: float, channels: int 
     gw = max(2, int(round(cells)))
     gh = max(2, int(round(cells * h / w)))
     grid = torch.from_numpy(rng.random((1, channels, gh + 2, gw + 2), dtype=np.float32))
-    up = F.interpolate(grid, size=(h + 2 * h // gh, w + 2 * w // gw), mode="bicubic", align_corners=False)
+    up = P.resize(grid, (h + 2 * h // gh, w + 2 * w // gw), "bicubic")
     oy, ox = h // gh, w // gw
     return up[0, :, oy:oy + h, ox:ox + w].clamp(0, 1)
 
@@ -55,7 +55,7 @@ def _grid(h: int, w: int) -> tuple[Tensor, Tensor]:
 
 def _palette(rng: np.random.Generator, n: int, saturation: tuple[float, float], value: tuple[float, float]) -> Tensor:
     base = rng.random()
-    hues = (base + rng.normal(0, 0.12, n) + rng.integers(0, 3, n) / 3.0 * (rng.random(n) < 0.3)) % 1.0
+    hues = P.mod(base + rng.normal(0, 0.12, n) + rng.integers(0, 3, n) / 3.0 * (rng.random(n) < 0.3), 1.0)
     return torch.stack([hsv(float(hh), float(rng.uniform(*saturation)), float(rng.uniform(*value))) for hh in hues])
 
 
@@ -68,7 +68,7 @@ def wood(rng: np.random.Generator, h: int, w: int) -> Tensor:
     xs, ys = _grid(h, w)
     warp = fbm(rng, h, w, 3, 3)[0] * 12
     period = rng.uniform(5, 11)
-    rings = 0.5 + 0.5 * torch.sin((ys + warp + 0.15 * xs * rng.uniform(-1, 1)) * 2 * math.pi / period)
+    rings = 0.5 + 0.5 * P.sin((ys + warp + 0.15 * xs * rng.uniform(-1, 1)) * 2 * math.pi / period)
     fine = fbm(rng, h, w, 40, 2)[0]
     dark, light = hsv(rng.uniform(0.05, 0.1), rng.uniform(0.5, 0.75), rng.uniform(0.25, 0.4)), hsv(
         rng.uniform(0.06, 0.11), rng.uniform(0.4, 0.6), rng.uniform(0.55, 0.8))
@@ -85,7 +85,7 @@ def floor_tiles(rng: np.random.Generator, h: int, w: int, horizon: float) -> Ten
     tx, tz = torch.floor(fx), torch.floor(fz)
     grout = ((fx - tx).clamp(0, 1) < 0.06) | ((fz - tz) < 0.06)
     a, b = _palette(rng, 2, (0.05, 0.4), (0.45, 0.9))
-    checker = ((tx + tz) % 2)[None] * float(rng.random() < 0.6)
+    checker = P.mod(tx + tz, 2)[None] * float(rng.random() < 0.6)
     base = _mix(a[:, None, None], b[:, None, None], checker)
     base = base * (0.85 + 0.15 * fbm(rng, h, w, 20, 2))
     return torch.where(grout[None], base * 0.55, base)
@@ -97,10 +97,10 @@ def bricks(rng: np.random.Generator, h: int, w: int) -> Tensor:
     bh = rng.uniform(8, 16)
     bw = bh * rng.uniform(1.8, 3.2)
     row = torch.floor(ys / bh)
-    xo = xs + (row % 2) * bw * 0.5
+    xo = xs + P.mod(row, 2) * bw * 0.5
     col = torch.floor(xo / bw)
     table = torch.from_numpy(rng.random((64, 64), dtype=np.float32))
-    jitter = table[(row % 64).long(), (col % 64).long()]
+    jitter = table[row.long() % 64, col.long() % 64]
     mortar = ((xo / bw - col) < 0.06) | ((ys / bh - row) < 0.1)
     base = hsv(rng.uniform(0.0, 0.1) if rng.random() < 0.7 else rng.random(), rng.uniform(0.2, 0.6),
                rng.uniform(0.45, 0.75))
@@ -116,7 +116,7 @@ def wall(rng: np.random.Generator, h: int, w: int) -> Tensor:
     color = _mix(a[:, None, None], b[:, None, None], t) * (0.9 + 0.1 * fbm(rng, h, w, 4, 3))
     if rng.random() < 0.4:
         period = rng.uniform(6, 18)
-        stripes = 0.5 + 0.5 * torch.sin(xs * 2 * math.pi / period)
+        stripes = 0.5 + 0.5 * P.sin(xs * 2 * math.pi / period)
         color = color * (0.85 + 0.15 * stripes[None])
     return color
 
@@ -136,7 +136,7 @@ def foliage(rng: np.random.Generator, h: int, w: int) -> Tensor:
     leaves = fbm(rng, h, w, 10, 5, channels=1)
     hue = rng.uniform(0.18, 0.33)
     dark, light = hsv(hue, 0.7, 0.18), hsv(hue + rng.uniform(-0.05, 0.05), 0.6, rng.uniform(0.55, 0.8))
-    return _mix(dark[:, None, None], light[:, None, None], leaves**1.5)
+    return _mix(dark[:, None, None], light[:, None, None], leaves * torch.sqrt(leaves))
 
 
 def shelf(rng: np.random.Generator, h: int, w: int) -> Tensor:
@@ -151,7 +151,7 @@ def shelf(rng: np.random.Generator, h: int, w: int) -> Tensor:
     book = torch.searchsorted(row_edges, xs.contiguous()).clamp(max=63)
     right = torch.gather(row_edges, 1, book)
     left = torch.gather(row_edges, 1, (book - 1).clamp(min=0)) * (book > 0)
-    spine = 0.7 + 0.3 * torch.sin(math.pi * ((xs - left) / (right - left)).clamp(0, 1))
+    spine = 0.7 + 0.3 * P.sin(math.pi * ((xs - left) / (right - left)).clamp(0, 1))
     colors = _palette(rng, 64, (0.3, 0.9), (0.25, 0.85))
     heights = torch.from_numpy(rng.uniform(0.45, 0.9, 64).astype(np.float32))
     bi = (book + row.long() * 7) % 64
@@ -177,9 +177,9 @@ def posters(canvas: Tensor, rng: np.random.Generator, count: int) -> Tensor:
                        _palette(rng, 1, (0.4, 0.9), (0.3, 0.9))[0][:, None, None], fbm(rng, h, w, 6, 3))
         split = y0 + ph * rng.uniform(0.4, 0.6)
         line = rng.uniform(3, 5)
-        words = torch.sin(xs * rng.uniform(0.8, 1.3) + torch.floor(ys / line) * 7.0) > rng.uniform(-0.3, 0.2)
-        text = ((ys - split) % line < line * 0.5) & words & (xs > x0 + 3) & (xs < x0 + pw - 3) & (ys > split + 2) & (
-            ys < y0 + ph - 2)
+        words = P.sin(xs * rng.uniform(0.8, 1.3) + torch.floor(ys / line) * 7.0) > rng.uniform(-0.3, 0.2)
+        text = (P.mod(ys - split, line) < line * 0.5) & words & (xs > x0 + 3) & (xs < x0 + pw - 3) & (
+            ys > split + 2) & (ys < y0 + ph - 2)
         page = torch.where((ys < split)[None], picture, paper[:, None, None].expand(3, h, w))
         page = torch.where(text[None], torch.full_like(page, 0.15), page)
         out = torch.where(inside, page, torch.where(frame, torch.full_like(out, 0.12), out))
@@ -198,18 +198,18 @@ def shapes_layer(canvas: Tensor, rng: np.random.Generator, count: int, blur: flo
         size = rng.uniform(0.02, 0.08) * w if small else rng.uniform(0.04, 0.22) * w
         kind = rng.integers(0, 3)
         if kind == 0:
-            d = torch.hypot(xs - cx, (ys - cy) * rng.uniform(0.6, 1.6)) - size
+            d = P.hypot(xs - cx, (ys - cy) * rng.uniform(0.6, 1.6)) - size
         elif kind == 1:
             ax, ay = size, size * rng.uniform(0.4, 2.0)
             d = torch.maximum((xs - cx).abs() - ax, (ys - cy).abs() - ay)
         else:
-            d = (torch.hypot(xs - cx, ys - cy) - size).abs() - size * 0.15
-        alpha = torch.sigmoid(-d / 0.8)[None] * rng.uniform(0.6, 1.0)
+            d = (P.hypot(xs - cx, ys - cy) - size).abs() - size * 0.15
+        alpha = P.sigmoid(-d / 0.8)[None] * rng.uniform(0.6, 1.0)
         shade = mottle if i % 3 == 0 else 1.0
         layer = _mix(layer, colors[i][:, None, None] * shade, alpha)
     if blur > 0:
         k = int(2 * math.ceil(2.5 * blur) + 1)
-        layer = kornia.filters.gaussian_blur2d(layer[None], (k, k), (blur, blur))[0]
+        layer = P.gaussian_blur(layer[None], k, blur)[0]
     return layer
 
 
@@ -234,7 +234,7 @@ def make_scene(rng: np.random.Generator, h: int, w: int, clutter: bool) -> tuple
     else:
         wall_part = posters(bricks(rng, h, w), rng, int(rng.integers(0, 3)))
         canvas = torch.where(below, floor_tiles(rng, h, w, horizon), wall_part)
-    shadow = 1 - 0.25 * torch.exp(-((ys - horizon) / 6).clamp(min=0)) * below
+    shadow = 1 - 0.25 * P.exp(-((ys - horizon) / 6).clamp(min=0)) * below
     canvas = canvas * shadow
     blur = float(rng.uniform(1.5, 3.0))
     canvas = shapes_layer(canvas, rng, int(rng.integers(1, 4)), blur=blur)
@@ -245,7 +245,7 @@ def make_scene(rng: np.random.Generator, h: int, w: int, clutter: bool) -> tuple
     vignette = 1 - 0.25 * (((xs / w - 0.5) ** 2 + (ys / h - 0.5) ** 2) * 2)
     grain = torch.from_numpy(rng.normal(0, 0.012, (3, h, w)).astype(np.float32))
     canvas = canvas * light * vignette[None] + grain
-    return kornia.filters.gaussian_blur2d(canvas[None].clamp(0, 1), (3, 3), (0.45, 0.45))[0], kind
+    return P.gaussian_blur(canvas[None].clamp(0, 1), 3, 0.45)[0], kind
 
 
 def object_texture(rng: np.random.Generator, size: int = 64) -> Tensor:
@@ -255,14 +255,14 @@ def object_texture(rng: np.random.Generator, size: int = 64) -> Tensor:
     kind = rng.integers(0, 5)
     if kind == 0:
         period = rng.uniform(6, 16)
-        t = (torch.sin((xs * rng.uniform(-1, 1) + ys) * 2 * math.pi / period) > 0).float()
+        t = (P.sin((xs * rng.uniform(-1, 1) + ys) * 2 * math.pi / period) > 0).float()
     elif kind == 1:
         cell = rng.uniform(8, 16)
-        fx, fy = xs / cell % 1 - 0.5, ys / cell % 1 - 0.5
-        t = (torch.hypot(fx, fy) < 0.28).float()
+        fx, fy = P.mod(xs / cell, 1) - 0.5, P.mod(ys / cell, 1) - 0.5
+        t = (P.hypot(fx, fy) < 0.28).float()
     elif kind == 2:
         cell = rng.uniform(8, 20)
-        t = ((torch.floor(xs / cell) + torch.floor(ys / cell)) % 2).float()
+        t = P.mod(torch.floor(xs / cell) + torch.floor(ys / cell), 2)
     elif kind == 3:
         t = (fbm(rng, size, size, 4, 4)[0] > 0.5).float() * 0.7 + 0.3 * fbm(rng, size, size, 16, 2)[0]
     else:

@@ -13,7 +13,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
+
+from . import portable as P
 
 if TYPE_CHECKING:
     from .scene import Actor
@@ -33,17 +34,13 @@ def background_texture(canvas: Tensor, view: Tensor, actor: Actor, offset: tuple
     size = int(np.clip(math.ceil(2 * max(sx, sy)), 24, 128))
     steps = (2 * torch.arange(size, dtype=torch.float32) + 1) / size - 1
     v, u = torch.meshgrid(steps, steps, indexing="ij")
-    cos, sin = math.cos(angle), math.sin(angle)
+    cos, sin = P.cos(angle), P.sin(angle)
     fx = float(actor.cx[0]) + offset[0] + cos * u * sx - sin * v * sy
     fy = float(actor.cy[0]) + offset[1] + sin * u * sx + cos * v * sy
-    matrix = view[0].double()
-    inverse = torch.linalg.inv(matrix[:, :2])
-    points = torch.stack([fx.double() - matrix[0, 2], fy.double() - matrix[1, 2]], dim=-1) @ inverse.T
-    _, height, width = canvas.shape
-    grid = torch.stack([2 * points[..., 0] / (width - 1) - 1, 2 * points[..., 1] / (height - 1) - 1], dim=-1)
-    sampled = F.grid_sample(canvas[None], grid[None].float(), mode="bilinear", padding_mode="reflection",
-                            align_corners=True)
-    return sampled[0]
+    from .scene import frame_to_canvas
+
+    x, y = frame_to_canvas(view[:1], fx.double(), fy.double())
+    return P.sample_bilinear(canvas[None], x.float(), y.float(), "reflect")[0]
 
 
 def camouflage_target(rng: np.random.Generator, target: Actor, canvas: Tensor, view: Tensor) -> dict[str, Any]:

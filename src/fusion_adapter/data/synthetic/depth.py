@@ -16,7 +16,8 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
+
+from . import portable as P
 
 Tensor = torch.Tensor
 
@@ -41,13 +42,13 @@ def _smooth(rng: np.random.Generator, n: int, height: int, width: int, cells: fl
     """Smooth random fields (n, height, width): bilinearly upsampled uniform noise with ``cells`` bumps across."""
     gw, gh = max(2, round(cells)), max(2, round(cells * height / width))
     coarse = torch.from_numpy(rng.random((n, 1, gh, gw), dtype=np.float32))
-    return F.interpolate(coarse, size=(height, width), mode="bilinear", align_corners=False)[:, 0].numpy()
+    return P.resize(coarse, (height, width))[:, 0].numpy()
 
 
 def _wave(rng: np.random.Generator, n: int, amplitude: float) -> np.ndarray:
     t = np.arange(n, dtype=np.float64)
     period = rng.uniform(0.8, 2.0) * max(n, 8)
-    return amplitude * np.sin(2 * np.pi * t / period + rng.uniform(0, 2 * np.pi))
+    return amplitude * P.sin(2 * np.pi * t / period + rng.uniform(0, 2 * np.pi))
 
 
 def background_plane(rng: np.random.Generator, n: int, height: int, width: int) -> np.ndarray:

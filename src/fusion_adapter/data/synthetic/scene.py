@@ -15,13 +15,12 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-import kornia
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from ...errors import FusionAdapterError
 from ..sequence import ATTRIBUTES
+from . import portable as P
 from .backgrounds import make_scene, object_texture, wood
 from .camouflage import camouflage_target
 from .depth import DepthLayer, render_depth
@@ -112,14 +111,14 @@ def _t(x: np.ndarray) -> Tensor:
 
 
 def _sdf_pixels(sdf: Tensor) -> tuple[Tensor, Tensor]:
-    grad = kornia.filters.spatial_gradient(sdf)[:, 0]
+    grad = P.spatial_gradient(sdf)
     mag = torch.sqrt(grad[:, :1] ** 2 + grad[:, 1:] ** 2).clamp(min=1e-3)
     return sdf / mag, grad / mag
 
 
 def _window_of(actor: Actor, width: int, height: int) -> tuple[Tensor, Tensor]:
     """Per-frame top-left corners and a common size of crops that contain the actor (clamped to the frame)."""
-    c, s = np.abs(np.cos(actor.angle)), np.abs(np.sin(actor.angle))
+    c, s = np.abs(P.cos(actor.angle)), np.abs(P.sin(actor.angle))
     reach_x = 1.15 * (c * actor.sx + s * actor.sy) + 4
     reach_y = 1.15 * (s * actor.sx + c * actor.sy) + 4
     size_w = min(width, int(np.ceil(2 * reach_x.max())))
@@ -146,7 +145,7 @@ def render_actor(image: Tensor, actor: Actor,
     xs = cols[:, None, None, :].float()
     ys = rows[:, None, :, None].float()
     cx, cy, ang, sx, sy = (_t(a) for a in (actor.cx, actor.cy, actor.angle, actor.sx, actor.sy))
-    cos, sin = torch.cos(ang), torch.sin(ang)
+    cos, sin = P.cos(ang), P.sin(ang)
     dx, dy = xs - cx, ys - cy
     u = (cos * dx + sin * dy) / sx
     v = (-sin * dx + cos * dy) / sy
@@ -157,9 +156,9 @@ def render_actor(image: Tensor, actor: Actor,
     alpha = (0.5 - sdf_px).clamp(0, 1)
     height_field = shape.height.expand_as(u).contiguous()
     size = torch.sqrt(sx * sy)
-    hgrad = kornia.filters.spatial_gradient(height_field)[:, 0] * size
+    hgrad = P.spatial_gradient(height_field) * size
     light = torch.tensor([-0.55, -0.75]).view(1, 2, 1, 1)
-    facing = (normal * light).sum(1, keepdim=True).clamp(0, 1)
+    facing = P.tree_sum(normal * light, 1, keepdim=True).clamp(0, 1)
     if actor.glass:
         patch = _glass(image, patch, actor, shape, alpha, sdf_px, height_field, hgrad, facing, (xs, ys),
                        (cos, sin, sx, sy, size))
@@ -168,7 +167,7 @@ def render_actor(image: Tensor, actor: Actor,
         patch = _opaque(patch, actor, u, v, alpha, hgrad)
         body = torch.zeros_like(alpha)
     if shape.opaque_alpha is not None:
-        oa = kornia.filters.box_blur(shape.opaque_alpha.expand_as(u).contiguous(), (3, 3)) * (alpha > 0)
+        oa = P.box_blur3(shape.opaque_alpha.expand_as(u).contiguous()) * (alpha > 0)
         shade = 1.0 - 0.25 * torch.sqrt(hgrad[:, :1] ** 2 + hgrad[:, 1:] ** 2).clamp(0, 1)
         rgb = shape.opaque_rgb.expand(n, 3, -1, -1) if shape.opaque_rgb.shape[-1] == 1 else shape.opaque_rgb
         if actor.camouflage:
@@ -206,24 +205,23 @@ def _glass(image: Tensor, patch: Tensor, actor: Actor, shape: Any, alpha: Tensor
     keep = 1 - camo  # a camouflaged glass shows its optical cues (bending, tint, rim, highlights) this much
     if camo:
         disp = disp * keep
-    seen = kornia.geometry.transform.remap(image, (xs + disp[:, :1])[:, 0], (ys + disp[:, 1:])[:, 0],
-                                           padding_mode="reflection", align_corners=True)
-    blurred = kornia.filters.gaussian_blur2d(seen, (5, 5), (0.9, 0.9))
+    seen = P.sample_bilinear(image, (xs + disp[:, :1])[:, 0], (ys + disp[:, 1:])[:, 0], "reflect")
+    blurred = P.gaussian_blur(seen, 5, 0.9)
     seen = blurred * keep + seen * camo if camo else blurred
     tint = torch.tensor(fam.tint).view(1, 3, 1, 1)
     if shape.tint is not None:
         tint = tint * shape.tint
     if camo:
         tint = 1 + (tint - 1) * keep
-    glass = seen * tint * torch.exp(-(fam.absorb * keep if camo else fam.absorb) * height)
+    glass = seen * tint * P.exp(-(fam.absorb * keep if camo else fam.absorb) * height)
     edge = (1 - height).clamp(0, 1) ** 3
     if camo:
         edge = edge * keep
-    env = patch.mean(dim=(2, 3), keepdim=True) * 0.5 + 0.5
+    env = P.spatial_mean(patch) * 0.5 + 0.5
     glass = glass * (1 - 0.35 * edge) + env * 0.3 * edge
-    dark = torch.exp(-(((sdf_px + 2.6) / 1.4) ** 2))
+    dark = P.exp(-(((sdf_px + 2.6) / 1.4) ** 2))
     glass = glass * (1 - 0.35 * (dark * keep if camo else dark))
-    rim = torch.exp(-(((sdf_px + 0.9) / 0.75) ** 2)) * (0.35 + 0.65 * facing) * fam.rim
+    rim = P.exp(-(((sdf_px + 0.9) / 0.75) ** 2)) * (0.35 + 0.65 * facing) * fam.rim
     glass = glass + (rim * keep if camo else rim)
     if shape.highlight is not None:
         glass = glass + 0.85 * shape.highlight.clamp(0, 1) * (keep if camo else 1)
@@ -235,26 +233,34 @@ def _glass(image: Tensor, patch: Tensor, actor: Actor, shape: Any, alpha: Tensor
 
 def _texture_at(actor: Actor, u: Tensor, v: Tensor) -> Tensor:
     """The actor's surface texture at object coordinates (u, v): (T, 3, H, W)."""
-    grid = torch.cat([u, v], dim=1).permute(0, 2, 3, 1).clamp(-1.5, 1.5)
-    texture = actor.texture.expand(u.shape[0], -1, -1, -1)
-    return F.grid_sample(texture, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
+    size = actor.texture.shape[-1]
+    x, y = (((c.clamp(-1.5, 1.5) + 1) * size - 1) / 2 for c in (u[:, 0], v[:, 0]))
+    return P.sample_bilinear(actor.texture, x, y, "reflect-edge")
 
 
 def _opaque(patch: Tensor, actor: Actor, u: Tensor, v: Tensor, alpha: Tensor, hgrad: Tensor) -> Tensor:
     color = _texture_at(actor, u, v)
     n = torch.cat([-1.2 * hgrad, torch.ones_like(u)], dim=1)
-    n = n / torch.sqrt((n * n).sum(1, keepdim=True))
-    light = torch.tensor([-0.5, -0.6, 0.62]).view(1, 3, 1, 1)
-    light = light / light.norm()
-    half = light + torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
-    half = half / half.norm()
-    diffuse = 0.35 + 0.75 * (n * light).sum(1, keepdim=True).clamp(min=0)
-    spec = (n * half).sum(1, keepdim=True).clamp(min=0) ** 24 * 0.45
+    n = n / torch.sqrt(P.tree_sum(n * n, 1, keepdim=True))
+    light = torch.tensor(OPAQUE_LIGHT).view(1, 3, 1, 1)
+    half = torch.tensor(OPAQUE_HALF).view(1, 3, 1, 1)
+    diffuse = 0.35 + 0.75 * P.tree_sum(n * light, 1, keepdim=True).clamp(min=0)
+    spec = P.ipow(P.tree_sum(n * half, 1, keepdim=True).clamp(min=0), 24) * 0.45
     if actor.camouflage:  # flatten the shading towards the scene's own lighting (1 where the surface faces us)
         flat = 0.35 + 0.75 * float(light[0, 2, 0, 0])
         diffuse = 1 + (1 - actor.camouflage) * (diffuse / flat - 1)
         spec = spec * (1 - actor.camouflage)
     return patch * (1 - alpha) + (color * diffuse + spec).clamp(0, 1) * alpha
+
+
+def _unit(vector: tuple[float, ...]) -> tuple[float, ...]:
+    norm = math.sqrt(sum(c * c for c in vector))
+    return tuple(c / norm for c in vector)
+
+
+#: The opaque surfaces' light direction and its half vector with the view direction (0, 0, 1), unit length.
+OPAQUE_LIGHT = _unit((-0.5, -0.6, 0.62))
+OPAQUE_HALF = _unit(tuple(c + v for c, v in zip(OPAQUE_LIGHT, (0.0, 0.0, 1.0))))
 
 
 def _half_sizes(family: ShapeFamily, half: float) -> tuple[float, float]:
@@ -270,7 +276,7 @@ def _path(rng: np.random.Generator, n: int, lo: float, hi: float, speed: float) 
     path = start + rng.uniform(-1, 1) * speed * t
     for _ in range(2):
         period = rng.uniform(0.6, 2.0) * max(n, 8)
-        path = path + rng.uniform(0.05, 0.25) * span * np.sin(2 * np.pi * t / period + rng.uniform(0, 2 * np.pi))
+        path = path + rng.uniform(0.05, 0.25) * span * P.sin(2 * np.pi * t / period + rng.uniform(0, 2 * np.pi))
     path = path - path[0] + start
     return path
 
@@ -295,17 +301,17 @@ def plan_target(rng: np.random.Generator, family: ShapeFamily, n: int, width: in
     if plan["LR"]:
         final = THRESHOLDS["lr_fraction"] * width * height * rng.uniform(0.6, 0.85)
         a, b = _window(rng, n, (0.15, 0.4), (0.2, 0.4))
-        scale = np.exp(0.5 * math.log(final / area) * smoothstep(t, a, b))
+        scale = P.exp(0.5 * P.log(final / area) * smoothstep(t, a, b))
     elif plan["SV"]:
         ratio = rng.uniform(1.6, 2.1)
         a, b = _window(rng, n, (0.1, 0.4), (0.3, 0.5))
-        scale = np.exp(rng.choice([-1, 1]) * math.log(ratio) * smoothstep(t, a, b))
+        scale = P.exp(rng.choice([-1, 1]) * P.log(ratio) * smoothstep(t, a, b))
     else:
-        scale = 1 + rng.uniform(0.02, 0.08) * np.sin(2 * np.pi * t / max(n, 8) * rng.uniform(0.5, 1.5))
+        scale = 1 + rng.uniform(0.02, 0.08) * P.sin(2 * np.pi * t / max(n, 8) * rng.uniform(0.5, 1.5))
     if plan["ARC"] and (family.deformable or not family.symmetric):
         ratio = rng.uniform(2.3, 2.8)
         a, b = _window(rng, n, (0.15, 0.45), (0.25, 0.45))
-        m = np.exp(rng.choice([-1, 1]) * math.log(ratio) * smoothstep(t, a, b))
+        m = P.exp(rng.choice([-1, 1]) * P.log(ratio) * smoothstep(t, a, b))
     else:
         m = np.ones(n)
     sx, sy = sx0 * scale * np.sqrt(m), sy0 * scale / np.sqrt(m)
@@ -315,7 +321,7 @@ def plan_target(rng: np.random.Generator, family: ShapeFamily, n: int, width: in
         a, b = _window(rng, n, (0.05, 0.35), (0.35, 0.6))
         angle = angle0 + total * smoothstep(t, a, b)
     else:
-        angle = angle0 + math.radians(rng.uniform(2, 6)) * np.sin(t * rng.uniform(0.1, 0.3))
+        angle = angle0 + math.radians(rng.uniform(2, 6)) * P.sin(t * rng.uniform(0.1, 0.3))
     reach = np.maximum(sx, sy) * 1.05
     speed = rng.uniform(0.2, 1.2) * width / 224
     lo_x, hi_x = reach + 1, width - reach - 1
@@ -347,7 +353,7 @@ def plan_target(rng: np.random.Generator, family: ShapeFamily, n: int, width: in
         step = 0.8 * 2 * np.sqrt(sx * sy) * 0.9
         direction = rng.uniform(0, 2 * np.pi)
         zig = np.where((t >= a) & (t <= b), np.where(t % 2 == 0, 0.5, -0.5), 0.0) * step
-        cx, cy = cx + zig * math.cos(direction), cy + zig * math.sin(direction)
+        cx, cy = cx + zig * P.cos(direction), cy + zig * P.sin(direction)
         windows["FM"] = (a, b)
     deform = 0.0
     if family.deformable and (plan["DEF"] or family is TRANSPARENT_FAMILIES["WubbleBubble"]):
@@ -420,12 +426,12 @@ def plan_distractors(rng: np.random.Generator, target: Actor, target_class: str,
             radius = size * rng.uniform(1.3, 2.0)
             w = rng.uniform(0.03, 0.08) * rng.choice([-1, 1])
             ph = rng.uniform(0, 2 * np.pi)
-            cx, cy = target.cx + radius * np.cos(w * t + ph) * 1.2, target.cy + radius * np.sin(w * t + ph) * 0.7
+            cx, cy = target.cx + radius * P.cos(w * t + ph) * 1.2, target.cy + radius * P.sin(w * t + ph) * 0.7
         else:
             cx = _path(rng, n, sx, width - sx, rng.uniform(0.2, 1.0))
             cy = _path(rng, n, sy, height - sy, 0.3)
             cx[0] = (cx[0] + width / 2) % width
-        angle = rng.normal(0, 0.2) + np.sin(t * rng.uniform(0.02, 0.1)) * rng.uniform(0, 0.3)
+        angle = rng.normal(0, 0.2) + P.sin(t * rng.uniform(0.02, 0.1)) * rng.uniform(0, 0.3)
         actors.append(Actor(family, glass, cx, cy, angle, np.full(n, sx), np.full(n, sy),
                             t * 0.3 + rng.uniform(0, 6), deform=0.08 if family.deformable else 0.0,
                             liquid=float(rng.uniform(-0.2, 0.6)), texture=object_texture(rng)[None]))
@@ -446,7 +452,7 @@ def plan_lighting(rng: np.random.Generator, n: int, iv: bool) -> tuple[np.ndarra
         gain = 1 + (level - 1) * curve
         cast = np.outer(curve, rng.uniform(-0.15, 0.15, 3))
     else:
-        gain = 1 + rng.uniform(0.0, 0.03) * np.sin(t * rng.uniform(0.05, 0.2))
+        gain = 1 + rng.uniform(0.0, 0.03) * P.sin(t * rng.uniform(0.05, 0.2))
         cast = np.zeros((n, 3))
     base = rng.uniform(0.9, 1.1)
     drift = rng.uniform(0, 2 * np.pi) + (t * rng.uniform(0.02, 0.08) if iv else 0.0 * t)
@@ -455,37 +461,53 @@ def plan_lighting(rng: np.random.Generator, n: int, iv: bool) -> tuple[np.ndarra
 
 def plan_blur(rng: np.random.Generator, n: int, width: int, mb: bool, fm_window: tuple[int, int] | None,
               actor: Actor) -> tuple[np.ndarray, np.ndarray]:
-    """Motion-blur kernel length (odd pixels, 1 = none) and angle per frame."""
+    """Motion-blur kernel length (odd pixels, 1 = none) and direction (dx, dy) per frame: along the target's own
+    motion in a fast-motion burst, a random one in a camera-shake burst."""
     length = np.ones(n, dtype=np.int64)
-    angle = np.zeros(n)
+    direction = np.tile([1.0, 0.0], (n, 1))
     minimum = _odd(max(3.0, THRESHOLDS["mb_width_fraction"] * width))
     if fm_window is not None:
         a, b = fm_window
-        speed = np.hypot(np.diff(actor.cx, prepend=actor.cx[0]), np.diff(actor.cy, prepend=actor.cy[0]))
+        speed = P.hypot(np.diff(actor.cx, prepend=actor.cx[0]), np.diff(actor.cy, prepend=actor.cy[0]))
         for i in range(a, b + 1):
             length[i] = max(1, min(_odd(0.25 * speed[i]), minimum - 2))
-            angle[i] = math.degrees(math.atan2(actor.cy[i] - actor.cy[i - 1], actor.cx[i] - actor.cx[i - 1]))
+            direction[i] = actor.cx[i] - actor.cx[i - 1], actor.cy[i] - actor.cy[i - 1]
     if mb:
         for _ in range(int(rng.integers(1, 3))):
             a, b = _window(rng, n, (0.1, 0.8), (0.06, 0.15))
             length[a:b + 1] = _odd(rng.uniform(1.0, 2.0) * minimum)
-            angle[a:b + 1] = rng.uniform(0, 180)
-    return length, angle
+            angle = math.radians(rng.uniform(0, 180))
+            direction[a:b + 1] = P.cos(angle), P.sin(angle)
+    return length, direction
 
 
 def camera(rng: np.random.Generator, n: int, width: int, height: int, cw: int, ch: int) -> Tensor:
-    """Affine matrices (n, 2, 3) mapping the scene canvas to frames: a slow pan and a gentle zoom."""
+    """Affine matrices (n, 2, 3) mapping the scene canvas to frames: a slow pan and a gentle zoom (no rotation)."""
     t = np.arange(n, dtype=np.float64)
     zoom = 1 + rng.uniform(0.0, 0.12) * smoothstep(t, 0, n - 1) * rng.choice([0, 1])
     room_x, room_y = cw - width / zoom, ch - height / zoom
     fx, fy = rng.uniform(0.1, 0.9), rng.uniform(0.1, 0.9)
-    px = fx + rng.uniform(-0.3, 0.3) * t / max(n, 1) + 0.04 * np.sin(t * rng.uniform(0.05, 0.15))
-    py = fy + 0.03 * np.sin(t * rng.uniform(0.05, 0.15) + 1)
+    px = fx + rng.uniform(-0.3, 0.3) * t / max(n, 1) + 0.04 * P.sin(t * rng.uniform(0.05, 0.15))
+    py = fy + 0.03 * P.sin(t * rng.uniform(0.05, 0.15) + 1)
     ox, oy = np.clip(px, 0, 1) * room_x, np.clip(py, 0, 1) * room_y
     m = np.zeros((n, 2, 3), dtype=np.float32)
     m[:, 0, 0] = m[:, 1, 1] = zoom
     m[:, 0, 2], m[:, 1, 2] = -zoom * ox, -zoom * oy
     return torch.from_numpy(m)
+
+
+def frame_to_canvas(view: Tensor, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    """Canvas coordinates of frame pixels (x, y) (float64, broadcasting against (n, 1, 1)) under ``camera``'s
+    zoom-and-pan matrices ``view`` (n, 2, 3), which have no rotation or shear."""
+    m = view.double()[:, :, :, None, None]
+    return (x - m[:, 0, 2]) / m[:, 0, 0], (y - m[:, 1, 2]) / m[:, 1, 1]
+
+
+def camera_axes(view: Tensor, width: int, height: int) -> tuple[Tensor, Tensor]:
+    """The canvas columns (n, width) and rows (n, height) that the camera shows in each frame."""
+    xs, _ = frame_to_canvas(view, torch.arange(width, dtype=torch.float64).view(1, 1, width), torch.zeros(1))
+    _, ys = frame_to_canvas(view, torch.zeros(1), torch.arange(height, dtype=torch.float64).view(1, 1, height))
+    return xs[:, 0].float(), ys[:, 0].float()
 
 
 def _boxes(mask: Tensor) -> tuple[np.ndarray, np.ndarray]:
@@ -516,7 +538,7 @@ def measure(boxes: np.ndarray, visible: np.ndarray, occluded: np.ndarray, full_o
     aspect_ratio = aspect[valid] / aspect[0]
     centres = boxes[:, :2] + boxes[:, 2:] / 2
     pair = valid[1:] & valid[:-1]
-    motion = np.hypot(*(centres[1:] - centres[:-1]).T) / np.sqrt(area[:-1])
+    motion = P.hypot(*(centres[1:] - centres[:-1]).T) / np.sqrt(area[:-1])
     fm = float(motion[pair].max()) if pair.any() else 0.0
     poc = (occluded >= th["poc_fraction"]) & (occluded < th["foc_fraction"]) & visible
     values = {
@@ -597,14 +619,12 @@ def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Gen
         occluder = plan_occluder(rng, target, n, width, height, plan["FOC"], avoid)
     distractors, distractor_info = plan_distractors(rng, target, class_name, n, width, height, plan["BC"], glass)
     gain, cast, drift = plan_lighting(rng, n, plan["IV"])
-    blur_len, blur_angle = plan_blur(rng, n, width, plan["MB"], target_info["windows"].get("FM"), target)
+    blur_len, blur_direction = plan_blur(rng, n, width, plan["MB"], target_info["windows"].get("FM"), target)
 
     cw, ch = int(width * 1.35), int(height * 1.35)
     canvas, scene_kind = make_scene(rng, ch, cw, plan["BC"])
     view = camera(rng, n, width, height, cw, ch)
-    image = kornia.geometry.transform.warp_affine(canvas[None].expand(n, -1, -1, -1), view, (height, width),
-                                                  padding_mode="border")
-    image = image.contiguous()
+    image = P.sample_axes(canvas, *camera_axes(view, width, height))
     camouflage = None
     if camouflage_rng is not None:
         camouflage = camouflage_target(camouflage_rng, target, canvas, view)
@@ -625,16 +645,14 @@ def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Gen
 
     light = torch.from_numpy(gain.astype(np.float32)).view(-1, 1, 1, 1) * (
         1 + torch.from_numpy(cast.astype(np.float32)).view(-1, 3, 1, 1))
-    dirx = torch.from_numpy(np.cos(drift).astype(np.float32)).view(-1, 1, 1, 1)
-    diry = torch.from_numpy(np.sin(drift).astype(np.float32)).view(-1, 1, 1, 1)
+    dirx = torch.from_numpy(P.cos(drift).astype(np.float32)).view(-1, 1, 1, 1)
+    diry = torch.from_numpy(P.sin(drift).astype(np.float32)).view(-1, 1, 1, 1)
     xs = torch.arange(width, dtype=torch.float32).view(1, 1, 1, width) / width - 0.5
     ys = torch.arange(height, dtype=torch.float32).view(1, 1, height, 1) / height - 0.5
     falloff = 1 + 0.18 * (xs * dirx + ys * diry)
     image = image * light * falloff
-    for k in sorted(set(int(x) for x in blur_len) - {1}):
-        idx = torch.from_numpy(np.nonzero(blur_len == k)[0])
-        ang = torch.from_numpy(blur_angle[idx.numpy()].astype(np.float32))
-        image[idx] = kornia.filters.motion_blur(image[idx], k, ang, torch.zeros_like(ang))
+    for i in np.nonzero(blur_len > 1)[0]:
+        image[i:i + 1] = P.motion_blur(image[i:i + 1], int(blur_len[i]), *blur_direction[i])
     frames = (image.clamp(0, 1) * 255 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).contiguous().numpy()
 
     sil = silhouette[:, 0] > 0.5
@@ -656,7 +674,7 @@ def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Gen
     size = np.sqrt(target.sx * target.sy) * 2
     for actor, d in zip(distractors, distractor_info):
         if d["lookalike"]:
-            near |= np.hypot(actor.cx - target.cx, actor.cy - target.cy) < THRESHOLDS["bc_near_sizes"] * size
+            near |= P.hypot(actor.cx - target.cx, actor.cy - target.cy) < THRESHOLDS["bc_near_sizes"] * size
     extras = {
         "gain_ratio": float(gain.max() / gain.min()),
         "deform": float(target.deform),

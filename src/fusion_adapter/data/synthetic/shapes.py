@@ -7,11 +7,12 @@ where the object roughly fills [-1, 1] x [-1, 1], plus per-frame deformation ten
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+
+from . import portable as P
 
 Tensor = torch.Tensor
 
@@ -46,19 +47,19 @@ class ShapeFamily:
 
 def sd_circle(u: Tensor, v: Tensor, cu: float, cv: float, r: float) -> Tensor:
     """Signed distance to a circle (negative inside)."""
-    return torch.hypot(u - cu, v - cv) - r
+    return P.hypot(u - cu, v - cv) - r
 
 
 def sd_ellipse(u: Tensor, v: Tensor, cu: float, cv: float, a: float, b: float) -> Tensor:
     """Approximate signed distance to an axis-aligned ellipse."""
-    return (torch.hypot((u - cu) / a, (v - cv) / b) - 1.0) * min(a, b)
+    return (P.hypot((u - cu) / a, (v - cv) / b) - 1.0) * min(a, b)
 
 
 def sd_box(u: Tensor, v: Tensor, cu: float, cv: float, hu: float, hv: float, r: float = 0.0) -> Tensor:
     """Signed distance to an axis-aligned rounded box with half sizes (hu, hv) and corner radius r."""
     qx = (u - cu).abs() - hu + r
     qy = (v - cv).abs() - hv + r
-    outside = torch.hypot(qx.clamp(min=0), qy.clamp(min=0))
+    outside = P.hypot(qx.clamp(min=0), qy.clamp(min=0))
     inside = torch.maximum(qx, qy).clamp(max=0)
     return outside + inside - r
 
@@ -69,7 +70,7 @@ def sd_taper(u: Tensor, v: Tensor, v0: float, v1: float, w0: float, w1: float, r
     half = w0 + (w1 - w0) * t
     qx = u.abs() - half + r
     qy = (v - 0.5 * (v0 + v1)).abs() - 0.5 * (v1 - v0) + r
-    outside = torch.hypot(qx.clamp(min=0), qy.clamp(min=0))
+    outside = P.hypot(qx.clamp(min=0), qy.clamp(min=0))
     inside = torch.maximum(qx, qy).clamp(max=0)
     return outside + inside - r
 
@@ -94,20 +95,20 @@ def cylinder(u: Tensor, half_width: Tensor | float, sdf: Tensor) -> Tensor:
 
 def spot(u: Tensor, v: Tensor, cu: float, cv: float, su: float, sv: float) -> Tensor:
     """A soft elliptical highlight."""
-    return torch.exp(-(((u - cu) / su) ** 2) - ((v - cv) / sv) ** 2)
+    return P.exp(-(((u - cu) / su) ** 2) - ((v - cv) / sv) ** 2)
 
 
 def _lines(v: Tensor, u: Tensor, levels: tuple[float, ...], u0: float, u1: float, width: float) -> Tensor:
     out = torch.zeros_like(v)
     for level in levels:
-        out = torch.maximum(out, torch.exp(-(((v - level) / width) ** 2)))
+        out = torch.maximum(out, P.exp(-(((v - level) / width) ** 2)))
     return out * ((u > u0) & (u < u1))
 
 
 def _metal(u: Tensor, v: Tensor, base: tuple[float, float, float], ridges: float = 0.0) -> Tensor:
-    shade = 0.65 + 0.35 * torch.cos(u * 2.2)
+    shade = 0.65 + 0.35 * P.cos(u * 2.2)
     if ridges:
-        shade = shade * (0.8 + 0.2 * torch.sin(v * ridges))
+        shade = shade * (0.8 + 0.2 * P.sin(v * ridges))
     color = torch.tensor(base, dtype=u.dtype).view(1, 3, 1, 1)
     return (color * shade).clamp(0, 1)
 
@@ -123,7 +124,7 @@ def beaker(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
     lens_u = -0.15 * u - 0.9 * u * liquid
     tint = 1 - liquid * torch.tensor([0.12, 0.04, 0.0]).view(1, 3, 1, 1)
     highlight = spot(u, v, -0.5, -0.1, 0.09, 0.7) + 0.6 * spot(u, v, 0.55, 0.0, 0.05, 0.6)
-    marks = _lines(v, u, (-0.55, -0.3, -0.05, 0.2, 0.45, 0.7), 0.15, 0.5, 0.025) + 0.8 * torch.exp(
+    marks = _lines(v, u, (-0.55, -0.3, -0.05, 0.2, 0.45, 0.7), 0.15, 0.5, 0.025) + 0.8 * P.exp(
         -(((v + 0.9) / 0.035) ** 2)
     ) * (body < 0)
     return Shape(sdf, height, (lens_u, 0.0 * v), tint, highlight, marks.clamp(0, 1))
@@ -131,10 +132,10 @@ def beaker(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
 
 def bubble_balloon(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
     """BubbleBalloon: a clear plastic balloon, pear shaped, with a knot and confetti inside."""
-    squash = ctx["deform"] * torch.sin(ctx["phase"])
+    squash = ctx["deform"] * P.sin(ctx["phase"])
     uu, vv = u * (1 + squash), v * (1 - squash)
     narrowing = 1 - 0.18 * (vv.clamp(min=0))
-    sdf = (torch.hypot(uu / (0.86 * narrowing), (vv + 0.05) / 0.86) - 1) * 0.86
+    sdf = (P.hypot(uu / (0.86 * narrowing), (vv + 0.05) / 0.86) - 1) * 0.86
     knot = sd_taper(u, v, 0.8, 0.98, 0.03, 0.1, 0.01)
     height = dome(sdf, 0.35)
     confetti = torch.zeros_like(u)
@@ -142,7 +143,7 @@ def bubble_balloon(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
     weights = []
     for i in range(9):
         a, r = 2.1 * i + 0.7, 0.25 + 0.06 * (i % 5)
-        dot = (sd_circle(u, v, r * math.cos(a), 0.2 + r * math.sin(a) * 0.9, 0.07) < 0).float()
+        dot = (sd_circle(u, v, r * P.cos(a), 0.2 + r * P.sin(a) * 0.9, 0.07) < 0).float()
         confetti = torch.maximum(confetti, dot)
         weights.append(dot)
     colors = sum(w * torch.tensor(palette[i % 4]).view(1, 3, 1, 1) for i, w in enumerate(weights))
@@ -161,10 +162,10 @@ def bulb(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
     base = sd_box(u, v, 0.0, 0.72, 0.3, 0.24, 0.06)
     sdf = torch.minimum(glass, base)
     height = dome(glass, 0.45)
-    r = torch.hypot(u, v + 0.3) / 0.7
+    r = P.hypot(u, v + 0.3) / 0.7
     lens = (-0.45 * u * (r < 1), -0.45 * (v + 0.3) * (r < 1))
-    filament = torch.exp(-((((v + 0.25) - 0.12 * torch.cos(u * 14)) / 0.025) ** 2)) * (u.abs() < 0.22)
-    filament = filament + torch.exp(-(((u.abs() - 0.2) / 0.02) ** 2)) * ((v > -0.25) & (v < 0.45))
+    filament = P.exp(-((((v + 0.25) - 0.12 * P.cos(u * 14)) / 0.025) ** 2)) * (u.abs() < 0.22)
+    filament = filament + P.exp(-(((u.abs() - 0.2) / 0.02) ** 2)) * ((v > -0.25) & (v < 0.45))
     opaque_alpha = torch.maximum((base < 0).float(), 0.85 * filament.clamp(0, 1) * (glass < 0))
     metal = _metal(u, v, (0.78, 0.74, 0.62), ridges=40.0)
     wire = torch.tensor([0.25, 0.2, 0.15]).view(1, 3, 1, 1).expand_as(metal)
@@ -190,7 +191,7 @@ def flask(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
 
 def glass_ball(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
     """GlassBall: a solid sphere that shows the scene behind it upside down and shrunk."""
-    r = torch.hypot(u, v)
+    r = P.hypot(u, v)
     sdf = r - 1.0
     height = torch.sqrt((1 - r * r).clamp(min=0))
     inside = (r < 1).float()
@@ -218,7 +219,7 @@ def glass_cup(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
     height = cylinder(u, 0.95, sdf) * (1 - base) + base * dome(sdf, 0.15)
     lens = (-0.2 * u - 0.5 * u * base, -0.4 * (v - 0.8) * base)
     highlight = spot(u, v, -0.55, -0.15, 0.07, 0.6) + 0.5 * spot(u, v, 0.5, 0.8, 0.2, 0.05)
-    rim = torch.exp(-(((v + 0.93) / 0.04) ** 2)) * (sdf < 0)
+    rim = P.exp(-(((v + 0.93) / 0.04) ** 2)) * (sdf < 0)
     return Shape(sdf, height, lens, None, highlight, rim)
 
 
@@ -242,20 +243,20 @@ def glass_slab(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
     lens = (0.08 * inside + 0.0 * u, 0.05 * inside)
     edge = (1 - height) * inside
     tint = 1 - edge * torch.tensor([0.25, 0.05, 0.18]).view(1, 3, 1, 1)
-    highlight = torch.exp(-(((u + v + 0.7) / 0.12) ** 2)) * 0.6 + 0.5 * torch.exp(-(((u + v - 0.4) / 0.05) ** 2))
+    highlight = P.exp(-(((u + v + 0.7) / 0.12) ** 2)) * 0.6 + 0.5 * P.exp(-(((u + v - 0.4) / 0.05) ** 2))
     return Shape(sdf, height, lens, tint, highlight * inside)
 
 
 def juggle_bubble(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
     """JuggleBubble: a thin soap-like film sphere with a rainbow sheen and little refraction."""
-    theta = torch.atan2(v, u)
-    wobble = ctx["deform"] * torch.sin(2 * theta + ctx["phase"])
-    r = torch.hypot(u, v) / (0.92 * (1 + wobble))
+    theta = P.atan2(v, u)
+    wobble = ctx["deform"] * P.sin(2 * theta + ctx["phase"])
+    r = P.hypot(u, v) / (0.92 * (1 + wobble))
     sdf = (r - 1.0) * 0.92
     height = torch.sqrt((1 - r * r).clamp(min=0))
     film = (1 - height) * (r < 1)
     hue = 6 * film + theta
-    rainbow = torch.cat([torch.cos(hue), torch.cos(hue - 2.1), torch.cos(hue + 2.1)], dim=1)
+    rainbow = torch.cat([P.cos(hue), P.cos(hue - 2.1), P.cos(hue + 2.1)], dim=1)
     tint = 1 + 0.35 * film * rainbow
     highlight = spot(u, v, -0.4, -0.45, 0.2, 0.12) + 0.4 * spot(u, v, 0.45, 0.4, 0.1, 0.1)
     return Shape(sdf, height, (0.05 * u, 0.05 * v), tint, highlight)
@@ -267,13 +268,13 @@ def magnifying_glass(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
     ring = lens_sdf.abs() - 0.06
     handle = sd_box(u, v, 0.0, 0.6, 0.11, 0.4, 0.08)
     sdf = torch.minimum(torch.minimum(lens_sdf, ring), handle)
-    r = torch.hypot(u, v + 0.38) / 0.58
+    r = P.hypot(u, v + 0.38) / 0.58
     inside = (r < 1).float()
     height = torch.sqrt((1 - r * r).clamp(min=0)) * inside
     lens = (-0.5 * u * inside, -0.5 * (v + 0.38) * inside)
     opaque_alpha = torch.maximum((ring < 0).float(), (handle < 0).float())
     color = ctx["accent"].view(1, 3, 1, 1)
-    opaque_rgb = (color * (0.6 + 0.4 * torch.cos(u * 5))).clamp(0, 1)
+    opaque_rgb = (color * (0.6 + 0.4 * P.cos(u * 5))).clamp(0, 1)
     highlight = spot(u, v, -0.22, -0.62, 0.12, 0.08)
     return Shape(sdf, height, lens, None, highlight, None, opaque_alpha, opaque_rgb)
 
@@ -285,13 +286,13 @@ def shot_glass(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
     height = cylinder(u, 0.95, sdf) * (1 - base) + base
     lens = (-0.25 * u - 0.9 * u * base, -0.6 * (v - 0.6) * base)
     highlight = spot(u, v, -0.55, -0.3, 0.08, 0.45) + 0.6 * spot(u, v, 0.1, 0.55, 0.4, 0.05)
-    rim = torch.exp(-(((v + 0.92) / 0.05) ** 2)) * (sdf < 0)
+    rim = P.exp(-(((v + 0.92) / 0.05) ** 2)) * (sdf < 0)
     return Shape(sdf, height, lens, None, highlight, rim)
 
 
 def transparent_animal(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
     """TransparentAnimal: a glass bird figurine (body, head, beak, tail) with a tint."""
-    wag = 0.08 * torch.sin(ctx["phase"])
+    wag = 0.08 * P.sin(ctx["phase"])
     body = sd_ellipse(u, v, -0.05, 0.25, 0.68, 0.5)
     head = sd_circle(u, v, 0.52, -0.42, 0.3)
     tail = sd_taper(v - 0.1 - wag * (u + 0.5), -u, 0.45, 1.0, 0.1, 0.32, 0.03)
@@ -321,13 +322,13 @@ def wine_glass(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
 
 def wubble_bubble(u: Tensor, v: Tensor, ctx: dict[str, Tensor]) -> Shape:
     """WubbleBubble: a big tinted rubbery bubble whose outline wobbles all the time."""
-    theta = torch.atan2(v, u)
+    theta = P.atan2(v, u)
     phase = ctx["phase"]
     a = ctx["deform"]
-    wobble = a * (torch.sin(2 * theta + phase) + 0.6 * torch.sin(3 * theta - 1.3 * phase + 1.0)
-                  + 0.4 * torch.sin(5 * theta + 0.7 * phase + 2.0))
+    wobble = a * (P.sin(2 * theta + phase) + 0.6 * P.sin(3 * theta - 1.3 * phase + 1.0)
+                  + 0.4 * P.sin(5 * theta + 0.7 * phase + 2.0))
     radius = 0.85 * (1 + 0.5 * wobble)
-    r = torch.hypot(u, v) / radius
+    r = P.hypot(u, v) / radius
     sdf = (r - 1.0) * 0.85
     height = torch.sqrt((1 - r * r).clamp(min=0))
     inside = (r < 1).float()
