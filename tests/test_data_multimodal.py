@@ -126,7 +126,10 @@ def test_preprocessing_options_are_checked_and_json_ready():
     record = json.loads(json.dumps(options.to_dict()))
     assert record == {"clip_mm": 4000.0, "max_mm": 10000.0, "normalise": True, "form": "jet"}
     assert DepthPreprocessing(**record) == options and options.channels == 3
-    assert ThermalPreprocessing("rgb").to_dict() == {"form": "rgb"}
+    assert ThermalPreprocessing("rgb").to_dict() == {"form": "rgb", "range": None}
+    fixed = ThermalPreprocessing(range=[1000, 4000])
+    assert json.loads(json.dumps(fixed.to_dict())) == {"form": "gray", "range": [1000.0, 4000.0]}
+    assert ThermalPreprocessing(**fixed.to_dict()) == fixed
     for bad, match in [
         ({"clip_mm": -1}, "clip_mm must be a positive"),
         ({"max_mm": float("inf")}, "max_mm must be a positive"),
@@ -137,6 +140,9 @@ def test_preprocessing_options_are_checked_and_json_ready():
             DepthPreprocessing(**bad)
     with pytest.raises(FusionAdapterError, match="form must be 'gray' or 'rgb'"):
         ThermalPreprocessing("jet")
+    for bad in [(4000, 1000), (1, 2, 3), ("lo", "hi"), (-1, 10), 5]:
+        with pytest.raises(FusionAdapterError, match="range must be two raw values 0 <= lo < hi"):
+            ThermalPreprocessing(range=bad)
     with pytest.raises(FusionAdapterError, match="8-bit depth has lost its scale"):
         prepare_depth(np.ones((2, 2), np.uint8))
     with pytest.raises(FusionAdapterError, match="one H x W depth channel"):
@@ -224,7 +230,8 @@ def test_lasher_pairs_visible_and_infrared_frames_from_zero(tmp_path):
     frame = seq.frame(2)
     assert frame.shape == (H, W, 4) and abs(int(frame[..., 0].mean()) - 80) <= 3
     assert abs(int(frame[..., 3].mean()) - 160) <= 2
-    assert seq.meta["aux"] == {"modality": "thermal", "channels": 1, "preprocessing": {"form": "gray"}}
+    assert seq.meta["aux"] == {"modality": "thermal", "channels": 1, "preprocessing": {"form": "gray", "range": None},
+                               "bit_depth": 8}
     rgb = load_lasher(tmp_path, thermal={"form": "rgb"})["2whitegirl"].frame(1)
     assert rgb.shape == (H, W, 6) and np.abs(rgb[..., 3:].astype(int) - 130).max() <= 2
     assert "gt_aux" not in seq.meta
@@ -335,6 +342,105 @@ def test_frames_after_the_last_box_are_left_out_with_a_warning(tmp_path):
     (tmp_path / "list.txt").write_text("\n")
     with pytest.raises(DatasetError, match="list.txt: the sequence list is empty"):
         load_depthtrack(tmp_path)
+
+
+# --- infrared as the sensor recorded it ------------------------------------------------------------------------
+
+RAW = np.array([[1000, 1500], [3815, 2000]], np.uint16)  # sensor counts; the raw maximum is 3815
+
+
+def write_raw_rgbt(folder: Path, frames: list[np.ndarray], suffix: str = ".png") -> Path:
+    """A LasHeR-layout sequence whose infrared files hold the given raw arrays (16-bit PNGs by default)."""
+    (folder / "visible").mkdir(parents=True)
+    (folder / "infrared").mkdir()
+    for i, raw in enumerate(frames):
+        cv2.imwrite(str(folder / "visible" / f"v{i:06d}.jpg"), np.zeros(raw.shape[:2] + (3,), np.uint8))
+        cv2.imwrite(str(folder / "infrared" / f"i{i:06d}{suffix}"), raw)
+    (folder / "init.txt").write_text("\n".join(["0,0,1,1"] * len(frames)) + "\n")
+    return folder
+
+
+def test_sixteen_bit_infrared_is_read_at_full_depth_and_scaled_as_stated(tmp_path):
+    write_raw_rgbt(tmp_path / "raw", [RAW, RAW // 2])
+    seq = load_lasher(tmp_path)["raw"]
+    assert seq.meta["aux"]["bit_depth"] == 16 and seq.meta["aux"]["preprocessing"] == {"form": "gray", "range": None}
+    # per frame: lo..hi -> round(255 (v - lo) / (hi - lo)); (1000, 1500, 3815, 2000) over 1000..3815
+    np.testing.assert_array_equal(seq.frame(0)[..., 3], [[0, 45], [255, 91]])
+    np.testing.assert_array_equal(seq.frame(1)[..., 3], [[0, 45], [255, 91]])  # half the counts, the same picture
+    fixed = load_lasher(tmp_path, thermal={"range": (1000, 3000)})["raw"]
+    np.testing.assert_array_equal(fixed.frame(0)[..., 3], [[0, 64], [255, 128]])  # one scale for every frame ...
+    np.testing.assert_array_equal(fixed.frame(1)[..., 3], [[0, 0], [116, 0]])  # ... 500, 750, 1907, 1000
+    rgb = load_lasher(tmp_path, thermal={"form": "rgb"})["raw"].frame(0)
+    assert rgb.shape == (2, 2, 6) and (rgb[..., 3:] == rgb[..., 3:4]).all()
+
+
+def test_eight_bit_infrared_is_kept_as_stored_unless_a_range_is_given(tmp_path):
+    write_raw_rgbt(tmp_path / "bytes", [np.array([[10, 20], [200, 30]], np.uint8)])
+    seq = load_lasher(tmp_path)["bytes"]
+    assert seq.meta["aux"]["bit_depth"] == 8
+    np.testing.assert_array_equal(seq.frame(0)[..., 3], [[10, 20], [200, 30]])
+    np.testing.assert_array_equal(load_lasher(tmp_path, thermal={"range": (10, 30)})["bytes"].frame(0)[..., 3],
+                                  [[0, 128], [255, 255]])
+
+
+def test_infrared_of_another_bit_depth_is_refused_and_one_sequence_keeps_one_depth(tmp_path):
+    folder = write_raw_rgbt(tmp_path / "floats", [RAW.astype(np.float32)], suffix=".tiff")
+    with pytest.raises(FrameReadError, match=r"infrared frame 0 of sequence floats .*holds float32 values; infrared "
+                                             r"frames are read as 8- or 16-bit images .*convert the files to 8- or 16"):
+        load_lasher(tmp_path)
+    assert load_lasher(tmp_path, on_error="skip").skipped[0].name == "floats"
+    (folder / "infrared" / "i000000.tiff").unlink()
+    cv2.imwrite(str(folder / "infrared" / "i000000.png"), RAW)
+    write_raw_rgbt(tmp_path / "mixed", [RAW, np.ones((2, 2), np.uint8)])
+    mixed = load_lasher(tmp_path)["mixed"]
+    with pytest.raises(FrameReadError, match="i000001.png is 8-bit but the sequence's first infrared frame is 16-bit"):
+        mixed.frame(1)
+
+
+def test_a_memory_image_and_a_buffer_are_prepared_like_a_file(tmp_path):
+    options = ThermalPreprocessing()
+    path = tmp_path / "ir.png"
+    cv2.imwrite(str(path), RAW)
+    from_file = options.read_file(path, "frame 0")
+    np.testing.assert_array_equal(options.prepare(RAW, "memory image"), from_file)
+    np.testing.assert_array_equal(options.prepare(options.decode(path.read_bytes(), "buffer"), "buffer"), from_file)
+    with pytest.raises(FrameReadError, match="cannot decode infrared buffer"):
+        options.decode(b"not an image", "buffer")
+
+
+def test_extra_partner_frames_are_reported_not_ignored(tmp_path):
+    write_rgbt(tmp_path / "seq", 3, ("v{:06d}.jpg", "i{:06d}.jpg"), 0, {"init.txt": ["1,2,5,4"] * 2})
+    (tmp_path / "seq" / "visible" / "v000002.jpg").unlink()  # the infrared frame 2 has no colour frame now
+    with pytest.warns(DataWarning, match=r"sequence seq: 1 infrared frame\(s\) have no colour frame of the same "
+                                         r"number and are not used \(infrared/i000002.jpg\)"):
+        ds = load_lasher(tmp_path)
+    assert ds["seq"].meta["unpaired_frames"] == ["infrared/i000002.jpg"] and len(ds["seq"]) == 2
+    assert "not used: second-sensor frames without a colour frame in 1 sequence(s):\n  seq: infrared/i000002.jpg" in (
+        ds.summary())
+    write_rgbd(tmp_path / "rgbd" / "box", n=2)
+    cv2.imwrite(str(tmp_path / "rgbd" / "box" / "depth" / "00000007.png"), depth_mm(0))
+    with pytest.warns(DataWarning, match=r"sequence box: 1 depth frame\(s\) .*\(depth/00000007.png\)"):
+        load_depthtrack(tmp_path / "rgbd")
+    channels = "channels.color=color/%08d.jpg\nchannels.depth=depth/%08d.png\n"
+    (tmp_path / "rgbd" / "box" / "sequence").write_text(channels)
+    with pytest.warns(DataWarning, match="depth/00000007.png"):
+        load_vot_rgbd(tmp_path / "rgbd")
+
+
+def test_an_infrared_offset_in_the_sequence_registers_the_frames(tmp_path):
+    ramp = np.arange(4 * 6, dtype=np.uint8).reshape(4, 6) * 10
+    folder = write_raw_rgbt(tmp_path / "rig", [ramp])
+    (folder / "infrared_offset.txt").write_text("2,-1\n")
+    seq = load_lasher(tmp_path)["rig"]
+    assert seq.meta["aux"]["offset_px"] == [2, -1]
+    registered = seq.frame(0)[..., 3]
+    np.testing.assert_array_equal(registered[1:, :4], ramp[:3, 2:])  # colour (x, y) <- infrared (x + 2, y - 1)
+    np.testing.assert_array_equal(registered[0, :4], ramp[0, 2:])  # the uncovered row repeats the edge
+    np.testing.assert_array_equal(registered[1:, 4:], np.repeat(ramp[:3, 5:], 2, axis=1))
+    for bad in ("1.5,0", "1", "a,b", "1,2\n3,4"):
+        (folder / "infrared_offset.txt").write_text(bad + "\n")
+        with pytest.raises(DatasetError, match="infrared_offset.txt:1: an infrared offset is one line of two whole"):
+            load_lasher(tmp_path)
 
 
 # --- registration ---------------------------------------------------------------------------------------------

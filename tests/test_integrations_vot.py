@@ -65,7 +65,8 @@ def test_vot_command_serves_the_fused_trackers_rectangles_and_confidence_over_tr
     log: list[str] = []
     try:
         client = _client((process.stdin.fileno(), process.stdout.fileno()), log)  # as the VOT toolkit starts it
-        assert client.tracker_name == "tomp_tiny+adapter" and client.channels == ["color"]
+        identity = fa.load_adapter(adapter_dir)[1].adapter_sha256
+        assert client.tracker_name == f"tomp_tiny-{adapter_dir.parent.name}-{identity[:8]}" and client.channels == ["color"]
         assert client.region_formats == ["rectangle"] and client.get("adapter") == str(adapter_dir.resolve())
         frames = [str(p) for p in beaker.frames.paths]
         objects, _ = client.initialize({"color": FileImage.create(frames[0])}, [(_rectangle(beaker.init_box), {})], {})
@@ -271,6 +272,32 @@ def test_rgbd_sessions_stack_the_depth_channel_as_the_readers_do(tmp_path, monke
         serve(_Still(), channels=("color", "ir"), name="still")
     with pytest.raises(fa.FusionAdapterError, match="3 channel.*--depth-form"):
         serve(_StillRGBD(), channels=("color", "depth"), aux=DepthPreprocessing(form="jet"), name="still")
+
+
+def test_ir_sessions_read_sixteen_bit_infrared_at_full_depth_as_the_readers_do(tmp_path, monkeypatch):
+    import cv2
+    from trax.image import BufferImage
+
+    colour, infrared = tmp_path / "00000001.jpg", tmp_path / "00000001.png"
+    cv2.imwrite(str(colour), np.full((24, 32, 3), 90, np.uint8))
+    raw = np.full((24, 32), 1000, np.uint16)
+    raw[8:16, 10:20] = 3815  # a warm target; 8-bit decoding would make it 14
+    cv2.imwrite(str(infrared), raw)
+    expected = np.where(raw > 1000, 255, 0).astype(np.uint8)[..., None]  # lo..hi of the frame -> 0..255
+    tracker = _StillRGBD()
+    session = _Session(tracker, monkeypatch, channels=("color", "ir"))
+    try:
+        client = _client((session.client_out, session.client_in), [])
+        images = {"color": FileImage.create(str(colour)), "ir": FileImage.create(str(infrared))}
+        client.initialize(images, [(_rectangle((10, 8, 10, 8)), {})], {})
+        client.frame({**images, "ir": BufferImage.create(infrared.read_bytes())}, {}, [])  # an encoded PNG
+        client.quit()
+        assert session.finished() == {"frames": 1}
+    finally:
+        session.close()
+    assert [f.shape for f in tracker.frames] == [(24, 32, 4)] * 2
+    for frame in tracker.frames:
+        np.testing.assert_array_equal(frame[:, :, 3:], expected)
 
 
 @pytest.mark.skipif(

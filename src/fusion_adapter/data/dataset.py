@@ -123,6 +123,10 @@ class Dataset(Sequence[TrackingSequence]):
             lines.extend(
                 f"  {s.name}: {s.meta['unannotated_frames']} frame(s) after frame {len(s)}" for s in unannotated
             )
+        unpaired = [s for s in self if s.meta.get("unpaired_frames")]  # second-sensor frames without a colour frame
+        if unpaired:
+            lines.append(f"not used: second-sensor frames without a colour frame in {len(unpaired)} sequence(s):")
+            lines.extend(f"  {s.name}: {', '.join(s.meta['unpaired_frames'])}" for s in unpaired)
         if self.skipped:
             lines.append(f"skipped {len(self.skipped)} sequence(s):")
             lines.extend(f"  {s.name}: {s.reason}" for s in self.skipped)

@@ -3,15 +3,19 @@
 A multimodal sequence is an ordinary ``TrackingSequence`` whose frame source is a ``StackedFrames``:
 ``frames.read(i)`` (and iteration) gives H x W x (3 + C) uint8, channels 0-2 the RGB frame, channels 3..
 the second sensor's frame prepared by the reader (depth clipped and normalised per frame, grey or
-JET-colourised, holes 0; infrared grey or as stored). ``sequence.meta["aux"]`` describes those channels:
-``{"modality": "depth" | "thermal", "channels": C, "preprocessing": {...}}`` (JSON-ready), and
+JET-colourised, holes 0; infrared decoded at its full 8 or 16 bits and scaled to 8 as
+``ThermalPreprocessing`` states, grey or three channels). ``sequence.meta["aux"]`` describes those channels:
+``{"modality": "depth" | "thermal", "channels": C, "preprocessing": {...}}`` (JSON-ready; infrared adds its
+files' ``bit_depth`` and, where the sequence gives one, the ``offset_px`` applied to register it), and
 ``aux_channels(sequence)`` reads C (0 for an RGB-only sequence). Ground-truth rows of NaN mark frames
 where the target is absent; ``gt_boxes`` keeps them and ``absent`` flags them.
 
 Load-time problems (an RGB frame without its depth or infrared frame, bad ground truth) raise
-``DatasetError`` and follow the readers' ``on_error``; read-time problems (sensors of different sizes,
-8-bit or multi-channel depth, undecodable files) raise ``FrameReadError`` naming the sequence and frame
-(``check_frames=True`` decodes every frame at load time, so these follow ``on_error`` too).
+``DatasetError`` and follow the readers' ``on_error``; a second-sensor frame without an RGB frame of its
+number is not used, and a ``DataWarning`` names it. Read-time problems (sensors of different sizes, 8-bit or
+multi-channel depth, infrared that is neither 8- nor 16-bit, undecodable files) raise ``FrameReadError``
+naming the sequence and frame (``check_frames=True`` decodes every frame at load time, so these follow
+``on_error`` too).
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import cv2
 import numpy as np
 
 from ..errors import FusionAdapterError
-from .dataset import Dataset, DatasetError, apply_split
+from .dataset import Dataset, DatasetError, apply_split, warn_data
 from .readers import (
     IMAGE_SUFFIXES,
     _check_on_error,
@@ -73,7 +77,26 @@ class _Preprocessing:
 
     def to_dict(self) -> dict[str, Any]:
         """The options as JSON-ready values (``type(options)(**d)`` rebuilds them)."""
-        return asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    def decode(self, source: Path | bytes, label: str) -> np.ndarray:
+        """A file (or an encoded buffer) at the depth it was recorded: H x W, or H x W x 3 in RGB order; what
+        ``prepare`` turns into the stacked channels. FrameReadError names ``label`` when it cannot be decoded."""
+        what = f"{self.sensor} {label}"
+        if isinstance(source, bytes):
+            image = cv2.imdecode(np.frombuffer(source, np.uint8), cv2.IMREAD_UNCHANGED) if source else None
+            if image is None:
+                raise FrameReadError(f"cannot decode {what}: the buffer is not a PNG, JPEG or TIFF image")
+        else:
+            image = decode_image_file(source, cv2.IMREAD_UNCHANGED, what=what)
+        if image.ndim == 3 and image.shape[2] in (3, 4):
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB if image.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
+        return image
+
+    def read_file(self, path: Path, label: str) -> np.ndarray:
+        """Decode a file and prepare it (``prepare(decode(path))``); FrameReadError names ``label`` (frame and
+        sequence) and the fix for a file of the wrong kind."""
+        return self.prepare(self.decode(path, label), f"{label} ({path})")
 
 
 @dataclass(frozen=True)
@@ -102,11 +125,6 @@ class DepthPreprocessing(_Preprocessing):
             raise FusionAdapterError(f"DepthPreprocessing normalise must be True or False, got {self.normalise!r}")
         self._check_form()
 
-    def read_file(self, path: Path, label: str) -> np.ndarray:
-        """Decode a 16-bit depth PNG and prepare it; FrameReadError naming ``label`` (frame and sequence) and the fix
-        for a multi-channel or 8-bit file."""
-        return self.prepare(decode_image_file(path, cv2.IMREAD_UNCHANGED, what=f"depth {label}"), f"{label} ({path})")
-
     def prepare(self, depth: np.ndarray, label: str) -> np.ndarray:
         """A decoded depth frame (H x W uint16 millimetres) checked and prepared (:func:`prepare_depth`)."""
         if depth.ndim == 3 and depth.shape[2] != 1:
@@ -124,9 +142,18 @@ class DepthPreprocessing(_Preprocessing):
 
 @dataclass(frozen=True)
 class ThermalPreprocessing(_Preprocessing):
-    """How an infrared frame becomes uint8 channels: one grey channel, or the three channels as stored (RGB order)."""
+    """How an infrared frame becomes uint8 channels, from files of 8 or 16 bits decoded at their full depth.
+
+    ``range=None`` (default): 8-bit infrared is used as stored; 16-bit infrared (raw sensor counts) is scaled per
+    frame, its lowest..highest value lo..hi to round(255 (v - lo) / (hi - lo)) (a flat frame gives 0).
+    ``range=(lo, hi)``: raw values lo..hi map to 0..255 in every frame, clipped outside, whatever the bit depth
+    (one temperature, one grey level, across frames). ``form`` "gray" gives one channel (a colour file is turned
+    grey first), "rgb" three (RGB order; a grey file is repeated). Other bit depths (float radiometric TIFFs, 32-bit
+    integers) are refused with a FrameReadError.
+    """
 
     form: Literal["gray", "rgb"] = "gray"
+    range: tuple[float, float] | None = None
 
     forms: ClassVar[tuple[str, str]] = ("gray", "rgb")
     modality: ClassVar[str] = "thermal"
@@ -134,24 +161,50 @@ class ThermalPreprocessing(_Preprocessing):
 
     def __post_init__(self) -> None:
         self._check_form()
+        if self.range is not None:
+            values = tuple(self.range) if isinstance(self.range, (list, tuple)) else ()
+            if len(values) != 2 or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+                                           for v in values) or not 0 <= values[0] < values[1]:
+                raise FusionAdapterError(
+                    f"ThermalPreprocessing range must be two raw values 0 <= lo < hi, got {self.range!r}"
+                )
+            object.__setattr__(self, "range", (float(values[0]), float(values[1])))
 
-    def read_file(self, path: Path, label: str) -> np.ndarray:
-        """Decode an infrared image into H x W x ``channels`` uint8."""
-        what = f"infrared {label}"
-        if self.form == "gray":
-            return decode_image_file(path, cv2.IMREAD_GRAYSCALE, what=what)[..., None]
-        return cv2.cvtColor(decode_image_file(path, cv2.IMREAD_COLOR, what=what), cv2.COLOR_BGR2RGB)
+    @classmethod
+    def bit_depth(cls, image: np.ndarray, label: str) -> int:
+        """8 or 16: the bits per value of a decoded infrared frame; FrameReadError for anything else."""
+        if image.dtype not in (np.uint8, np.uint16):
+            raise FrameReadError(
+                f"infrared {label} holds {image.dtype} values; infrared frames are read as 8- or 16-bit images "
+                "(sensor counts): convert the files to 8- or 16-bit PNG (or TIFF)"
+            )
+        return image.dtype.itemsize * 8
 
     def prepare(self, image: np.ndarray, label: str) -> np.ndarray:
-        """A decoded infrared frame (H x W, H x W x 1 or RGB H x W x 3, uint8) as H x W x ``channels`` uint8."""
-        if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
+        """A decoded infrared frame (H x W, H x W x 1 or RGB H x W x 3, 8 or 16 bits) as H x W x ``channels`` uint8."""
+        bits = self.bit_depth(image, label)
+        if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
             raise FrameReadError(
-                f"infrared {label} is {image.dtype} of shape {image.shape}; send 8-bit grey or RGB infrared images"
+                f"infrared {label} has shape {image.shape}; send grey (H x W) or RGB (H x W x 3) infrared images"
             )
-        grey = image.reshape(image.shape[0], image.shape[1], -1)
-        if self.form == "gray":
-            return grey if grey.shape[2] == 1 else cv2.cvtColor(grey, cv2.COLOR_RGB2GRAY)[..., None]
-        return np.repeat(grey, 3, axis=2) if grey.shape[2] == 1 else grey
+        values = image.reshape(image.shape[0], image.shape[1], -1)
+        if self.form == "gray" and values.shape[2] == 3:
+            values = cv2.cvtColor(values, cv2.COLOR_RGB2GRAY)[..., None]
+        scaled = self._scale(values, bits)
+        return np.repeat(scaled, 3, axis=2) if self.form == "rgb" and scaled.shape[2] == 1 else scaled
+
+    def _scale(self, values: np.ndarray, bits: int) -> np.ndarray:
+        """Raw values to uint8 by the rule in the class docstring."""
+        if self.range is None and bits == 8:
+            return np.ascontiguousarray(values)
+        if self.range is not None:
+            low, high = self.range
+        else:
+            low, high = float(values.min()), float(values.max())
+        if high <= low:
+            return np.zeros(values.shape, np.uint8)
+        fraction = np.clip((values.astype(np.float64) - low) / (high - low), 0.0, 1.0)
+        return np.rint(255.0 * fraction).astype(np.uint8)
 
 
 def prepare_depth(depth_mm: np.ndarray, options: DepthPreprocessing | None = None) -> np.ndarray:
@@ -194,12 +247,20 @@ def prepare_depth(depth_mm: np.ndarray, options: DepthPreprocessing | None = Non
 
 @dataclass(frozen=True)
 class StackedFrames:
-    """Frames of two registered sensors, read as one H x W x (3 + C) uint8 array per frame (RGB first)."""
+    """Frames of two sensors, read as one H x W x (3 + C) uint8 array per frame (RGB first).
+
+    ``offset`` (dx, dy), whole pixels, registers a second sensor whose pixel (x + dx, y + dy) sees what the colour
+    pixel (x, y) sees: each frame is shifted onto the colour grid (edge pixels repeated into the strip it uncovers).
+    ``bit_depth`` is what every infrared frame must have (the first one's, recorded in ``meta["aux"]``), so that one
+    sequence is never scaled by two rules.
+    """
 
     color_paths: tuple[Path, ...]
     aux_paths: tuple[Path, ...]
     prepare: DepthPreprocessing | ThermalPreprocessing
     sequence: str
+    offset: tuple[int, int] | None = None
+    bit_depth: int | None = None
 
     def __post_init__(self) -> None:
         if len(self.color_paths) != len(self.aux_paths):
@@ -217,7 +278,15 @@ class StackedFrames:
         label = f"frame {index} of sequence {self.sequence}"
         color_path, aux_path = self.color_paths[index], self.aux_paths[index]
         color = cv2.cvtColor(decode_image_file(color_path, cv2.IMREAD_COLOR, what=f"colour {label}"), cv2.COLOR_BGR2RGB)
-        aux = self.prepare.read_file(aux_path, label)
+        raw = self.prepare.decode(aux_path, label)
+        if self.bit_depth is not None and (bits := ThermalPreprocessing.bit_depth(raw, label)) != self.bit_depth:
+            raise FrameReadError(
+                f"{label}: the infrared frame {aux_path.name} is {bits}-bit but the sequence's first infrared frame is "
+                f"{self.bit_depth}-bit; they would be scaled by different rules: use files of one bit depth"
+            )
+        if self.offset is not None:
+            raw = register(raw, self.offset)
+        aux = self.prepare.prepare(raw, f"{label} ({aux_path})")
         if aux.shape[:2] != color.shape[:2]:
             (h, w), (ah, aw), sensor = color.shape[:2], aux.shape[:2], self.prepare.sensor
             raise FrameReadError(
@@ -229,6 +298,16 @@ class StackedFrames:
 
     def __iter__(self) -> Iterator[np.ndarray]:
         return (self.read(index) for index in range(len(self)))
+
+
+def register(image: np.ndarray, offset: tuple[int, int]) -> np.ndarray:
+    """A second sensor's frame shifted onto the colour grid: pixel (x, y) of the result is pixel (x + dx, y + dy) of
+    ``image`` (clamped to its edge), for ``offset`` (dx, dy) in whole pixels."""
+    dx, dy = offset
+    height, width = image.shape[:2]
+    rows = np.clip(np.arange(height) + dy, 0, height - 1)
+    cols = np.clip(np.arange(width) + dx, 0, width - 1)
+    return image[rows][:, cols]
 
 
 def aux_channels(sequence: TrackingSequence) -> int:
@@ -289,10 +368,14 @@ def _consecutive(numbered: dict[int, Path], folder: Path, name: str) -> list[tup
     return [(n, numbered[n]) for n in range(first, last + 1)]
 
 
+PairedFrames = tuple[tuple[Path, ...], tuple[Path, ...], tuple[Path, ...]]
+
+
 def _paired(
     name: str, colour: list[tuple[int, Path]], aux: Mapping[int, Path], sensor: str, aux_where: str
-) -> tuple[tuple[Path, ...], tuple[Path, ...]]:
-    """Colour and second-sensor paths frame by frame; DatasetError names the first colour frame without its partner."""
+) -> PairedFrames:
+    """Colour and second-sensor paths frame by frame, and the second-sensor files without a colour frame of their
+    number; DatasetError names the first colour frame without its partner."""
     aux_paths = []
     for index, (number, color_path) in enumerate(colour):
         if number not in aux:
@@ -306,7 +389,9 @@ def _paired(
     for path in [p for _, p in colour] + aux_paths:
         if path.stat().st_size == 0:
             raise DatasetError(f"sequence {name}: frame file is empty {_SKIP_HINT}", path)
-    return tuple(p for _, p in colour), tuple(aux_paths)
+    numbers = {number for number, _ in colour}
+    unpaired = tuple(aux[n] for n in sorted(set(aux) - numbers))
+    return tuple(p for _, p in colour), tuple(aux_paths), unpaired
 
 
 def _stacked_sequence(
@@ -314,24 +399,35 @@ def _stacked_sequence(
     *,
     dataset: str,
     groundtruth: Path,
-    frames: tuple[tuple[Path, ...], tuple[Path, ...]],
+    frames: PairedFrames,
     prepare: DepthPreprocessing | ThermalPreprocessing,
     masks: bool,
     check_frames: bool,
+    offset: tuple[int, int] | None = None,
 ) -> TrackingSequence:
     """A TrackingSequence over paired frames, following build_sequence's rules for frames beyond the ground truth;
-    ``masks`` reads an optional mask/ folder (the synthetic RGB-D renderer writes one)."""
+    ``masks`` reads an optional mask/ folder (the synthetic RGB-D renderer writes one), ``offset`` registers the
+    second sensor (``StackedFrames``). Infrared records the bit depth of its first frame, which every frame keeps."""
     name = sequence_dir.name
     boxes, absent = _read_boxes(groundtruth, name)
-    color_paths, aux_paths = frames
+    color_paths, aux_paths, unpaired = frames
     if len(boxes) > len(color_paths):
         raise DatasetError(f"{len(boxes)} boxes but only {len(color_paths)} frames; frames are missing", groundtruth)
     meta: dict[str, Any] = {"groundtruth": groundtruth}
     if 1 < len(boxes) < len(color_paths):
         meta["unannotated_frames"] = len(color_paths) - len(boxes)  # frames past the last box are not used
         color_paths, aux_paths = color_paths[: len(boxes)], aux_paths[: len(boxes)]
+    if unpaired:
+        meta["unpaired_frames"] = [p.relative_to(sequence_dir).as_posix() for p in unpaired]
     meta["aux"] = {"modality": prepare.modality, "channels": prepare.channels, "preprocessing": prepare.to_dict()}
-    stacked = StackedFrames(color_paths, aux_paths, prepare, name)
+    bit_depth = None
+    if isinstance(prepare, ThermalPreprocessing):
+        bit_depth = prepare.bit_depth(prepare.decode(aux_paths[0], f"frame 0 of sequence {name}"),
+                                      f"frame 0 of sequence {name} ({aux_paths[0]})")
+        meta["aux"]["bit_depth"] = bit_depth
+    if offset is not None:
+        meta["aux"]["offset_px"] = list(offset)
+    stacked = StackedFrames(color_paths, aux_paths, prepare, name, offset, bit_depth)
     if check_frames:
         for index in range(len(stacked)):
             stacked.read(index)
@@ -401,7 +497,17 @@ def _collect_sequences(
         return build(folder)
 
     candidates = [(folder.name, lambda folder=folder: checked(folder)) for folder in folders]
-    return _warned(apply_split(_collect(dataset, root, candidates, on_error), split))
+    loaded = _warned(apply_split(_collect(dataset, root, candidates, on_error), split))
+    for sequence in loaded:
+        unpaired = sequence.meta.get("unpaired_frames")
+        if unpaired:
+            shown = ", ".join(unpaired[:3]) + (f" and {len(unpaired) - 3} more" if len(unpaired) > 3 else "")
+            warn_data(
+                f"sequence {sequence.name}: {len(unpaired)} {sequence.frames.prepare.sensor} frame(s) have no colour "
+                f"frame of the same number and are not used ({shown}); frames are paired by the number that ends "
+                "their names"
+            )
+    return loaded
 
 
 def _vot_channels(sequence_dir: Path) -> dict[str, str]:
@@ -425,7 +531,7 @@ def _vot_channels(sequence_dir: Path) -> dict[str, str]:
     return channels
 
 
-def _rgbd_frames(sequence_dir: Path) -> tuple[tuple[Path, ...], tuple[Path, ...]]:
+def _rgbd_frames(sequence_dir: Path) -> PairedFrames:
     """Colour and depth paths: by the VOT ``sequence`` file's channel patterns where present, else color/, depth/."""
     name = sequence_dir.name
     channels = _vot_channels(sequence_dir)
@@ -439,8 +545,9 @@ def _rgbd_frames(sequence_dir: Path) -> tuple[tuple[Path, ...], tuple[Path, ...]
                 f"(looked for {channels['color'] % 1}) {_SKIP_HINT}",
                 sequence_dir / "sequence",
             )
-        depth = {n: sequence_dir / (channels["depth"] % n) for n, _ in colour}
-        present = {n: p for n, p in depth.items() if p.is_file()}
+        folder = (sequence_dir / (channels["depth"] % 1)).parent
+        found = _numbered(folder, "depth", name) if folder.is_dir() and any(folder.iterdir()) else {}
+        present = {n: p for n, p in found.items() if p == sequence_dir / (channels["depth"] % n)}
         return _paired(name, colour, present, "depth", f"channels.depth={channels['depth']}")
     colour = _consecutive(_numbered(sequence_dir / "color", "colour", name), sequence_dir / "color", name)
     return _paired(name, colour, _numbered(sequence_dir / "depth", "depth", name), "depth", "depth/")
@@ -496,6 +603,30 @@ def load_vot_rgbd(
     return _load_rgbd(root, "vot-rgbd", depth, split, on_error, check_frames)
 
 
+#: A sequence's infrared registration, where its rig gives one: "dx,dy" whole pixels (``StackedFrames.offset``).
+INFRARED_OFFSET = "infrared_offset.txt"
+
+
+def _read_offset(path: Path) -> tuple[int, int] | None:
+    """The (dx, dy) of an offset file (None when there is none): two whole numbers of pixels on one line."""
+    if not path.is_file():
+        return None
+    lines = [line for line in _read_text(path, "infrared offset").splitlines() if line.strip()]
+    values = re.split(r"[,\s]+", lines[0].strip()) if len(lines) == 1 else []
+    try:
+        dx, dy = (float(v) for v in values)
+    except ValueError:
+        dx = dy = math.nan
+    if not (dx.is_integer() and dy.is_integer()):
+        raise DatasetError(
+            f"an infrared offset is one line of two whole numbers of pixels, 'dx,dy' (the infrared pixel (x + dx, "
+            f"y + dy) sees the colour pixel (x, y)), got {' | '.join(lines)!r} {_SKIP_HINT}",
+            path,
+            1,
+        )
+    return int(dx), int(dy)
+
+
 def _load_rgbt(
     root: str | Path,
     dataset: str,
@@ -520,8 +651,9 @@ def _load_rgbt(
             groundtruth=folder / groundtruth,
             frames=frames,
             prepare=prepare,
-            masks=False,
+            masks=True,
             check_frames=check_frames,
+            offset=_read_offset(folder / INFRARED_OFFSET),
         )
         if extra_meta is not None:
             sequence.meta.update(extra_meta(folder, len(sequence.gt_boxes)))
@@ -540,7 +672,13 @@ def load_lasher(
     check_frames: bool = False,
 ) -> Dataset:
     """LasHeR (one split folder, e.g. ``testingset``): ``<seq>/visible/v000000.jpg``, ``<seq>/infrared/i000000.jpg``
-    and ``init.txt`` (x,y,w,h per frame pair; the sensors are aligned, so one ground truth serves both)."""
+    and ``init.txt`` (x,y,w,h per frame pair; the sensors are aligned, so one ground truth serves both).
+
+    Infrared files of 8 or 16 bits are read at full depth and scaled as ``thermal`` (``ThermalPreprocessing``) says.
+    LasHeR's frames are registered by its authors and used as they are; a sequence whose rig gives an offset in
+    ``<seq>/infrared_offset.txt`` ("dx,dy": the infrared pixel (x + dx, y + dy) sees the colour pixel (x, y), as the
+    synthetic RGB-T benchmark writes it) has each infrared frame shifted by it onto the colour grid, and the offset
+    recorded in ``meta["aux"]["offset_px"]``. An optional ``mask/`` folder gives ``mask_paths``."""
     return _load_rgbt(root, "lasher", thermal, split, on_error, check_frames, "init.txt")
 
 
@@ -568,5 +706,6 @@ def load_rgbt234(
     check_frames: bool = False,
 ) -> Dataset:
     """RGBT234: ``<seq>/visible/00001v.jpg``, ``<seq>/infrared/00001i.jpg``; ``visible.txt`` is the ground truth
-    (``gt_boxes``), ``infrared.txt`` (the infrared frames' own boxes) is kept in ``meta["gt_aux"]`` (N x 4)."""
+    (``gt_boxes``), ``infrared.txt`` (the infrared frames' own boxes) is kept in ``meta["gt_aux"]`` (N x 4).
+    Infrared depth, registration and ``infrared_offset.txt`` are treated as by :func:`load_lasher`."""
     return _load_rgbt(root, "rgbt234", thermal, split, on_error, check_frames, "visible.txt", _rgbt234_infrared_boxes)

@@ -12,8 +12,9 @@ which answers the toolkit's TraX requests until it quits:
 Every channel is read from a file path, a memory image or an encoded buffer. With ``depth`` or ``ir``
 beside ``color`` (``channels=("color", "depth")``) each request's frames are stacked as the second-sensor
 readers stack them (H x W x (3 + C): RGB, then the depth prepared by ``aux`` (a ``DepthPreprocessing``;
-16-bit millimetres in) or the infrared by a ``ThermalPreprocessing``), for a tracker whose side branches
-read those C aux channels (``tracker.aux_channels``); the two must agree before the session starts.
+16-bit millimetres in) or the infrared by a ``ThermalPreprocessing`` (8 or 16 bits in), decoded by the same
+functions), for a tracker whose side branches read those C aux channels (``tracker.aux_channels``); the two must
+agree before the session starts.
 
 A request the tracker cannot answer (an unreadable image, a box without area, several objects) ends the
 session with a TraX quit message whose reason says why, so the client gets a TraX error instead of
@@ -259,10 +260,10 @@ def _read_color(images: dict[str, Any] | None) -> np.ndarray:
 
 
 def _read_aux(images: dict[str, Any] | None, channel: str, aux: Any) -> np.ndarray:
-    """The ``channel`` image of a request (depth: 16-bit millimetres; ir: 8-bit) prepared by ``aux``."""
+    """The ``channel`` image of a request (depth: 16-bit millimetres; ir: 8 or 16 bits) decoded and prepared by
+    ``aux``'s own functions, the readers' (a file path or a buffer: ``aux.decode``; then ``aux.prepare``)."""
     from pathlib import Path
 
-    import cv2
     import trax
 
     from ..data.sequence import FrameReadError
@@ -277,12 +278,7 @@ def _read_aux(images: dict[str, Any] | None, channel: str, aux: Any) -> np.ndarr
         if kind == trax.Image.MEMORY:
             return aux.prepare(np.asarray(image.array()), "memory image")
         if kind == trax.Image.BUFFER:
-            decoded = cv2.imdecode(np.frombuffer(image.buffer(), np.uint8), cv2.IMREAD_UNCHANGED)
-            if decoded is None:
-                raise _RequestError(f"the {channel} buffer could not be decoded; send a PNG")
-            if decoded.ndim == 3 and decoded.shape[2] == 3:
-                decoded = cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB)
-            return aux.prepare(decoded, "image buffer")
+            return aux.prepare(aux.decode(bytes(image.buffer()), "image buffer"), "image buffer")
     except FrameReadError as exc:
         raise _RequestError(str(exc)) from None
     raise _RequestError(f"the {channel} image came as {kind}; send a file path, a memory image or a buffer")
