@@ -109,12 +109,12 @@ def _track(tracker: OSTrackTrackerStandIn, frames: list[np.ndarray]) -> list[lis
 def test_fused_ostrack_network_runs_in_ostracks_tracker_and_disabled_is_bit_identical(adapter_dir):
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, (96, 128, 3), dtype=np.uint8) for _ in range(4)]
-    plain = _track(OSTrackTrackerStandIn(_checkout_network(), 80, 160), frames)
+    plain = _track(OSTrackTrackerStandIn(_checkout_network(), 64, 128), frames)
 
     network = _checkout_network()
     model = fa_ostrack.fused(network, adapter_dir)
     assert model.net is network and not model.adapter.training and model.tracker_name == "ostrack_tiny"
-    tracker = OSTrackTrackerStandIn(model, 80, 160)
+    tracker = OSTrackTrackerStandIn(model, 64, 128)
     fused_boxes = _track(tracker, frames)
     assert fused_boxes != plain and all(np.isfinite(box).all() for box in fused_boxes)
     with model.disabled():
@@ -123,7 +123,7 @@ def test_fused_ostrack_network_runs_in_ostracks_tracker_and_disabled_is_bit_iden
     # the same fused features as the library's own network fused by fa.load_fused
     torch.manual_seed(0)
     library = fa.load_fused(adapter_dir, net=fa.trackers.create("ostrack_tiny")).eval()  # the same weights
-    z, x = torch.randn(1, 3, 80, 80), torch.randn(1, 3, 160, 160)
+    z, x = torch.randn(1, 3, 64, 64), torch.randn(1, 3, 128, 128)
     with torch.no_grad():
         ours = model(template=z, search=x)["backbone_feat"]
         theirs = library(template=z, search=x)["backbone_feat"]

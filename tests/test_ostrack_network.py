@@ -123,10 +123,10 @@ def test_objective_trains_on_one_template_cut_from_the_train_crop_and_one_search
     assert isinstance(objective, OSTrackObjective) and (objective.num_train_frames, objective.num_test_frames) == (1, 1)
     crop = fa.trackers.get("ostrack_tiny").crop
     assert (crop.crop_size, crop.search_area_factor, crop.center_jitter, crop.scale_jitter) == (
-        160, 4.0, {"train": 0.0, "test": 3.0}, {"train": 0.0, "test": 0.25})
+        128, 4.0, {"train": 0.0, "test": 3.0}, {"train": 0.0, "test": 0.25})
     batch = objective_batch(objective, sequences=2)
     template = objective.template(batch["train_images"])
-    assert torch.equal(template, batch["train_images"][0, :, :, 40:120, 40:120])  # factor 2 of a factor-4 crop
+    assert torch.equal(template, batch["train_images"][0, :, :, 32:96, 32:96])  # factor 2 of a factor-4 crop
     torch.manual_seed(0)
     net = fa.trackers.create("ostrack_tiny").train()
     losses = objective.loss(net, batch)

@@ -85,7 +85,7 @@ def test_fused_tracker_runs_the_adapter_and_disabled_is_bit_identical():
         disabled = _run(fused.online_tracker(), frames, box)
     assert not seen
     fused_results = _run(fused.online_tracker(), frames, box)
-    assert seen == [(1, 3, 160, 160)] * 3  # the side branch sees the search crops only
+    assert seen == [(1, 3, 128, 128)] * 3  # the side branch sees the search crops only
     assert fused_results != disabled
     plain = _run(OSTrackTracker(fused.detach()), frames, box)
     assert disabled == plain
@@ -98,7 +98,7 @@ def test_fused_tracker_runs_the_adapter_and_disabled_is_bit_identical():
 def test_whole_tracker_in_bf16_and_the_runner_write_boxes_and_confidences(synthetic_tiny, tmp_path):
     fused = _fused_tiny(precision="bf16", autocast_tracker=True)
     tracker = fused.online_tracker()
-    assert tracker.precision_record["tracker_precision"] == "bfloat16"
+    assert tracker.provenance["tracker_precision"] == "bfloat16"
     sequence = fa.data.load_totb(synthetic_tiny)["Beaker_1"]
     summary = fa.eval.run_tracker(tracker, [sequence], tmp_path / "ostrack", progress=False)
     assert summary.tracked == ["Beaker_1"] and summary.frames == len(sequence)

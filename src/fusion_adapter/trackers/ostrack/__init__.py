@@ -60,9 +60,9 @@ TINY_CONFIG = OSTrackConfig(
     num_heads=4,
     head_channels=64,
     ce_loc=(2,),
-    template_size=80,
-    search_size=160,
-    pos_embed_size=160,
+    template_size=64,
+    search_size=128,
+    pos_embed_size=128,
 )
 TEMPLATE_FACTOR = 2.0
 SEARCH_FACTORS = {"ostrack256": 4.0, "ostrack384": 5.0, "ostrack_tiny": 4.0}
@@ -107,7 +107,7 @@ def ostrack384(checkpoint: str | os.PathLike[str] | None = None, pretrained: boo
 def ostrack_tiny(
     checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any
 ) -> OSTrack:
-    """A small OSTrack (embed 128, 4 blocks, 4 heads, CE at block 2, 80 / 160 px crops) for tests and demos;
+    """A small OSTrack (embed 128, 4 blocks, 4 heads, CE at block 2, 64 / 128 px crops) for tests and demos;
     ``pretrained=True`` loads the bundled weights (docs/results.md)."""
     return _build(TINY_CONFIG, choose_weights("ostrack_tiny", checkpoint, pretrained), overrides)
 

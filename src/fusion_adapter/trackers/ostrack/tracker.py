@@ -32,6 +32,7 @@ from ...attach import check_attached
 from ...binding import IMAGENET
 from ...errors import FusionAdapterError, StateError
 from ..common.frames import check_box, check_frame, check_frame_size
+from ..common.networks import inner_network
 from .network import OSTrackConfig, ctr_point_mask
 
 __all__ = ["OSTrackTracker", "OSTrackTrackerParams", "clip_box", "create_ostrack_tracker", "hann2d", "sample_target"]
@@ -92,14 +93,6 @@ def clip_box(box: Sequence[float], height: int, width: int, margin: float = 0.0)
     return [x1, y1, max(margin, x2 - x1), max(margin, y2 - y1)]
 
 
-def _ostrack_network(net: nn.Module) -> nn.Module:
-    """The OSTrack network itself, also through a wrapper that keeps it as an attribute (e.g. a FusedModel)."""
-    for candidate in (net, *(getattr(net, n, None) for n in ("model", "net", "module"))):
-        if isinstance(candidate, nn.Module) and hasattr(candidate, "backbone") and hasattr(candidate, "box_head"):
-            return candidate
-    raise TypeError(f"{type(net).__name__} is not an OSTrack network (it needs .backbone and .box_head)")
-
-
 class OSTrackTracker:
     """Single-object online tracker for a (plain or fused) OSTrack network; see the module docstring."""
 
@@ -111,7 +104,9 @@ class OSTrackTracker:
         self.params = replace(params if params is not None else OSTrackTrackerParams(), **overrides)
         self.net = net
         net.eval()  # tracking runs the network (and any attached adapter) in inference mode
-        inner = _ostrack_network(net)
+        inner = inner_network(net, "backbone", "box_head")
+        if inner is None:
+            raise TypeError(f"{type(net).__name__} is not an OSTrack network (it needs .backbone and .box_head)")
         config = getattr(inner, "config", None)
         if not isinstance(config, OSTrackConfig):
             raise TypeError("the OSTrack network has no OSTrackConfig .config (build it with fa.trackers.create)")

@@ -25,6 +25,7 @@ from torch import nn
 
 from ...binding import CropSettings, check_batch
 from ...errors import FusionAdapterError
+from ..common.networks import inner_network
 from .network import ctr_point_mask
 
 __all__ = [
@@ -150,12 +151,9 @@ def ostrack_losses(
 
 
 def _config_of(net: nn.Module) -> Any:
-    """The OSTrackConfig of a network or of the network inside a wrapper (a FusedModel)."""
-    for candidate in (net, getattr(net, "net", None)):
-        config = getattr(candidate, "config", None)
-        if config is not None and hasattr(config, "template_feat_size"):
-            return config
-    return None
+    """The OSTrackConfig of a network or of the network inside a wrapper (a FusedModel); None for another one."""
+    inner = inner_network(net, "backbone", "box_head", "config")
+    return inner.config if inner is not None and hasattr(inner.config, "template_feat_size") else None
 
 
 @dataclass

@@ -35,6 +35,7 @@ from ...binding import IMAGENET, label_sigma
 from ...errors import FusionAdapterError, StateError
 from ..common.frames import check_box, check_frame_size, frame_to_tensor
 from ..common.localization import LocalizationParams, localize
+from ..common.networks import inner_network
 from ..common.patches import sample_patch
 from .training import SEARCH_AREA_FACTOR, gaussian_labels, ltrb_targets
 
@@ -71,10 +72,10 @@ class ToMPTrackerParams:
 
 def _tomp_network(net: nn.Module) -> nn.Module:
     """The ToMP network itself, also through a wrapper that keeps it as an attribute (e.g. a FusedModel)."""
-    for candidate in (net, *(getattr(net, n, None) for n in ("model", "net", "module"))):
-        if isinstance(candidate, nn.Module) and hasattr(candidate, "feature_extractor") and hasattr(candidate, "head"):
-            return candidate
-    raise TypeError(f"{type(net).__name__} is not a ToMP network (it needs .feature_extractor and .head)")
+    inner = inner_network(net, "feature_extractor", "head")
+    if inner is None:
+        raise TypeError(f"{type(net).__name__} is not a ToMP network (it needs .feature_extractor and .head)")
+    return inner
 
 
 class ToMPTracker:

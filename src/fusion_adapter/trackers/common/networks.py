@@ -1,0 +1,20 @@
+"""Finding a family's network inside what an online tracker or an objective is handed (the network itself or a
+wrapper that keeps it as an attribute: a FusedModel's ``net``, a DDP ``module``)."""
+
+from __future__ import annotations
+
+from torch import nn
+
+__all__ = ["WRAPPER_ATTRIBUTES", "inner_network"]
+
+#: The attributes under which wrappers keep the network they wrap.
+WRAPPER_ATTRIBUTES = ("model", "net", "module")
+
+
+def inner_network(net: nn.Module, *required: str) -> nn.Module | None:
+    """``net`` or the module a wrapper keeps in one of :data:`WRAPPER_ATTRIBUTES`, the first that has every
+    attribute in ``required``; None when neither has them."""
+    for candidate in (net, *(getattr(net, name, None) for name in WRAPPER_ATTRIBUTES)):
+        if isinstance(candidate, nn.Module) and all(hasattr(candidate, name) for name in required):
+            return candidate
+    return None
