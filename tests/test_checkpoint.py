@@ -8,7 +8,17 @@ import pytest
 import torch
 
 import fusion_adapter as fa
-from fusion_adapter.checkpoint import CONFIG_FILE, WEIGHTS_FILE
+from safetensors.torch import load_file
+
+from fusion_adapter.checkpoint import (
+    CONFIG_FILE,
+    FINETUNED_FILE,
+    WEIGHTS_FILE,
+    AdapterFileError,
+    FormatWarning,
+    adapter_identity,
+)
+from tests.helpers import DATA
 from tests.tiny_models import TINY_SPEC, TinySide, TinyTracker, tiny_adapter
 
 BINDING = fa.TrackerBinding(hook_spec=TINY_SPEC, feature_dim=8, feature_stride=8, build_network=TinyTracker)
@@ -37,7 +47,7 @@ def test_round_trip_gives_the_same_function_and_description(saved):
     torch.testing.assert_close(loaded.eval()(main, side), adapter(main, side), rtol=0, atol=0)
     assert info.config == adapter.config and info.library_version == fa.__version__
     assert info.hook_spec == TINY_SPEC and info.feature_dim == 8
-    assert info.side == "tiny_side" and info.side_config == {"channels": 6} and info.extra == {"epochs": 3}
+    assert info.side == "tiny_side" and info.side_config == {"channels": 6} and info.training == {"epochs": 3}
 
 
 def test_directory_holds_only_the_adapter(saved):
@@ -70,7 +80,7 @@ def test_corrupted_weights_without_checksum_are_refused(saved):
 def test_newer_format_is_refused(saved):
     _, directory = saved
     description = json.loads((directory / CONFIG_FILE).read_text())
-    description["format_version"] = 2
+    description["format_version"] = 3
     (directory / CONFIG_FILE).write_text(json.dumps(description))
     with pytest.raises(ValueError, match="upgrade fusion-adapter"):
         fa.load_adapter(directory)
@@ -179,14 +189,12 @@ def test_a_hand_saved_adapter_rebuilds_its_trained_side_branch(tmp_path):
 def test_load_fused_refuses_frozen_weights_other_than_the_training_runs(tmp_path):
     """Regression: load_fused(dir) without pretrained=True built a randomly initialised tomp_tiny (another one in
     every process) and fused it silently, although adapter.json records the digest of the frozen parts."""
-    from fusion_adapter.state_dict import combined_digest, frozen_part_checksums
-
     torch.manual_seed(0)
     net = fa.trackers.create("tomp_tiny", pretrained=True)
     side = fa.side_branches.create("trans2seg_tiny", pretrained=True)
     adapter = fa.FeatureFusionAdapter(64, (128,), d_model=32, num_layers=1, nhead=4, dim_feedforward=64)
-    digest = combined_digest(frozen_part_checksums(net, side))
-    fa.save_adapter(tmp_path, adapter, tracker="tomp_tiny", side=side, frozen_sha256=digest)
+    fa.attach(net, adapter, side, tracker="tomp_tiny").save(tmp_path)
+    net = fa.trackers.create("tomp_tiny", pretrained=True)
     with pytest.raises(ValueError, match=r"not the ones this adapter was trained with.*pretrained=True"):
         fa.load_fused(tmp_path)
     with pytest.raises(ValueError, match="the net= you passed differs"):
@@ -212,3 +220,103 @@ def test_adapters_trained_by_earlier_releases_still_verify():
     side = fa.side_branches.create("trans2seg_tiny", pretrained=True)
     recorded = "fd03784044b485504c1db233a048c6bb3dca376bae989c1448e17d3a6ebed21c"
     assert combined_digest(frozen_part_checksums(net, side)) == recorded
+
+
+# ----------------------------------------------------------------------------------------- format 2 and format 1
+FORMAT1_E2E = DATA / "adapter-format1-e2e"
+
+
+def test_an_adapter_folder_of_format_1_still_loads_with_its_fine_tuned_weights():
+    """A run saved by the previous release (tomp_tiny + trans2seg_tiny, an end-to-end step that fine-tuned
+    head.feature_extractor in place): load_fused puts its fine-tuned weights into modules_to_save, verifies the
+    frozen parts as that release digested them, and fuses exactly as the run did when it was saved."""
+    with pytest.warns(FormatWarning, match="format 1.*settings carry no checksum"):
+        fused = fa.load_fused(FORMAT1_E2E, pretrained=True)
+    info = fused.adapter.checkpoint_info
+    assert (info.format_version, info.precision, info.finetuned.modules) == (1, "fp32", ("head.feature_extractor",))
+    assert info.training["recipe"]["name"] == "format1-e2e" and "frozen_sha256" not in info.training
+    expected = load_file(DATA / "adapter-format1-e2e-expected.safetensors")["fused_features"]
+    torch.manual_seed(11)
+    images = fa.IMAGENET(torch.rand(2, 3, 160, 160))
+    plain = fa.trackers.create("tomp_tiny", pretrained=True)
+    with torch.no_grad():
+        fused_features = fused.eval().net.head.feature_extractor(fused.net.extract_backbone_features(images)["layer3"])
+        with fused.disabled():
+            off = fused.net.head.feature_extractor(fused.net.extract_backbone_features(images)["layer3"])
+        untouched = plain.head.feature_extractor(plain.extract_backbone_features(images)["layer3"])
+    torch.testing.assert_close(fused_features, expected, rtol=0, atol=1e-5)
+    assert torch.equal(off, untouched)  # the fine-tuned copy is not used while fusion is disabled
+    with pytest.raises(ValueError, match="not the ones this adapter was trained with"), pytest.warns(FormatWarning):
+        fa.load_fused(FORMAT1_E2E)  # a random tomp_tiny
+
+
+def test_fused_save_records_typed_fields_that_load_fused_reads(tmp_path):
+    torch.manual_seed(0)
+    net, side = TinyTracker().eval(), TinySide()
+    fused = fa.attach(net, tiny_adapter(), side, spec=TINY_SPEC, precision="auto", modules_to_save=["head.classifier"])
+    fused.save(tmp_path, note="kept")
+    description = json.loads((tmp_path / CONFIG_FILE).read_text())
+    assert description["format_version"] == 2 and description["precision"] == "auto"
+    assert description["finetuned"]["modules"] == ["head.classifier"] and description["training"] == {"note": "kept"}
+    assert description["tracker"]["hook_spec"] == TINY_SPEC.to_dict() and description["frozen_sha256"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [CONFIG_FILE, WEIGHTS_FILE, FINETUNED_FILE]
+    fused.detach()
+    loaded = fa.load_fused(tmp_path, net=net, side=side)
+    assert loaded.modules_to_save == ("head.classifier",) and loaded.precision.requested == "auto"
+    assert loaded.adapter.checkpoint_info.adapter_sha256 == description["adapter_sha256"]
+    with pytest.raises(TypeError, match=r"save_adapter records no \['frozen_sha256', 'precision'\].*FusedModel.save"):
+        fa.save_adapter(tmp_path / "x", tiny_adapter(), precision="bf16", frozen_sha256="0" * 64)
+
+
+@pytest.mark.parametrize(
+    ("edit", "value"),
+    [(("adapter", "nhead"), 1), (("adapter", "side_only"), True), (("precision",), "bf16"),
+     (("frozen_sha256",), "0" * 64), (("finetuned",), {"modules": ["head"], "sha256": None})],
+)  # fmt: skip
+def test_an_edited_setting_is_refused_because_it_would_change_the_adapters_output(saved, edit, value):
+    """Regression: editing nhead 4 -> 2 or side_only -> true in adapter.json loaded fine, changed the outputs and kept
+    the same identity in results records; every setting that changes an output is covered by adapter_sha256."""
+    _, directory = saved
+    description = json.loads((directory / CONFIG_FILE).read_text())
+    target = description
+    for key in edit[:-1]:
+        target = target[key]
+    target[edit[-1]] = value
+    (directory / CONFIG_FILE).write_text(json.dumps(description))
+    with pytest.raises(fa.FusionAdapterError, match=r"was edited after it was saved.*adapter_sha256"):
+        fa.load_adapter(directory)
+
+
+def test_the_training_record_is_free_to_change_and_identities_differ_between_adapters(saved, tmp_path):
+    adapter, directory = saved
+    description = json.loads((directory / CONFIG_FILE).read_text())
+    description["training"]["epochs"] = 4  # notes about the run are not part of what the adapter computes
+    (directory / CONFIG_FILE).write_text(json.dumps(description))
+    info = fa.load_adapter(directory)[1]
+    side = fa.side_branches.create("tiny_side", channels=6)
+    assert info.adapter_sha256 == description["adapter_sha256"] == adapter_identity(adapter, BINDING, side)
+    other = tiny_adapter(use_query=False)
+    assert adapter_identity(other, tracker=BINDING) != adapter_identity(adapter, tracker=BINDING)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('["not", "an", "object"]', "a JSON list where an object is expected"),
+        ('{"format": "fusion-adapter", "format_version": "1.0"}', "format_version must be a whole number"),
+        ('{"format": "fusion-adapter", "format_version": null}', "format_version must be a whole number"),
+        ('{"format": "fusion-adapter", "format_version": 2}', "adapter must be an object, found None"),
+        ('{"format": "fusion-adapter", "format_version": 2, "adapter": {"main_dim": "x"}}', "do not describe one"),
+        ('{"format": "fusion-adapter", "format_version": 2, "adapter": {}, "side": {"a": 1}}', "side must be a list"),
+        ('{"format": "fusion-adapter", "format_version": 2, "adapter": {}, "tracker": []}', "tracker must be an object"),
+        ("{not json", "not valid JSON"),
+    ],
+)
+def test_a_damaged_description_is_a_clear_error_never_a_traceback(saved, text, message):
+    """Regression: format_version "1.0" or null, a missing adapter key or a JSON list raised ValueError, TypeError,
+    KeyError or AttributeError tracebacks in track, export and vot."""
+    _, directory = saved
+    (directory / CONFIG_FILE).write_text(text)
+    for verify in (True, False):
+        with pytest.raises(AdapterFileError, match=message):
+            fa.load_adapter(directory, verify=verify)

@@ -21,7 +21,6 @@ from fusion_adapter.train import (
     RecipeError,
     TwoStepTrainer,
     build_fused,
-    load_finetuned,
 )
 from fusion_adapter.train.loop import TrainingInterrupted, list_checkpoints, load_checkpoint
 from tests.helpers import TINY_RECIPE, tiny_recipe
@@ -180,16 +179,50 @@ def test_finetune_step_trains_named_tracker_parts_only(root, tmp_path):
     recipe = tiny_recipe(root, steps=steps)
     before = {n: p.clone() for n, p in build_fused(recipe).net.named_parameters()}
     result = train(recipe, tmp_path / "run")
-    net = fa.trackers.create("tomp_tiny")
-    loaded = load_finetuned(net, result.adapter_dir)
-    assert loaded and all(n.startswith("head.classifier.") for n in loaded)
-    assert any(not torch.equal(dict(net.named_parameters())[n], before[n]) for n in loaded)
+    tuned = load_file(result.adapter_dir / "finetuned.safetensors")
+    assert tuned and all(n.startswith("head.classifier.") for n in tuned)
+    assert any(not torch.equal(tuned[n], before[n]) for n in tuned)  # the copies trained, the originals did not
     with pytest.raises(RecipeError, match="is not a submodule of ToMPnet; close matches"):
-        TwoStepTrainer(
-            build_fused(tiny_recipe(root, steps=[{**steps[0], "finetune": ["head.clasifier"]}])),
-            tiny_recipe(root, steps=[{**steps[0], "finetune": ["head.clasifier"]}]),
-            out_dir=tmp_path / "x",
-        )
+        build_fused(tiny_recipe(root, steps=[{**steps[0], "finetune": ["head.clasifier"]}]))
+
+
+def test_an_end_to_end_run_reloads_with_its_fine_tuned_weights_and_tracks_as_it_did_in_memory(root, tmp_path):
+    """Regression: load_fused never read finetuned.safetensors, so `track --adapter` ran an e2e run with the
+    original head weights and said nothing."""
+    steps = [
+        {"name": "fused", "epochs": 1, "samples_per_epoch": 4, "batch_size": 2, "lr": 1e-3},
+        {"name": "end-to-end", "epochs": 1, "samples_per_epoch": 4, "batch_size": 2, "lr": 1e-3,
+         "finetune": ["head.feature_extractor", "head.classifier"], "finetune_lr": 1e-2},
+    ]  # fmt: skip
+    recipe = tiny_recipe(root, steps=steps)
+    trained = build_fused(recipe)
+    untouched = {n: p.clone() for n, p in trained.net.named_parameters()}
+    result = TwoStepTrainer(trained, recipe, out_dir=tmp_path / "run", progress=False).fit()
+    assert all(torch.equal(p, untouched[n]) for n, p in trained.net.named_parameters())  # originals never move
+    torch.manual_seed(recipe.seed)  # the tiny recipe's networks are built from its seed, as build_fused does
+    net, side = fa.trackers.create("tomp_tiny"), fa.side_branches.create("trans2seg_tiny")
+    reloaded = fa.load_fused(result.adapter_dir, net=net, side=side)
+    assert reloaded.modules_to_save == ("head.classifier", "head.feature_extractor")
+    torch.manual_seed(0)
+    images = fa.IMAGENET(torch.rand(2, 3, 160, 160))
+    features = {}
+    for name, model in (("trained", trained.eval()), ("reloaded", reloaded.eval())):
+        with torch.no_grad():
+            features[name] = model.net.head.feature_extractor(model.net.extract_backbone_features(images)["layer3"])
+        with model.disabled(), torch.no_grad():
+            features[f"{name}-off"] = model.net.head.feature_extractor(
+                model.net.extract_backbone_features(images)["layer3"]
+            )
+    assert torch.equal(features["trained"], features["reloaded"])
+    assert torch.equal(features["trained-off"], features["reloaded-off"])
+    assert not torch.equal(features["trained"], features["trained-off"])
+    frame = (torch.rand(96, 128, 3) * 255).to(torch.uint8).numpy()
+    boxes = []
+    for model in (trained, reloaded):
+        online = model.online_tracker()
+        online.initialize(frame, (40, 30, 24, 20))
+        boxes.append([online.track(frame)[0] for _ in range(3)])
+    assert boxes[0] == boxes[1]
 
 
 def test_cli_trains_a_recipe_and_reports_bad_input(root, tmp_path, capsys):

@@ -29,6 +29,11 @@ the tracker in its own dtype, and the frozen tracker itself stays as it is unles
 runs all of it (backbone and head too) under autocast. Cache entries carry the precision they were
 computed in, so entries of two precisions never mix.
 
+``modules_to_save`` (PEFT's name) are tracker modules trained end to end with the adapter: each gets a
+trainable copy whose parameters stand in for the originals' while fusion is enabled in the calling thread
+(whichever module of the copied subtree is called first puts them in place for that call), so the
+originals never change and ``disabled()`` and ``detach()`` still give the untouched tracker.
+
 Once a FusedModel is detached, calling it, reaching the network through it (``fused.head``) or
 building an online tracker on it raises instead of quietly running the plain network; the library's
 online trackers check :func:`check_attached` before every frame, so a tracker built on a fused model
@@ -38,13 +43,16 @@ never goes on unfused. The network ``detach()`` returns is the untouched module.
 from __future__ import annotations
 
 import contextlib
+import copy
 import hashlib
+import os
 import sys
 import threading
 import weakref
 from collections import OrderedDict
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import torch
@@ -525,6 +533,119 @@ def _count_tensors(value: Any) -> int:
     return sum(1 for _ in _iter_tensors(value))
 
 
+class _ModulesToSave:
+    """Trainable copies of tracker modules (``modules_to_save``), in place of the originals' parameters while
+    ``enabled()`` holds in the calling thread.
+
+    Every module of a copied subtree carries a pre-hook and an always-called hook: the first call into the
+    subtree on a thread puts the copy's parameters in place for the whole subtree (so direct calls to a
+    submodule and parameters read as attributes inside it both see them) and the end of that call puts the
+    originals back. A lock per subtree keeps other threads out while the copy's parameters are in place.
+    """
+
+    def __init__(self, net: nn.Module, paths: Sequence[str], enabled: Callable[[], bool]) -> None:
+        self.paths = tuple(paths)
+        self.enabled = enabled
+        self.copies = nn.ModuleDict()
+        self._local = threading.local()
+        self._swaps: dict[str, list[tuple[nn.Module, str, nn.Parameter]]] = {}
+        self._locks = {path: threading.RLock() for path in self.paths}
+        self.handles: list[torch.utils.hooks.RemovableHandle] = []
+        for path in self.paths:
+            original = resolve_submodule(net, path, "modules_to_save entry")
+            twin = _plain_copy(original).requires_grad_(True)
+            self.copies[_copy_key(path)] = twin
+            self._swaps[path] = [
+                (owner, name, twin_owner._parameters[name])
+                for (_, owner), (_, twin_owner) in zip(original.named_modules(), twin.named_modules())
+                for name, parameter in owner._parameters.items()
+                if parameter is not None
+            ]
+            for module in original.modules():
+                self.handles.append(module.register_forward_pre_hook(self._enter(path)))
+                self.handles.append(module.register_forward_hook(self._leave(path), always_call=True))
+
+    def named_parameters(self) -> dict[str, nn.Parameter]:
+        """The copies' parameters by their names in the network (``head.classifier.weight``), shared ones once."""
+        return {f"{path}.{name}": p for path in self.paths for name, p in self.copies[_copy_key(path)].named_parameters()}
+
+    def _enter(self, path: str) -> Callable[..., None]:
+        def hook(module: nn.Module, args: tuple) -> None:
+            stack = self._stack()
+            active = self.enabled()
+            if active and not any(entry[0] == path and entry[1] is not None for entry in stack):
+                self._locks[path].acquire()
+                saved = [(owner, name, owner._parameters[name]) for owner, name, _ in self._swaps[path]]
+                for owner, name, tuned in self._swaps[path]:
+                    owner._parameters[name] = tuned
+                stack.append((path, saved, module))
+            else:
+                stack.append((path, None, module))
+
+        return hook
+
+    def _leave(self, path: str) -> Callable[..., None]:
+        def hook(module: nn.Module, args: tuple, output: Any) -> None:
+            stack = self._stack()
+            if not stack or stack[-1][0] != path or stack[-1][2] is not module:
+                return
+            _, saved, _ = stack.pop()
+            if saved is not None:
+                for owner, name, previous in saved:
+                    owner._parameters[name] = previous
+                self._locks[path].release()
+
+        return hook
+
+    def _stack(self) -> list[tuple[str, list | None, nn.Module]]:
+        if not hasattr(self._local, "stack"):
+            self._local.stack = []
+        return self._local.stack
+
+    def remove(self) -> None:
+        for handle in self.handles:
+            handle.remove()
+        self.handles.clear()
+
+
+_CALL_HOOKS = ("_forward_hooks", "_forward_hooks_with_kwargs", "_forward_hooks_always_called", "_forward_pre_hooks",
+               "_forward_pre_hooks_with_kwargs", "_backward_hooks", "_backward_pre_hooks")  # fmt: skip
+
+
+def _plain_copy(module: nn.Module) -> nn.Module:
+    """A deep copy of ``module`` without the call hooks on it (which may hold a whole fused model)."""
+    memo: dict[int, Any] = {}
+    for sub in module.modules():
+        for name in _CALL_HOOKS:
+            hooks = sub.__dict__.get(name)
+            if isinstance(hooks, dict):
+                memo[id(hooks)] = type(hooks)()
+    return copy.deepcopy(module, memo)
+
+
+def _copy_key(path: str) -> str:
+    """A module path as an nn.ModuleDict key (which may not hold dots)."""
+    return path.replace(".", "__")
+
+
+def _check_modules_to_save(net: nn.Module, paths: Sequence[str]) -> tuple[str, ...]:
+    """The paths, each a submodule of ``net`` and none inside another."""
+    if isinstance(paths, str):
+        raise FusionAdapterError(f"modules_to_save is a list of module paths, got the string {paths!r}; wrap it: [{paths!r}]")
+    paths = tuple(paths)
+    for path in paths:
+        if not isinstance(path, str) or not path:
+            raise FusionAdapterError(f"modules_to_save entries are dotted module paths of the network, got {path!r}")
+        resolve_submodule(net, path, "modules_to_save entry")
+    for a in paths:
+        for b in paths:
+            if a != b and b.startswith(a + "."):
+                raise FusionAdapterError(f"modules_to_save lists {b!r} inside {a!r}; list only {a!r}")
+    if len(set(paths)) != len(paths):
+        raise FusionAdapterError(f"modules_to_save lists a module twice: {list(paths)}")
+    return paths
+
+
 class FusedModel(nn.Module):
     """A frozen tracker network with a fusion adapter in it; behaves like the network it wraps.
 
@@ -535,6 +656,8 @@ class FusedModel(nn.Module):
     attribute access that falls through to the network and ``online_tracker()`` raise :class:`StateError`.
     ``precision`` (settable) is what the adapter and side branches compute in; with ``autocast_tracker``
     calling ``fused`` and its online trackers run the whole network under autocast in that precision.
+    ``modules_to_save`` are the tracker modules that train with the adapter, as trainable copies (see the
+    module docstring); :meth:`save` writes everything :func:`fa.load_fused <fusion_adapter.load_fused>` reads.
     """
 
     def __init__(
@@ -549,6 +672,7 @@ class FusedModel(nn.Module):
         check_finite: bool,
         precision: Precision = precisions.FP32,
         autocast_tracker: bool = False,
+        modules_to_save: Sequence[str] = (),
     ) -> None:
         super().__init__()
         self.net = net
@@ -565,9 +689,12 @@ class FusedModel(nn.Module):
             module.requires_grad_(False)
             module.eval()
         adapter.requires_grad_(True)
+        self._saved = _ModulesToSave(net, modules_to_save, lambda: self.hooks.enabled)
+        self.saved_modules = self._saved.copies
         self._hooks: _FusionHooks | None = _FusionHooks(
             net, adapter, side, spec, cache_size, check_finite, precision
         )
+        self._hooks._watched.extend(self._saved.named_parameters().values())
         self.autocast_tracker = autocast_tracker
         self.train(adapter.training)
 
@@ -639,6 +766,16 @@ class FusedModel(nn.Module):
         """What results made with this model computed in, for their records (see ``fa.eval.run_tracker``)."""
         return precisions.record(self.precision, self.autocast_tracker)
 
+    def provenance(self) -> dict[str, Any]:
+        """What identifies results made with this model (``fa.eval.run_tracker`` records it): the tracker, the
+        adapter's folder (None when it was not loaded from one) and identity, and the precision."""
+        from .checkpoint import fused_identity
+
+        info = getattr(self.adapter, "checkpoint_info", None)
+        name = self.tracker_name or type(self.net).__name__
+        folder = None if info is None or info.path is None else str(info.path.resolve())
+        return {"tracker": name, "adapter": folder, "adapter_sha256": fused_identity(self), **self.precision_record()}
+
     def forward(self, *args: Any, **kwargs: Any) -> Any:
         """Call the network; raises if its image module ran but its feature module did not."""
         hooks = self.hooks
@@ -674,6 +811,7 @@ class FusedModel(nn.Module):
             return net
         self._hooks.remove()
         self._hooks = None
+        self._saved.remove()
         for root in (net, *self.side):
             for p in root.parameters():
                 p.requires_grad_(self._saved_flags["requires_grad"].get(id(p), p.requires_grad))
@@ -693,7 +831,7 @@ class FusedModel(nn.Module):
         tracker = self.binding.tracker_factory(self.eval(), **params)
         if self.autocast_tracker and self.precision.reduced:
             tracker = precisions.AutocastTracker(tracker, self.precision, context=self.autocast)
-        tracker.precision_record = self.precision_record()
+        tracker.provenance = self.provenance()
         return tracker
 
     def trainable_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
@@ -710,6 +848,41 @@ class FusedModel(nn.Module):
     def print_trainable_parameters(self) -> None:
         print(self.trainable_parameters_report())
 
+    @property
+    def modules_to_save(self) -> tuple[str, ...]:
+        """The tracker modules (dotted paths) that train end to end with the adapter, as trainable copies."""
+        return self._saved.paths
+
+    def tuned_parameters(self) -> dict[str, nn.Parameter]:
+        """The trainable copies' parameters, named as in the network (``head.classifier.weight``)."""
+        return self._saved.named_parameters()
+
+    def load_tuned_parameters(self, state: Mapping[str, torch.Tensor], source: str = "fine-tuned weights") -> None:
+        """Copy the weights of ``modules_to_save`` (named as in the network) into their trainable copies."""
+        from .state_dict import CheckpointError
+
+        own = self.tuned_parameters()
+        unknown = sorted(set(state) - set(own))
+        if unknown:
+            raise CheckpointError(
+                f"{source} holds weights of {unknown[:5]}, which are not in this model's modules_to_save "
+                f"{list(self.modules_to_save)}; attach with the modules the run trained"
+            )
+        mismatched = [f"{n}: {tuple(v.shape)} vs {tuple(own[n].shape)}" for n, v in state.items() if v.shape != own[n].shape]
+        if mismatched:
+            raise CheckpointError(f"{source} does not fit this network: {mismatched[:5]}")
+        with torch.no_grad():
+            for name, value in state.items():
+                own[name].copy_(value)
+
+    def save(self, directory: str | os.PathLike, **training: Any) -> Path:
+        """Write what :func:`fa.load_fused <fusion_adapter.load_fused>` reads to ``directory``: the adapter, the side
+        branches' specs, the binding (or hook spec), the precision, the digest of the frozen parts and the weights
+        of ``modules_to_save``; ``training`` is free-form JSON-ready information about the run. Returns the folder."""
+        from .checkpoint import save_fused
+
+        return save_fused(self, directory, **training)
+
 
 def attach(
     net: nn.Module,
@@ -722,6 +895,7 @@ def attach(
     check_finite: bool = True,
     precision: str = "fp32",
     autocast_tracker: bool = False,
+    modules_to_save: Sequence[str] = (),
 ) -> FusedModel:
     """Fuse ``side``'s features into ``net`` with ``adapter``; the hook points come from ``tracker`` or ``spec``.
 
@@ -730,6 +904,8 @@ def attach(
     ``precision`` (``"fp32"``, ``"bf16"``, ``"fp16"`` or ``"auto"``: bf16 where the device runs it fast) is
     what the adapter and side branches compute in; the tracker gets the fused features in its own dtype
     and is otherwise untouched, unless ``autocast_tracker=True`` runs all of it under autocast too.
+    ``modules_to_save`` names tracker modules (dotted paths, e.g. ``["head"]``) that train end to end with the
+    adapter: they get trainable copies, used while fusion is enabled (the module docstring says how).
     """
     if not isinstance(autocast_tracker, bool):
         raise FusionAdapterError(f"autocast_tracker must be True or False, got {autocast_tracker!r}")
@@ -783,6 +959,7 @@ def attach(
         )
     if cache_size < 1:
         raise FusionAdapterError("cache_size must be at least 1")
+    modules_to_save = _check_modules_to_save(net, modules_to_save)
     with _ATTACH_LOCK:
         if net in _ATTACHED:
             raise StateError(
@@ -794,8 +971,9 @@ def attach(
             adapter.to(device=reference.device)
         resolved = precisions.resolve(precision, _device_of(net, adapter))
         fused = FusedModel(
-            net, adapter, branches, spec, binding, tracker_name, cache_size, check_finite, resolved, autocast_tracker
-        )
+            net, adapter, branches, spec, binding, tracker_name, cache_size, check_finite, resolved, autocast_tracker,
+            modules_to_save,
+        )  # fmt: skip
         _ATTACHED[net] = fused
     return fused
 

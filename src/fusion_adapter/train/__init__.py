@@ -19,17 +19,14 @@ from .recipe import (
     recipe_from_dict,
 )
 from .trainer import (
-    FINETUNED_FILE,
     NonFiniteLossError,
     TrainResult,
     TwoStepTrainer,
     build_datasets,
     build_fused,
-    load_finetuned,
 )
 
 __all__ = [
-    "FINETUNED_FILE",
     "DataSpec",
     "DatasetSpec",
     "ModelSpec",
@@ -43,7 +40,6 @@ __all__ = [
     "build_fused",
     "bundled_recipes",
     "check_data_roots",
-    "load_finetuned",
     "load_recipe",
     "paper_steps",
     "recipe_from_dict",

@@ -1,16 +1,16 @@
 """The two-step trainer: step 1 side features alone, step 2 both streams, optional end-to-end step.
 
 ``TwoStepTrainer(fused, recipe, out_dir=...).fit()`` trains the parameters the recipe names (the
-adapter, plus the tracker modules a step lists under ``finetune``) with the tracker binding's training
-objective on crops its binding describes; everything else stays frozen, in eval mode, and is verified
-unchanged at the end by a checksum of every frozen tensor. It is a :class:`~.loop.Job` of the shared
-training loop, so the output directory holds::
+adapter, plus the tracker modules a step lists under ``finetune``, which train as the fused model's
+``modules_to_save`` copies) with the tracker binding's training objective on crops its binding describes;
+everything else stays frozen, in eval mode, and is verified unchanged at the end by a checksum of every
+frozen tensor. It is a :class:`~.loop.Job` of the shared training loop, so the output directory holds::
 
     checkpoints/epoch-NNNN.safetensors   after every epoch (atomic; --resume continues from the newest)
     checkpoints/interrupted.safetensors  after Ctrl-C, the position inside the epoch included
     metrics.jsonl                        one JSON line per step (and one per epoch with the epoch means)
     train.log                            the run's log, frozen-tensor checksums before and after included
-    adapter/                             the final adapter (fa.save_adapter), adapter.json carrying recipe and losses
+    adapter/                             the final fused model's save (FusedModel.save): what fa.load_fused reads
     tensorboard/                         scalars, when the recipe asks for them and tensorboard is installed
 
 Under torchrun every rank trains on its share of each batch, gradients are averaged, and only
@@ -30,26 +30,22 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-from safetensors.torch import save as save_safetensors_bytes
 from torch import nn
 
 from .. import precision as precisions
 from ..attach import FusedModel
-from ..checkpoint import save_adapter
 from ..data.dataset import Dataset
 from ..data.processing import TripletDataset, make_loader
 from ..data.sampling import TripletSampler
 from ..errors import ExistingRunError, StateError, UnknownNameError
-from ..fileio import atomic_write_bytes
 from ..spec import resolve_submodule
-from ..state_dict import combined_digest, frozen_part_checksums, load_parameters, read_safetensors
+from ..state_dict import combined_digest, frozen_part_checksums
 from . import distributed as ddp
 from .loop import Job, NonFiniteLossError, Optimization, Progress, TrainingLoop, format_losses
 from .recipe import Recipe, RecipeError, check_data_roots
 
 logger = logging.getLogger("fusion_adapter.train")
 
-FINETUNED_FILE = "finetuned.safetensors"
 #: Recipe keys a checkpoint of an older release may lack, and the value that means.
 _RESUME_DEFAULTS = {"autocast_tracker": False}
 _RESUME_IGNORED = (
@@ -64,7 +60,7 @@ _RESUME_IGNORED = (
     "side.options.pretrained",
 )
 
-__all__ = ["FINETUNED_FILE", "NonFiniteLossError", "TrainResult", "TwoStepTrainer", "build_datasets", "build_fused"]
+__all__ = ["NonFiniteLossError", "TrainResult", "TwoStepTrainer", "build_datasets", "build_fused"]
 
 
 @dataclass
@@ -108,7 +104,8 @@ def build_datasets(recipe: Recipe) -> dict[str, Dataset]:
 
 
 def build_fused(recipe: Recipe, device: torch.device | str = "cpu") -> FusedModel:
-    """Tracker network, side branch and a freshly initialised adapter, attached, on ``device``.
+    """Tracker network, side branch and a freshly initialised adapter, attached, on ``device``; the modules the
+    recipe's steps fine-tune are the fused model's ``modules_to_save``.
 
     Everything is built under the recipe's seed, so parts without a checkpoint (tests, demos) come
     out the same in every process and on every resume.
@@ -127,13 +124,11 @@ def build_fused(recipe: Recipe, device: torch.device | str = "cpu") -> FusedMode
     side = fa.side_branches.create(recipe.side.name, **side_kwargs).to(device)
     config = recipe.adapter_config(binding, side_dims(side))
     adapter = FeatureFusionAdapter.from_config(config)
-    return fa.attach(net, adapter, side, tracker=recipe.tracker.name)
-
-
-def load_finetuned(net: nn.Module, directory: str | os.PathLike) -> list[str]:
-    """Load the tracker weights an end-to-end step trained (``finetuned.safetensors`` beside the adapter)."""
-    path = Path(directory) / FINETUNED_FILE
-    return load_parameters(net, read_safetensors(path), str(path))
+    finetuned = sorted({path for step in recipe.steps for path in step.finetune})
+    try:
+        return fa.attach(net, adapter, side, tracker=recipe.tracker.name, modules_to_save=finetuned)
+    except UnknownNameError as exc:
+        raise RecipeError(str(exc)) from None
 
 
 class TwoStepTrainer(Job):
@@ -179,7 +174,12 @@ class TwoStepTrainer(Job):
         finetuned = sorted({path for step in recipe.steps for path in step.finetune})
         for path in finetuned:
             self._module(path)
-        self.finetuned = finetuned
+        missing = sorted(set(finetuned) - set(fused.modules_to_save))
+        if missing:
+            raise RecipeError(
+                f"the recipe fine-tunes {missing}, which the fused model does not hold as modules_to_save; build it "
+                f"with fa.train.build_fused(recipe), or attach with modules_to_save={finetuned}"
+            )
         self._samplers: dict[int, TripletSampler] = {}
         self._frozen_before: dict[str, str] = {}
         # The adapter (and side branch) train in the recipe's precision: autocast over float32 master weights
@@ -238,12 +238,12 @@ class TwoStepTrainer(Job):
 
     def state_tensors(self) -> dict[str, torch.Tensor]:
         state = {f"adapter.{k}": v for k, v in self.fused.adapter.state_dict().items()}
-        state.update({f"finetuned.{k}": v for k, v in self._finetuned_state().items()})
+        state.update({f"finetuned.{k}": p.detach().cpu().clone() for k, p in self.fused.tuned_parameters().items()})
         return state
 
     def load_state_tensors(self, tensors: Mapping[str, torch.Tensor]) -> None:
         self.fused.adapter.load_state_dict(_prefixed(tensors, "adapter."))
-        load_parameters(self.fused.net, _prefixed(tensors, "finetuned."), "the checkpoint's fine-tuned weights")
+        self.fused.load_tuned_parameters(_prefixed(tensors, "finetuned."), "the checkpoint's fine-tuned weights")
 
     def epoch_label(self, epoch: int) -> str:
         return self.recipe.steps[self.plan[epoch][0]].name
@@ -263,11 +263,10 @@ class TwoStepTrainer(Job):
         for root in (self.fused.net, self.fused.side):
             root.requires_grad_(False)
         tuned: list[nn.Parameter] = []
-        for path in step.finetune:
-            for p in self._module(path).parameters():
-                if not p.requires_grad:
-                    p.requires_grad_(True)
-                    tuned.append(p)
+        for name, p in self.fused.tuned_parameters().items():
+            p.requires_grad_(any(name.startswith(path + ".") for path in step.finetune))
+            if p.requires_grad:
+                tuned.append(p)
         groups = [{"params": list(adapter.parameters()), "lr": step.lr, "weight_decay": step.weight_decay}]
         if tuned:
             groups.append({"params": tuned, "lr": step.finetune_lr, "weight_decay": step.weight_decay})
@@ -367,7 +366,7 @@ class TwoStepTrainer(Job):
                 "something outside the optimizer updates them (BatchNorm in train mode, in-place ops in a hook)"
             )
         final = progress.history[-1]["losses"] if progress.history else {}
-        self._save_final(final, progress.step, progress.history, combined_digest(after))
+        self._save_final(final, progress.step, progress.history)
         ddp.barrier()
 
     # -------------------------------------------------------------------------------- helpers
@@ -386,7 +385,7 @@ class TwoStepTrainer(Job):
         )
 
     def _frozen_checksums(self) -> dict[str, str]:
-        return frozen_part_checksums(self.fused.net, self.fused.side, self.finetuned)
+        return frozen_part_checksums(self.fused.net, self.fused.side)
 
     def _frozen_digest(self) -> str:
         if not self._frozen_before:
@@ -413,35 +412,13 @@ class TwoStepTrainer(Job):
             )
         return self._samplers[stage_index]
 
-    def _finetuned_state(self) -> dict[str, torch.Tensor]:
-        paths = sorted({p for step in self.recipe.steps for p in step.finetune})
-        return {
-            n: p.detach().cpu().clone()
-            for n, p in self.fused.net.named_parameters()
-            if any(n == path or n.startswith(path + ".") for path in paths)
-        }
-
-    def _save_final(
-        self, losses: dict[str, float], steps: int, history: list[dict[str, Any]], frozen_sha: str
-    ) -> Path | None:
+    def _save_final(self, losses: dict[str, float], steps: int, history: list[dict[str, Any]]) -> Path | None:
         if ddp.rank() != 0:
             return None
         directory = self.out_dir / "adapter"
-        save_adapter(
-            directory,
-            self.fused.adapter,
-            tracker=self.recipe.tracker.name,
-            side=self.fused.side[0] if len(self.fused.side) == 1 else list(self.fused.side),
-            recipe=self.recipe.to_dict(),
-            final_losses=losses,
-            steps=steps,
-            epochs=len(history),
-            history=history,
-            frozen_sha256=frozen_sha,
+        self.fused.save(
+            directory, recipe=self.recipe.to_dict(), final_losses=losses, steps=steps, epochs=len(history), history=history
         )
-        tuned = self._finetuned_state()
-        if tuned:
-            atomic_write_bytes(directory / FINETUNED_FILE, save_safetensors_bytes(tuned))
         logger.info("saved the adapter to %s (%s)", directory, format_losses(losses))
         return directory
 
