@@ -57,10 +57,11 @@ def _dtb70(got10k_val: Path, root: Path, names: list[str]) -> None:
 
 def test_got10k_experiment_runs_the_fused_tracker_and_its_reports_match_fa_eval(synthetic_tiny, tmp_path, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "Agg")
-    adapter_dir = save_tiny_fused_adapter(tmp_path / "adapter")
+    adapter_dir = save_tiny_fused_adapter(tmp_path / "seed1" / "adapter")
     tracker = fa_got10k.tracker(adapter_dir, pretrained=True)
     assert isinstance(tracker, Got10kTracker) and tracker.is_deterministic
-    assert tracker.name == "tomp_tiny-adapter"
+    identity = fa.load_adapter(adapter_dir)[1].adapter_sha256
+    assert tracker.name == f"tomp_tiny-seed1-{identity[:8]}"  # the run folder and the adapter's identity
     assert tracker.online.net.adapter.training is False  # loaded for tracking: eval mode
 
     names = _got10k_val(synthetic_tiny, tmp_path / "GOT-10k")
@@ -147,3 +148,13 @@ def test_wrapper_takes_pil_images_and_plain_trackers_and_refuses_what_it_cannot_
             fa_got10k.tracker(_Still())
     finally:
         fa_got10k.tracker_class.cache_clear()
+
+
+def test_two_runs_never_share_a_result_folder(tmp_path):
+    """Regression: every run writes <run>/adapter and the default name was tracker + 'adapter', so scoring
+    runs/seed2/adapter after runs/seed1/adapter reported seed 1's results ("Found results, skipping")."""
+    names = {fa_got10k.tracker(save_tiny_fused_adapter(tmp_path / run / "adapter", seed=seed), pretrained=True).name
+             for run, seed in (("seed1", 1), ("seed2", 2))}  # fmt: skip
+    assert len(names) == 2
+    again = save_tiny_fused_adapter(tmp_path / "copy" / "adapter", seed=1)  # the same run under another folder
+    assert fa_got10k.tracker(again, pretrained=True).name.split("-")[-1] == sorted(names)[0].split("-")[-1]

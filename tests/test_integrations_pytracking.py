@@ -13,6 +13,7 @@ and the analysis' reader (tab or comma separated floats) and LaSOT-style rules.
 
 from __future__ import annotations
 
+import pickle
 import sys
 import types
 import warnings
@@ -28,7 +29,7 @@ import fusion_adapter as fa
 from fusion_adapter.integrations import TrainingModeWarning, fused_for_tracking
 from fusion_adapter.integrations import pytracking as fa_pytracking
 from fusion_adapter.trackers.tomp.training import gaussian_labels, ltrb_targets
-from tests.helpers import TINY_ADAPTER_OPTIONS, save_tiny_fused_adapter
+from tests.helpers import TINY_ADAPTER_OPTIONS, save_pytracking_checkpoint, save_tiny_fused_adapter
 
 MEAN, STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 CROP = 160  # tomp_tiny's crop size
@@ -55,12 +56,28 @@ class ToMPnet(nn.Module):
 LOADS: list[ToMPnet] = []
 
 
-def load_network(net_path: str, **kwargs) -> ToMPnet:
-    """pytracking.utils.loading.load_network: a new network object each call (here from tomp_tiny's weights)."""
-    bundled = fa.trackers.create("tomp_tiny", pretrained=True)
-    net = ToMPnet(bundled.feature_extractor, bundled.head)
+def tompnet_tiny() -> ToMPnet:
+    """The builder a checkpoint's NetConstructor names (pytracking's ``ltr.models.tracking.tompnet.tompnet50``):
+    a new network with random weights each call, which the checkpoint's weights then replace."""
+    random = fa.trackers.create("tomp_tiny")
+    net = ToMPnet(random.feature_extractor, random.head)
     LOADS.append(net)
     return net
+
+
+def load_network(net_path: str, **kwargs) -> ToMPnet:
+    """pytracking.utils.loading.load_network before torch 2.6 (a stand-in: the bundled tomp_tiny weights)."""
+    net = tompnet_tiny()
+    net.load_state_dict(fa.trackers.create("tomp_tiny", pretrained=True).state_dict())
+    return net
+
+
+def pytracking_checkpoint(path: Path, pretrained: bool = True) -> Path:
+    """A tomp_tiny checkpoint shaped like pytracking's: weights under 'net' and a pickled NetConstructor naming
+    :func:`tompnet_tiny` (pytracking's own torch.load refuses it on torch >= 2.6)."""
+    state = fa.trackers.create("tomp_tiny", pretrained=pretrained).state_dict()
+    save_pytracking_checkpoint(path, state, "ToMPnet", ("tompnet_tiny", __name__, {}))
+    return path
 
 
 class NetWrapper:
@@ -189,7 +206,12 @@ def adapter_dir(tmp_path_factory) -> Path:
     return save_tiny_fused_adapter(tmp_path_factory.mktemp("pytracking") / "adapter")
 
 
-def _parameter_file(adapter_dir: Path):
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    return pytracking_checkpoint(tmp_path_factory.mktemp("pytracking-net") / "tomp_tiny.pth.tar")
+
+
+def _parameter_file(adapter_dir: Path, checkpoint: Path, **options):
     """What a user writes in pytracking/parameter/tomp/tomp_fused.py (the runner calls it once per sequence)."""
 
     def parameters() -> TrackerParams:
@@ -199,8 +221,8 @@ def _parameter_file(adapter_dir: Path):
         from fusion_adapter.integrations import pytracking as fa_pytracking
 
         params = TrackerParams()
-        params.net = NetWithBackbone(net_path="tomp_tiny.pth.tar", use_gpu=False)
-        params.net = fa_pytracking.fused(params.net, adapter_dir, tracker="tomp_tiny")
+        params.net = NetWithBackbone(net_path=str(checkpoint), use_gpu=False)
+        params.net = fa_pytracking.fused(params.net, adapter_dir, **options)
         return params
 
     return parameters
@@ -220,11 +242,11 @@ def _reference_head_features(adapter_dir: Path, image: np.ndarray) -> tuple[torc
 
 
 def test_parameter_file_fuses_every_network_pytracking_loads_with_one_adapter_pass_per_new_frame(
-    standin_pytracking, adapter_dir, synthetic_tiny
+    standin_pytracking, adapter_dir, checkpoint, synthetic_tiny
 ):
     sequence = fa.data.load_totb(synthetic_tiny)["Beaker_1"]
     frames = [sequence.frame(i) for i in range(len(sequence))]
-    params = _parameter_file(adapter_dir)()
+    params = _parameter_file(adapter_dir, checkpoint)()
     wrapper = params.net
     assert isinstance(wrapper, NetWithBackbone) and type(wrapper).__name__ == "FusedNetWithBackbone"
     assert wrapper.net is None and wrapper.fused_model is None and not LOADS  # lazy until the tracker initialises
@@ -252,14 +274,16 @@ def test_parameter_file_fuses_every_network_pytracking_loads_with_one_adapter_pa
     again.track(frames[1])
     assert wrapper.fused_model.hooks.fused_computed == 2  # ... and fusing the new one
 
-    fresh = _parameter_file(adapter_dir)()  # the runner builds params anew per sequence
+    fresh = _parameter_file(adapter_dir, checkpoint)()  # the runner builds params anew per sequence
     ToMP(fresh).initialize(frames[0], {"init_bbox": sequence.init_box})
     assert len(LOADS) == 3 and fresh.net.fused_model.net is LOADS[2]
 
 
-def test_tracking_with_the_adapter_in_training_mode_warns_once(standin_pytracking, adapter_dir, synthetic_tiny):
+def test_tracking_with_the_adapter_in_training_mode_warns_once(
+    standin_pytracking, adapter_dir, checkpoint, synthetic_tiny
+):
     sequence = fa.data.load_totb(synthetic_tiny)["Beaker_1"]
-    params = _parameter_file(adapter_dir)()
+    params = _parameter_file(adapter_dir, checkpoint)()
     tracker = ToMP(params)
     tracker.initialize(sequence.frame(0), {"init_bbox": sequence.init_box})
     with warnings.catch_warnings():
@@ -278,7 +302,7 @@ def test_fused_refuses_what_is_not_a_network_wrapper_and_adapters_without_hook_p
     adapter = fa.FeatureFusionAdapter.for_tracker("tomp_tiny", side, **TINY_ADAPTER_OPTIONS)
     with pytest.raises(fa.FusionAdapterError, match="not the network"):
         fa_pytracking.fused(fa.trackers.create("tomp_tiny"), adapter, tracker="tomp_tiny", side=side)
-    with pytest.raises(fa.FusionAdapterError, match="no load_network"):
+    with pytest.raises(fa.FusionAdapterError, match=r"no load_network\(\)/net_path"):
         fa_pytracking.fused(object(), adapter, tracker="tomp_tiny", side=side)
     wrapper = NetWithBackbone(net_path="x", use_gpu=False)
     with pytest.raises(fa.FusionAdapterError, match="needs the hook points"):
@@ -290,6 +314,49 @@ def test_fused_refuses_what_is_not_a_network_wrapper_and_adapters_without_hook_p
     wrapper.initialize()  # a wrapper already holding its network is fused right away
     fa_pytracking.fused(wrapper, adapter, tracker="tomp_tiny", side=side)
     assert wrapper.net is wrapper.fused_model and wrapper.fused_model.net is LOADS[-1]
+
+
+def test_checkpoints_that_pytrackings_own_loading_refuses_load_weights_only(standin_pytracking, checkpoint):
+    """With torch >= 2.6 pytracking's load_network fails on every real checkpoint (it pickles a NetConstructor);
+    the wrapper reads it weights-only and builds the network with the constructor's builder."""
+    with pytest.raises(pickle.UnpicklingError, match="Weights only load failed"):
+        torch.load(checkpoint)  # what pytracking's loader does
+    net = fa_pytracking.load_network(checkpoint)
+    assert isinstance(net, ToMPnet) and net is LOADS[-1]
+    bundled = fa.trackers.create("tomp_tiny", pretrained=True).state_dict()
+    assert all(torch.equal(v, bundled[k]) for k, v in net.state_dict().items())
+    with pytest.raises(FileNotFoundError, match="give net_path as an absolute path"):
+        fa_pytracking.load_network("nowhere/tomp_tiny.pth.tar")
+
+
+def test_the_wrapper_refuses_a_network_other_than_the_trained_ones_and_runs_the_same_one_disabled(
+    standin_pytracking, checkpoint, tmp_path
+):
+    torch.manual_seed(0)
+    net = fa.trackers.create("tomp_tiny", pretrained=True)
+    side = fa.side_branches.create("trans2seg_tiny", pretrained=True)
+    adapter = fa.FeatureFusionAdapter.for_tracker("tomp_tiny", side, **TINY_ADAPTER_OPTIONS)
+    fa.attach(net, adapter, side, tracker="tomp_tiny", modules_to_save=["head.classifier"]).save(tmp_path / "run")
+    other = _parameter_file(tmp_path / "run", pytracking_checkpoint(tmp_path / "random.pth.tar", pretrained=False))()
+    with pytest.raises(fa.FusionAdapterError, match="not the ones this adapter was trained with.*verify=False"):
+        other.net.initialize()
+    fused_params = _parameter_file(tmp_path / "run", checkpoint)()
+    plain_params = _parameter_file(tmp_path / "run", checkpoint, enabled=False)()
+    fused_params.net.initialize()
+    plain_params.net.initialize()
+    assert plain_params.net.fused_model is None and not plain_params.net.net.head.feature_extractor._forward_hooks
+    assert fused_params.net.fused_model.modules_to_save == ("head.classifier",)  # an e2e run's modules come along
+    images = torch.rand(1, 3, CROP, CROP, generator=torch.Generator().manual_seed(0)) * 255
+    reference = fa.load_fused(tmp_path / "run", pretrained=True).eval()
+    with torch.no_grad():
+        fused, plain = (p.net.head.extract_head_feat(p.net.get_backbone_head_feat(p.net.extract_backbone(images)))
+                        for p in (fused_params, plain_params))  # fmt: skip
+        normalised = (images / 255 - torch.tensor(MEAN).view(1, -1, 1, 1)) / torch.tensor(STD).view(1, -1, 1, 1)
+        backbone = reference.get_backbone_head_feat(reference.extract_backbone_features(normalised))
+        expected = reference.head.extract_head_feat(backbone)
+        with reference.disabled():
+            expected_plain = reference.head.extract_head_feat(backbone)
+    assert torch.equal(fused, expected) and torch.equal(plain, expected_plain)
 
 
 def test_attach_takes_pytrackings_own_tompnet_class_with_the_tomp50_binding():
@@ -357,11 +424,11 @@ def _score_like_pytracking(pred: np.ndarray, gt: np.ndarray, visible: np.ndarray
     return 100 * success.mean(), 100 * precision[20], 100 * normalised[20]
 
 
-def test_result_files_load_both_ways(standin_pytracking, adapter_dir, synthetic_tiny, tmp_path):
+def test_result_files_load_both_ways(standin_pytracking, adapter_dir, checkpoint, synthetic_tiny, tmp_path):
     dataset = fa.data.load_totb(synthetic_tiny, split="classes:Opaque*")
 
     # pytracking's tracker and runner wrote these: fa.eval scores them as they are
-    params = _parameter_file(adapter_dir)()
+    params = _parameter_file(adapter_dir, checkpoint)()
     theirs = tmp_path / "pytracking" / "tomp" / "tomp_fused"
     for sequence in dataset:
         tracker = ToMP(params)

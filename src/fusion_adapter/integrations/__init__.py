@@ -31,6 +31,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ToolkitMissingError",
+    "adapter_result_name",
     "TrainingModeWarning",
     "fused_for_tracking",
     "online_tracker",
@@ -104,8 +105,7 @@ def online_tracker(
     if isinstance(source, (str, os.PathLike)):
         directory = Path(source)
         fused = fused_for_tracking(directory, device=device, **network_kwargs)
-        name = f"{fused.tracker_name or 'fused'}-{directory.resolve().name}"
-        return fused.online_tracker(**params), safe_name(name)
+        return fused.online_tracker(**params), adapter_result_name(fused.tracker_name, directory)
     if network_kwargs:
         raise FusionAdapterError(
             f"{', '.join(sorted(network_kwargs))} build a network from an adapter directory; this source is "
@@ -128,6 +128,20 @@ def online_tracker(
         "fusion-adapter train), a FusedModel (fa.attach / fa.load_fused), or a tracker with initialize(image, box) "
         "and track(image)"
     )
+
+
+def adapter_result_name(tracker: str | None, directory: str | os.PathLike) -> str:
+    """The default name of a saved adapter's results: tracker, run folder and a prefix of the adapter's identity.
+
+    Every trained run writes ``<run>/adapter``, so the folder name alone would give every run the same name, and
+    a toolkit that skips sequences whose results exist would report another run's numbers as this one's.
+    """
+    from ..checkpoint import read_adapter_info
+
+    directory = Path(directory).resolve()
+    run = directory.parent.name if directory.name == "adapter" else directory.name
+    identity = read_adapter_info(directory).adapter_sha256 or ""
+    return safe_name(f"{tracker or 'fused'}-{run}-{identity[:8]}")
 
 
 def safe_name(name: str) -> str:

@@ -37,14 +37,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--device", default=None, help="torch device for the fused network, e.g. cuda (default: cpu)")
     precisions.add_arguments(parser)
-    parser.add_argument("--name", default=None, help="tracker name announced to the client (default: from the adapter)")
+    parser.add_argument("--name", default=None, help="tracker name announced to the client (default: tracker, run folder, adapter identity prefix)")
 
 
 def run(args: argparse.Namespace) -> int:
     from ..cli import usage_error
     from ..data.multimodal import DepthPreprocessing
     from ..errors import FusionAdapterError
-    from . import fused_for_tracking
+    from . import adapter_result_name, fused_for_tracking
     from .vot import check_channels, check_tracker_channels, protect_protocol_stream, serve
 
     try:
@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         check_tracker_channels(tracker, channels, aux)
     except FusionAdapterError as exc:
         usage_error(str(exc))
-    name = args.name or f"{fused.tracker_name}+{args.adapter.resolve().name}"
+    name = args.name or adapter_result_name(fused.tracker_name, args.adapter)
 
     def log(message: str) -> None:
         print(f"fusion-adapter vot: {message}", file=sys.stderr, flush=True)
