@@ -109,3 +109,28 @@ def test_tracker_returning_garbage_is_a_clear_error(dataset, tmp_path):
     assert run_tracker(ArrayBox(), dataset, tmp_path / "a", progress=False).frames == 16
     with pytest.raises(TypeError, match="needs a tracker"):
         run_tracker(42, dataset, tmp_path / "b", progress=False)
+
+
+def test_results_written_from_python_name_what_made_them_and_never_mix(dataset, tmp_path):
+    """Regression: run_tracker(fused.online_tracker(), ...) recorded tracker 'ToMPTracker', adapter None for the
+    fused and the frozen tracker alike, and the fused tracker run into a folder of frozen results reported them
+    as already finished and tracked nothing."""
+    import json
+
+    import fusion_adapter as fa
+    from tests.helpers import save_tiny_fused_adapter
+
+    out = tmp_path / "results"
+    frozen = fa.trackers.create_tracker("tomp_tiny", pretrained=True)
+    run_tracker(frozen, dataset, out, progress=False)
+    record = json.loads((out / "Beaker_1_record.json").read_text())
+    assert (record["tracker"], record["adapter"], record["adapter_sha256"]) == ("tomp_tiny", None, None)
+    directory = save_tiny_fused_adapter(tmp_path / "run" / "adapter")
+    fused = fa.load_fused(directory, pretrained=True).online_tracker()
+    with pytest.raises(fa.FusionAdapterError, match="is already there but was made with adapter_sha256 None"):
+        run_tracker(fused, dataset, out, progress=False)
+    run_tracker(fused, dataset, tmp_path / "fused", progress=False)
+    record = json.loads((tmp_path / "fused" / "Beaker_1_record.json").read_text())
+    info = fa.load_adapter(directory)[1]
+    assert (record["tracker"], record["adapter"], record["adapter_sha256"]) == (
+        "tomp_tiny", str(directory.resolve()), info.adapter_sha256)  # fmt: skip

@@ -29,3 +29,16 @@ def test_export_cli_names_a_missing_directory(tmp_path, capsys) -> None:
     assert captured.err.startswith("error: ") and "adapter.json" in captured.err and "Traceback" not in captured.err
     with pytest.raises(FileNotFoundError, match="adapter.json"):
         main(["export", str(tmp_path / "nowhere"), "--out", str(tmp_path / "a.onnx"), "--debug"])
+
+
+@pytest.mark.parametrize("name", ["adapter.safetensors", "adapter.json", "adapter.txt"])
+def test_export_never_writes_over_the_adapter_it_exports(tmp_path, capsys, name) -> None:
+    """Regression: `export A --out A/adapter.safetensors` printed "wrote ..." and A no longer loaded."""
+    torch.manual_seed(2)
+    fa.save_adapter(tmp_path / "adapter", fa.FeatureFusionAdapter(16, (8,), d_model=32, num_layers=1, nhead=4))
+    before = {p.name: p.read_bytes() for p in (tmp_path / "adapter").iterdir()}
+    assert main(["export", str(tmp_path / "adapter"), "--out", str(tmp_path / "adapter" / name)]) == 1
+    err = capsys.readouterr().err
+    assert "would destroy the adapter" in err if name != "adapter.txt" else "must name an .onnx file" in err
+    assert {p.name: p.read_bytes() for p in (tmp_path / "adapter").iterdir()} == before
+    fa.load_adapter(tmp_path / "adapter")

@@ -339,7 +339,7 @@ def test_online_trackers_of_a_fused_model_carry_its_precision(tiny_parts):
             return torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.bfloat16), torch.tensor(0.5, dtype=torch.bfloat16)
 
     tracker = Tracker()
-    tracker.precision_record = precisions.record(precisions.resolve("bf16"), autocast_tracker=True)
+    tracker.provenance = precisions.record(precisions.resolve("bf16"), autocast_tracker=True)
     run = run_provenance(tracker)
     assert (run["precision"], run["tracker_precision"]) == ("bfloat16", "bfloat16")
     assert run_provenance(Tracker())["precision"] == "float32"

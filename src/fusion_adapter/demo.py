@@ -248,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
     except FusionAdapterError as exc:
         usage_error(str(exc))
     splits = demo_splits(benchmark, preset, args.render_seed, demo)
-    precision = precisions.resolve(args.precision)
+    precision = precisions.resolve(args.precision or load_recipe(args.recipe).precision)
     whole = args.autocast_tracker and precision.reduced
     suffix = "" if not precision.reduced else f"-{precision.name}" + ("-whole" if whole else "")
     baseline = "baseline" + (f"-{precision.name}-whole" if whole else "")

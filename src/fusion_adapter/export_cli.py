@@ -27,6 +27,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-check", action="store_true", help="skip the onnxruntime parity check")
 
 
+def check_output(out: Path, adapter_dir: Path) -> None:
+    """Refuse an output that is not an ``.onnx`` file or that would replace a file of the adapter folder itself."""
+    from .checkpoint import CONFIG_FILE, FINETUNED_FILE, WEIGHTS_FILE
+    from .errors import FusionAdapterError
+
+    inputs = {(Path(adapter_dir) / name).resolve() for name in (CONFIG_FILE, WEIGHTS_FILE, FINETUNED_FILE)}
+    if out.resolve() in inputs:
+        raise FusionAdapterError(
+            f"--out {out} is a file of the adapter being exported; writing it would destroy the adapter: give another "
+            "name, e.g. --out adapter.onnx"
+        )
+    if out.suffix != ".onnx":
+        raise FusionAdapterError(f"--out {out} must name an .onnx file (e.g. {out.with_suffix('.onnx').name})")
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the command; returns the exit status."""
     from .checkpoint import load_adapter
@@ -34,8 +49,12 @@ def run(args: argparse.Namespace) -> int:
 
     precision = export_precision(args.precision)  # a refusal comes before anything is loaded
     atol = PRECISION_ATOL[precision] if args.atol is None else args.atol
-    adapter, info = load_adapter(args.adapter_dir)
     out = args.out if args.out is not None else Path(args.adapter_dir) / "adapter.onnx"
+    check_output(out, args.adapter_dir)
+    adapter, info = load_adapter(args.adapter_dir)
+    if info.finetuned is not None:
+        print(f"note: the run also trained {', '.join(info.finetuned.modules)} of the tracker end to end; the ONNX "
+              "file holds the adapter alone (fa.export.FusedFeaturePath exports the whole fused feature path)")
     export_onnx(
         adapter,
         out,

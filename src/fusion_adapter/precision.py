@@ -346,8 +346,9 @@ def _to_float32(value: object) -> object:
 def add_arguments(parser: argparse.ArgumentParser, what: str = "the adapter and side branches") -> None:
     """``--precision`` and ``--autocast-tracker``: the options of every command that runs a fused tracker."""
     parser.add_argument(
-        "--precision", default="fp32", choices=PRECISIONS,
-        help=f"what {what} compute in (default fp32; auto: bf16 where this machine runs it fast, else fp32)",
+        "--precision", default=None, choices=PRECISIONS,
+        help=f"what {what} compute in (default: what the adapter was trained in, fp32 without one; auto: bf16 "
+        "where this machine runs it fast, else fp32)",
     )  # fmt: skip
     parser.add_argument(
         "--autocast-tracker", action="store_true",

@@ -255,11 +255,11 @@ def test_track_command_records_tracker_and_adapter_checksum(synthetic_tiny, tmp_
     )
     side = fa.side_branches.create("trans2seg_tiny", pretrained=True)
     fa.save_adapter(tmp_path / "adapter", adapter, tracker="tomp_tiny", side=side)
-    checksum = json.loads((tmp_path / "adapter" / "adapter.json").read_text())["weights_sha256"]
+    identity = json.loads((tmp_path / "adapter" / "adapter.json").read_text())["adapter_sha256"]
     common = ["--dataset-root", str(synthetic_tiny), "--split", "classes:Beaker&videos:1", "--pretrained"]
     assert main(["track", "--adapter", str(tmp_path / "adapter"), *common, "--out", str(tmp_path / "fused")]) == 0
     record = read_record(tmp_path / "fused", "Beaker_1")
-    assert record["tracker"] == "tomp_tiny" and record["adapter_sha256"] == checksum
+    assert record["tracker"] == "tomp_tiny" and record["adapter_sha256"] == identity  # weights and settings
     assert record["adapter"] == str((tmp_path / "adapter").resolve()) and record["pretrained"] is True
     assert record["split"] == "classes:Beaker&videos:1" and record["precision"] == "float32"
     assert main(["track", "--tracker", "tomp_tiny", *common, "--out", str(tmp_path / "fused")]) == 1  # would mix

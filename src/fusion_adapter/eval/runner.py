@@ -196,18 +196,18 @@ def _tracker_name(tracker: object) -> str:
 
 
 def run_provenance(tracker: object, provenance: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The run-wide part of a results record: tracker, adapter and its checksum, precision, caller's extras.
+    """The run-wide part of a results record: tracker, adapter and its identity, precision, caller's extras.
 
-    Defaults: the tracker's class name, no adapter, precision and tracker precision ``"float32"`` or, for a
-    tracker made by ``FusedModel.online_tracker()``, the precision its fused model computes in (its
-    ``precision_record``); ``provenance`` overrides them and may add JSON-serialisable keys of its own
-    (paths become strings).
+    Defaults: the tracker's class name, no adapter, precision and tracker precision ``"float32"``, or what the
+    tracker itself carries as ``provenance`` (``FusedModel.online_tracker()`` and ``fa.trackers.create_tracker``
+    give their trackers the binding's name, the adapter's folder and identity, and the precision);
+    ``provenance`` overrides them and may add JSON-serialisable keys of its own (paths become strings).
     """
     run: dict[str, Any] = {"tracker": _tracker_name(tracker), "adapter": None, "adapter_sha256": None}
     run.update(IDENTITY_DEFAULTS)
-    recorded = getattr(tracker, "precision_record", None)
-    if isinstance(recorded, Mapping):
-        run.update(recorded)
+    carried = getattr(tracker, "provenance", None)
+    if isinstance(carried, Mapping):
+        run.update(carried)
     given = {k: os.fspath(v) if isinstance(v, os.PathLike) else v for k, v in (provenance or {}).items()}
     clash = sorted(set(given) & SEQUENCE_KEYS)
     if clash:

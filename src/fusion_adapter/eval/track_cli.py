@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import json
+import shlex
 from pathlib import Path
 
 from .. import precision as precisions
@@ -23,14 +23,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     precisions.add_arguments(parser)
 
 
-def _adapter_sha256(directory: Path) -> str | None:
-    """The weights checksum adapter.json records (load_fused has checked the weights against it)."""
-    from ..checkpoint import CONFIG_FILE
-
-    try:
-        return json.loads((directory / CONFIG_FILE).read_text()).get("weights_sha256")
-    except (OSError, ValueError, AttributeError):
-        return None
+def eval_command(args: argparse.Namespace) -> str:
+    """The ``fusion-adapter eval`` command that scores what this ``track`` run wrote, on the same benchmark."""
+    parts = ["fusion-adapter", "eval", "--dataset-root", str(args.dataset_root)]
+    if args.dataset != "totb":
+        parts += ["--dataset", args.dataset]
+    for option in ("split", "subset", "depth_form", "infrared_form"):
+        value = getattr(args, option, None)
+        if value:
+            parts += [f"--{option.replace('_', '-')}", value]
+    return shlex.join([*parts, "--results", str(args.out)])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,20 +56,15 @@ def run(args: argparse.Namespace) -> int:
         fused = fa.load_fused(
             args.adapter, precision=args.precision, autocast_tracker=args.autocast_tracker, **network_kwargs
         )
-        tracker = fused.online_tracker()
+        tracker = fused.online_tracker()  # it carries its provenance: tracker, adapter identity, precision
         name = f"{fused.tracker_name} + {args.adapter}"
-        provenance["tracker"] = fused.tracker_name
-        provenance["adapter"] = str(args.adapter.resolve())
-        provenance["adapter_sha256"] = _adapter_sha256(args.adapter)
         precision = fused.precision
         whole = fused.autocast_tracker and precision.reduced
         scope = "the whole fused tracker" if whole else "the adapter and side branch"
-        provenance.update(fused.precision_record())
     else:
         tracker = fa.trackers.create_tracker(args.tracker, **network_kwargs)
         name = args.tracker
-        provenance["tracker"] = args.tracker
-        precision, scope = precisions.resolve(args.precision, _device(tracker)), "the tracker"
+        precision, scope = precisions.resolve(args.precision or "fp32", _device(tracker)), "the tracker"
         if args.autocast_tracker and precision.reduced:
             tracker = precisions.AutocastTracker(tracker, precision)
         elif precision.reduced:  # no adapter or side branch to put in low precision
@@ -80,8 +77,7 @@ def run(args: argparse.Namespace) -> int:
         tracker, dataset, args.out, workers=args.workers, on_error=args.on_error, provenance=provenance
     )
     print(f"{name}: {summary}")
-    print(f"results in {args.out}; score them with: fusion-adapter eval --dataset-root {args.dataset_root} "
-          f"--results {args.out}")
+    print(f"results in {args.out}; score them with: {eval_command(args)}")
     return 0
 
 

@@ -31,11 +31,19 @@ def create(name: str, **kwargs: Any) -> nn.Module:
 
 
 def create_tracker(name: str, **network_kwargs: Any) -> Any:
-    """The online tracker (``initialize`` / ``track``) of binding ``name``, its network built with network_kwargs."""
+    """The online tracker (``initialize`` / ``track``) of binding ``name``, its network built with network_kwargs.
+
+    It carries ``provenance`` (the binding's name, no adapter, float32), which results records keep, so that
+    results of a plain tracker and of a fused one never mix in a folder.
+    """
+    from .. import precision as precisions
+
     binding = TRACKERS.get(name)
     if binding.tracker_factory is None:
         raise FusionAdapterError(f"tracker {name!r} has no online tracker to run; register one with tracker_factory=")
-    return binding.tracker_factory(TRACKERS.create(name, **network_kwargs))
+    tracker = binding.tracker_factory(TRACKERS.create(name, **network_kwargs))
+    tracker.provenance = {"tracker": name, "adapter": None, "adapter_sha256": None, **precisions.record(precisions.FP32)}
+    return tracker
 
 
 def unregister(name: str) -> None:
