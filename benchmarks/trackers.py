@@ -1,7 +1,8 @@
 """Online-tracking speed of every tracker family on this machine: plain vs fused, fp32 vs bf16.
 
 Runs each registered tracker's real online tracker (crops, backbone, head or classifier, box
-estimation, online updates) on a synthetic 480x640 sequence with random weights, every variant's
+estimation, online updates; for the one-stream OSTrack the joint ViT on template and search, the
+centre head and the Hann window) on a synthetic 480x640 sequence with random weights, every variant's
 tracker interleaved frame by frame (so load from other processes hits them alike), and prints median
 milliseconds per frame, frames per second, the ratio to the plain tracker and the time of ``initialize``.
 Fused variants use the default adapter sized for the binding (``FeatureFusionAdapter.for_tracker``) with
@@ -20,8 +21,8 @@ tracker does on an easy sequence). Variants (``--variants``):
 - ``fused-bf16``: the adapter and side branch in bf16 (``fa.attach(..., precision="bf16")``), the tracker fp32;
 - ``plain-bf16-whole`` / ``fused-bf16-whole``: the whole tracker under autocast too (``autocast_tracker=True``).
 
-    .venv/bin/python benchmarks/trackers.py [--frames 20] [--threads N] [--trackers tomp_tiny tomp50 ...]
-        [--variants plain fused fused-bf16] [--channels-last]
+    .venv/bin/python benchmarks/trackers.py [--frames 20] [--warmup 3] [--threads N]
+        [--trackers tomp_tiny tomp50 ostrack_tiny ostrack256 ...] [--variants plain fused fused-bf16] [--channels-last]
 """
 
 from __future__ import annotations
@@ -162,10 +163,12 @@ def measure(name: str, frames: list[np.ndarray], box, variants: list[str], side:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=20, help="frames per run (3 of them warm up)")
+    parser.add_argument("--frames", type=int, default=20, help="frames per run (--warmup of them warm up)")
+    parser.add_argument("--warmup", type=int, default=3, help="tracked frames left out of the medians (default 3)")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument(
-        "--trackers", nargs="+", default=["tomp_tiny", "dimp_tiny", "atom_tiny", "tomp50", "dimp50", "atom"]
+        "--trackers", nargs="+",
+        default=["tomp_tiny", "dimp_tiny", "atom_tiny", "ostrack_tiny", "tomp50", "dimp50", "atom", "ostrack256"],
     )
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS[:3]), choices=VARIANTS)
     parser.add_argument("--side", default="trans2seg_tiny", help="side branch of the fused variants")
@@ -173,17 +176,20 @@ def main() -> None:
     parser.add_argument("--no-steady", dest="steady", action="store_false",
                         help="let ToMP trackers decide their memory frames from the (random) scores")
     args = parser.parse_args()
+    if not 0 <= args.warmup < args.frames - 1:
+        parser.error(f"--warmup must leave at least one timed frame of the {args.frames - 1} tracked ones")
     if args.threads:
         torch.set_num_threads(args.threads)
     frames, box = synthetic_frames(args.frames)
     threads = torch.get_num_threads()
-    print(f"torch {torch.__version__}, {threads} threads, {args.frames} frames of 480x640, side {args.side}, "
-          f"median per frame, load {os.getloadavg()[0]:.2f}{', channels_last' if args.channels_last else ''}")
+    print(f"torch {torch.__version__}, {threads} threads, {args.frames} frames of 480x640 ({args.warmup} warm-up), "
+          f"side {args.side}, median per frame, load {os.getloadavg()[0]:.2f}"
+          f"{', channels_last' if args.channels_last else ''}")
     print("| tracker | variant | ms/frame | FPS | / plain | side ms | adapter ms | tracker ms | "
           "(fused - side) / plain | init s |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|---|")
     for name in args.trackers:
-        runs = measure(name, frames, box, args.variants, args.side, args.channels_last, args.steady)
+        runs = measure(name, frames, box, args.variants, args.side, args.channels_last, args.steady, args.warmup)
         plain = next((statistics.median(r.frames) for r in runs if r.name == "plain"), None)
         for run in runs:
             total = statistics.median(run.frames)
