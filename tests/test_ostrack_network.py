@@ -136,3 +136,20 @@ def test_objective_trains_on_one_template_cut_from_the_train_crop_and_one_search
     wide = OSTrackObjective(fa.trackers.ostrack.ostrack_crop(64, 5.0), template_size=32)
     images = torch.arange(64.0).expand(1, 1, 3, 64, 64).clone()
     assert wide.template(images).shape == (1, 3, 32, 32)  # 25.6 px of the crop resampled to 32
+
+
+def test_two_step_training_moves_only_the_adapter_and_reloads_fused(synthetic_tiny, tmp_path):
+    from fusion_adapter.train import TwoStepTrainer, build_fused
+    from tests.helpers import tiny_recipe
+
+    recipe = tiny_recipe(synthetic_tiny, tracker={"name": "ostrack_tiny"})
+    fused = build_fused(recipe)
+    net_before = {k: v.clone() for k, v in fused.net.state_dict().items()}
+    adapter_before = {k: v.clone() for k, v in fused.adapter.state_dict().items()}
+    result = TwoStepTrainer(fused, recipe, out_dir=tmp_path / "run", progress=False).fit()
+    assert all(torch.equal(net_before[k], v) for k, v in fused.net.state_dict().items())  # BatchNorm stats too
+    assert any(not torch.equal(adapter_before[k], v) for k, v in fused.adapter.state_dict().items())
+    assert {"loss_focal", "loss_giou", "loss_l1"} <= set(result.final_losses)
+    torch.manual_seed(recipe.seed)  # the run's network again: the frozen digest it recorded is checked
+    reloaded = fa.load_fused(result.adapter_dir, net=fa.trackers.create("ostrack_tiny"), side=list(fused.side))
+    assert reloaded.tracker_name == "ostrack_tiny" and reloaded.spec == fa.trackers.get("ostrack_tiny").hook_spec
