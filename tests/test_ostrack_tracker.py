@@ -106,3 +106,20 @@ def test_whole_tracker_in_bf16_and_the_runner_write_boxes_and_confidences(synthe
     assert boxes.shape == (len(sequence), 4) and (boxes[:, 2:] > 0).all()
     confidences = np.loadtxt(tmp_path / "ostrack" / "Beaker_1_confidence.txt")
     assert confidences[0] == 1.0 and ((confidences[1:] > 0) & (confidences[1:] < 1)).all()
+
+
+def test_the_got10k_toolkit_wrapper_runs_the_fused_tracker_and_keeps_its_confidence():
+    pytest.importorskip("got10k")
+    from PIL import Image
+
+    from fusion_adapter.integrations import got10k as fa_got10k
+
+    fused = _fused_tiny().eval()
+    tracker = fa_got10k.tracker(fused)
+    assert tracker.name == "ostrack_tiny-fused"
+    rng = np.random.default_rng(1)
+    frames = [Image.fromarray(rng.integers(0, 256, (96, 128, 3), dtype=np.uint8)) for _ in range(3)]
+    tracker.init(frames[0], np.array([50, 30, 24, 20]))
+    for frame in frames[1:]:
+        box = tracker.update(frame)
+        assert box.shape == (4,) and (box[2:] >= 10).all() and 0 < tracker.last_score < 1
