@@ -134,3 +134,77 @@ def test_results_written_from_python_name_what_made_them_and_never_mix(dataset, 
     info = fa.load_adapter(directory)[1]
     assert (record["tracker"], record["adapter"], record["adapter_sha256"]) == (
         "tomp_tiny", str(directory.resolve()), info.adapter_sha256)  # fmt: skip
+
+
+HANG_SCRIPT = """
+import sys, torch
+import fusion_adapter as fa
+from fusion_adapter.data import load_totb
+
+torch.set_num_threads(2)
+tracker = fa.trackers.create_tracker("tomp_tiny", pretrained=True)
+dataset = load_totb(sys.argv[1])
+tracker.initialize(dataset[0].frame(0), dataset[0].init_box)  # the parent computes with 2 threads: OpenMP's pool
+tracker.track(dataset[0].frame(1))                            # now exists, and forked children inherit its state
+summary = fa.eval.run_tracker(tracker, dataset, sys.argv[2], workers=2, progress=False)
+print(summary.workers, summary.threads, len(summary.tracked))
+"""
+
+
+def test_workers_given_a_tracker_object_finish_while_torch_uses_two_threads(tmp_path):
+    """Regression: run_tracker(tracker, ..., workers=2) after torch had computed with 2 threads forked workers that
+    inherited 2 threads and waited forever on GNU OpenMP's futex. One thread per forked worker is the default now."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = make_totb(tmp_path / "totb", classes=("Beaker", "Bulb"), per_class=2, n=4)
+    repo = Path(__file__).resolve().parents[1]
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", HANG_SCRIPT, str(root), str(tmp_path / "out")], cwd=repo, capture_output=True,
+            text=True, timeout=180, env={**__import__("os").environ, "OMP_NUM_THREADS": "2"},
+        )  # fmt: skip
+    except subprocess.TimeoutExpired:
+        pytest.fail("run_tracker with 2 workers hung (forked workers waiting on OpenMP)")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["2", "1", "4"]  # 2 workers x 1 thread, every sequence tracked
+    record = __import__("json").loads((tmp_path / "out" / "Beaker_1_record.json").read_text())
+    assert record["threads"] == 1
+
+
+class UnpicklableTracker(ShiftTracker):
+    def __init__(self) -> None:
+        super().__init__()
+        self.on_frame = lambda: None  # a lambda does not pickle, as a fused model's hooks and locks do not
+
+
+def test_threads_are_shared_out_over_workers_and_recorded(dataset, tmp_path):
+    import json
+
+    import torch
+
+    from fusion_adapter.threads import threads_per_worker
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(4)  # a 4-core budget; no computation runs in this process while it holds
+    try:
+        assert threads_per_worker(1) == 4 and threads_per_worker(2) == 2 and threads_per_worker(8) == 1
+        alone = run_tracker(ShiftTracker(), dataset, tmp_path / "one", progress=False, threads=3)
+        assert (alone.workers, alone.threads) == (1, 3) and torch.get_num_threads() == 4  # given back after the run
+        assert json.loads((tmp_path / "one" / "Bulb_2_record.json").read_text())["threads"] == 3
+        # 2 threads per worker: the workers are spawned, which needs a tracker that pickles
+        spawned = run_tracker(ShiftTracker(), dataset, tmp_path / "spawned", workers=2, progress=False)
+        assert (spawned.workers, spawned.threads) == (2, 2) and "2 workers x 2 threads" in str(spawned)
+        assert json.loads((tmp_path / "spawned" / "Beaker_1_record.json").read_text())["threads"] == 2
+        # one that does not pickle is forked with one thread each by default, and refused when 2 were asked for
+        forked = run_tracker(UnpicklableTracker(), dataset, tmp_path / "forked", workers=2, progress=False)
+        assert (forked.workers, forked.threads) == (2, 1)
+        with pytest.raises(ValueError, match=r"does not pickle .*pass threads=1"):
+            run_tracker(UnpicklableTracker(), dataset, tmp_path / "refused", workers=2, threads=2, progress=False)
+    finally:
+        torch.set_num_threads(before)
+    for name in dataset.names:
+        assert (tmp_path / "one" / f"{name}.txt").read_text() == (tmp_path / "spawned" / f"{name}.txt").read_text()
+    with pytest.raises(ValueError, match="threads must be a whole number >= 1"):
+        run_tracker(ShiftTracker(), dataset, tmp_path / "bad", threads=0, progress=False)

@@ -12,7 +12,11 @@ against the benchmark it scores
 on. Files are written to a temporary name and moved into place, the record before the results, so a
 present results file is a complete one and an interrupted run resumes where it stopped. Sequences are
 sharded over worker processes and over torchrun ranks (RANK / WORLD_SIZE: rank r takes sequences
-r::world_size).
+r::world_size). Each worker process runs ``threads`` intra-op threads (default: this process's torch threads
+shared out over the workers, at least one: :func:`fusion_adapter.threads.threads_per_worker`). Workers with one
+thread are forked (the tracker object is inherited, nothing is pickled); workers with more are spawned, because
+the GNU OpenMP runtime of torch's CPU build does not survive a fork once the parent has run parallel work: forked
+children that compute with several threads wait forever on a futex.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import json
 import math
 import multiprocessing
 import os
+import pickle
 import queue as queue_module
 import re
 import time
@@ -38,8 +43,9 @@ from tqdm.auto import tqdm
 from ..data.dataset import ON_ERROR, DatasetError, SkippedSequence
 from ..data.multimodal import aux_channels
 from ..data.sequence import FrameReadError, TrackingSequence
-from ..errors import FusionAdapterError
+from ..errors import FusionAdapterError, StateError
 from ..fileio import atomic_write_text
+from ..threads import threads_per_worker, using_threads
 from .protocol import Box, Tracker
 
 TrackerOrFactory = Tracker | Callable[[], Tracker]
@@ -53,7 +59,8 @@ IDENTITY_DEFAULTS: dict[str, Any] = {"precision": "float32", "tracker_precision"
 #: Record keys the runner fills per sequence; a caller's provenance may not use them.
 SEQUENCE_KEYS = frozenset(
     {"format", "format_version", "library_version", "sequence", "frames", "first_box", "dataset", "dataset_name",
-     "dataset_root", "split", "sequence_path", "aux", "results_sha256", "written_at"}
+     "dataset_root", "split", "sequence_path", "aux", "results_sha256", "confidence_sha256", "threads",
+     "written_at"}
 )  # fmt: skip
 
 
@@ -67,6 +74,8 @@ class RunSummary:
     skipped: list[SkippedSequence] = field(default_factory=list)
     frames: int = 0
     seconds: float = 0.0
+    workers: int = 1
+    threads: int | None = None  # intra-op threads of each worker (None: nothing was tracked)
 
     @property
     def fps(self) -> float:
@@ -74,8 +83,11 @@ class RunSummary:
         return self.frames / self.seconds if self.seconds > 0 else float("nan")
 
     def __str__(self) -> str:
+        how = "" if self.threads is None else (
+            f" ({self.workers} worker{'s' * (self.workers > 1)} x {self.threads} thread{'s' * (self.threads > 1)})"
+        )
         lines = [
-            f"tracked {len(self.tracked)} sequence(s), {self.frames} frames at {self.fps:.1f} FPS; "
+            f"tracked {len(self.tracked)} sequence(s), {self.frames} frames at {self.fps:.1f} FPS{how}; "
             f"{len(self.already_done)} already finished; results in {self.results_dir}"
         ]
         lines.extend(f"skipped {s.name}: {s.reason}" for s in self.skipped)
@@ -409,8 +421,12 @@ def _worker(
     on_error: str,
     queue: Any,
     records: Mapping[str, Mapping[str, Any]],
+    threads: int,
 ) -> None:
     try:
+        import torch
+
+        torch.set_num_threads(threads)  # before any computation: a forked worker must never start OpenMP's pool
         _run_shard(tracker, sequences, results_dir, on_error, queue.put, records)
     except BaseException as exc:  # the parent re-raises it with the worker's traceback
         queue.put(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
@@ -440,21 +456,27 @@ def run_tracker(
     rank: int | None = None,
     world_size: int | None = None,
     provenance: Mapping[str, Any] | None = None,
+    threads: int | None = None,
 ) -> RunSummary:
     """Track every unfinished sequence of ``dataset`` and write its results (and record) into ``results_dir``.
 
     ``tracker`` is a protocol object (re-initialised on every sequence) or a zero-argument factory
-    called once per sequence. ``workers`` > 1 forks that many processes; ``rank``/``world_size``
-    default to torchrun's environment. ``on_error='skip'`` records bad frames and unusable first boxes
+    called once per sequence. ``workers`` > 1 starts that many processes, each with ``threads`` intra-op
+    threads (default: this process's torch threads shared out over the workers, at least 1; with one
+    worker the run uses them all); one-thread workers are forked, others spawned (the tracker must then
+    pickle, or be a factory importable by the worker). ``rank``/``world_size`` default to torchrun's
+    environment. ``on_error='skip'`` records bad frames and unusable first boxes
     instead of stopping. ``provenance`` (``tracker``, ``adapter``, ``adapter_sha256``, ``precision``,
     ``tracker_precision``, any JSON extras) goes into every ``<name>_record.json``; results already in the
     folder are kept only when their record names the same tracker, adapter checksum, precisions, frame
-    count and first box.
+    count and first box, and were made on the same kind of dataset, within their recorded split, from the
+    same sensor prepared the same way. Each record notes the ``threads`` it was tracked with.
     """
     if on_error not in ON_ERROR:
         raise FusionAdapterError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
     if workers < 1:
         raise FusionAdapterError(f"workers must be >= 1, got {workers}")
+    threads_per_worker(workers, threads)  # a bad count fails before anything is read
     env_rank, env_world = distributed_shard()
     rank = env_rank if rank is None else rank
     world_size = env_world if world_size is None else world_size
@@ -487,6 +509,13 @@ def run_tracker(
             todo.append(sequence)
     if not todo:
         return summary
+    summary.workers = min(workers, len(todo))
+    summary.threads = threads_per_worker(summary.workers, threads)
+    start_method = "fork"
+    if summary.workers > 1 and summary.threads > 1:
+        start_method, summary.threads = _start_method(tracker, summary.threads, explicit=threads is not None)
+    for sequence in todo:
+        records[sequence.name] = {**records[sequence.name], "threads": summary.threads}
     bar = tqdm(total=sum(len(s) for s in todo), unit="frame", disable=not progress, desc=f"tracking ({len(todo)} seq)")
 
     def handle(message: tuple[Any, ...]) -> None:
@@ -501,10 +530,13 @@ def run_tracker(
             summary.skipped.append(SkippedSequence(message[1], message[2]))
 
     try:
-        if workers == 1 or len(todo) == 1:
-            _run_shard(tracker, todo, results_dir, on_error, handle, records)
+        if summary.workers == 1:
+            with using_threads(summary.threads):
+                _run_shard(tracker, todo, results_dir, on_error, handle, records)
         else:
-            _run_parallel(tracker, todo, results_dir, on_error, min(workers, len(todo)), handle, records)
+            _run_parallel(
+                tracker, todo, results_dir, on_error, (summary.workers, summary.threads, start_method), handle, records
+            )
     finally:
         bar.close()
     order = {s.name: i for i, s in enumerate(todo)}
@@ -512,22 +544,48 @@ def run_tracker(
     return summary
 
 
+_SPAWN_HINT = (
+    "; spawned workers import the main script again, so in a script call run_tracker under "
+    "`if __name__ == \"__main__\":`, or pass threads=1 (forked workers)"
+)
+
+
+def _start_method(tracker: TrackerOrFactory, threads: int, explicit: bool) -> tuple[str, int]:
+    """How to start workers of several threads: spawned, when the tracker (or factory) pickles; otherwise, for the
+    default thread count, forked with one thread each (an explicit count it cannot honour is an error)."""
+    try:
+        pickle.dumps(tracker)
+    except Exception as exc:  # anything a pickler raises (locks, lambdas, hooks): the tracker cannot travel
+        if not explicit:
+            return "fork", 1
+        raise FusionAdapterError(
+            f"threads={threads} with several workers needs spawned worker processes, which get the tracker pickled, "
+            f"and this one does not pickle ({type(exc).__name__}: {exc}); pass threads=1 (forked workers, --threads "
+            "1), or a tracker factory defined at module level (each worker builds its own tracker)"
+        ) from None
+    return "spawn", threads
+
+
 def _run_parallel(
     tracker: TrackerOrFactory,
     todo: list[TrackingSequence],
     results_dir: Path,
     on_error: str,
-    workers: int,
+    how: tuple[int, int, str],
     handle: Callable[[tuple[Any, ...]], None],
     records: Mapping[str, Mapping[str, Any]],
 ) -> None:
-    methods = multiprocessing.get_all_start_methods()
-    context = multiprocessing.get_context("fork" if "fork" in methods else None)
+    """Track ``todo`` in ``how = (workers, threads, start method)`` processes, passing their reports to ``handle``."""
+    workers, threads, start_method = how
+    if start_method not in multiprocessing.get_all_start_methods():
+        start_method = "spawn"
+    context = multiprocessing.get_context(start_method)
     queue = context.Queue()
     processes = [
         context.Process(
-            target=_worker, args=(tracker, todo[w::workers], results_dir, on_error, queue, records), daemon=True
-        )
+            target=_worker, args=(tracker, todo[w::workers], results_dir, on_error, queue, records, threads),
+            daemon=True,
+        )  # fmt: skip
         for w in range(workers)
     ]
     for process in processes:
@@ -541,6 +599,7 @@ def _run_parallel(
                 if not any(p.is_alive() for p in processes) and queue.empty():
                     errors.append(
                         f"{running} worker(s) died without reporting (exit codes {[p.exitcode for p in processes]})"
+                        + _SPAWN_HINT * (start_method != "fork")
                     )
                     break
                 continue
@@ -556,4 +615,4 @@ def _run_parallel(
             if process.is_alive():
                 process.terminate()
     if errors:
-        raise RuntimeError("a tracking worker failed:\n" + "\n".join(errors))
+        raise StateError("a tracking worker failed:\n" + "\n".join(errors))
