@@ -215,6 +215,20 @@ def test_a_malformed_message_gets_a_trax_error_and_lines_that_are_no_message_are
         session.close()
 
 
+def test_a_client_that_goes_away_is_reported_as_gone_not_as_a_malformed_request(monkeypatch):
+    """Regression: a TraX client that disconnected (the toolkit killed, its pipe closed) was reported as a malformed
+    request."""
+    session = _Session(_Still(), monkeypatch)
+    try:
+        assert session.read_line().startswith(b"@@TRAX:hello ")
+        os.close(session.client_out)  # the client's end closes without a quit
+        error = session.finished()["error"]
+        assert isinstance(error, TraxSessionError) and "closed the connection after 0 frame(s)" in str(error)
+        assert "could not be parsed" not in str(error)
+    finally:
+        session.close()
+
+
 def test_vot_command_refuses_channels_it_cannot_serve(tmp_path, capsys):
     refused = [("color,depth,ir", "two second sensors"), ("thermal", "unknown TraX channel"),
                ("ir", "--channels color")]

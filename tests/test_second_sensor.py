@@ -289,7 +289,9 @@ def test_an_infrared_sequence_feeds_a_depth_resnet_as_its_aux_channel(tmp_path):
     fused = fa.attach(net, fa.FeatureFusionAdapter.for_tracker("tomp_tiny", thermal), thermal, tracker="tomp_tiny")
     seen = []
     handle = thermal.register_forward_pre_hook(lambda module, args: seen.append(args[0].detach().clone()))
-    fa.eval.run_tracker(fused.online_tracker(), list(dataset), tmp_path / "fused", progress=False)
+    tracker = fused.online_tracker()
+    tracker.sensor = None  # a depth branch on infrared: the modality check is told it is meant
+    fa.eval.run_tracker(tracker, list(dataset), tmp_path / "fused", progress=False)
     handle.remove()
     assert seen and all(crop.shape[1] == 1 for crop in seen)
     assert abs(float(seen[-1].mean()) - 160 / 255) < 0.02  # the last frame's infrared, as uint8 / 255

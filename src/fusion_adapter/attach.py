@@ -63,7 +63,7 @@ from .adapter import FeatureFusionAdapter
 from .errors import ContractError, FusionAdapterError, StateError
 from .precision import LowPrecisionWeights, Precision
 from .registry import TrackerBinding, resolve_binding
-from .side.base import aux_channels_of, declared_side_dims, run_sides
+from .side.base import aux_channels_of, aux_modality_of, declared_side_dims, run_sides
 from .spec import (
     HookSpec,
     check_input,
@@ -725,6 +725,23 @@ class FusedModel(nn.Module):
         return self.hooks.aux_channels
 
     @property
+    def sensor(self) -> dict[str, Any] | None:
+        """The second sensor the frames must come from (:mod:`fusion_adapter.sensor`): what the adapter was trained
+        on when that is recorded (``load_fused``, the trainer), else what the side branches declare (modality and
+        channels); None when the branches read RGB only. Online trackers carry it and the runner and the TraX
+        server check frames against it; set it to None to skip the modality and preparation checks."""
+        if "_sensor" in self.__dict__:
+            return self.__dict__["_sensor"]
+        if not self.aux_channels:
+            return None
+        modality = aux_modality_of(list(self.side))
+        return {"channels": self.aux_channels, **({"modality": modality} if modality else {})}
+
+    @sensor.setter
+    def sensor(self, record: dict[str, Any] | None) -> None:
+        self.__dict__["_sensor"] = None if record is None else dict(record)
+
+    @property
     def precision(self) -> Precision:
         """What the adapter and side branches compute in (resolved: ``auto`` has become bf16 or fp32)."""
         return self.hooks.precision
@@ -832,6 +849,7 @@ class FusedModel(nn.Module):
         if self.autocast_tracker and self.precision.reduced:
             tracker = precisions.AutocastTracker(tracker, self.precision, context=self.autocast)
         tracker.provenance = self.provenance()
+        tracker.sensor = self.sensor
         return tracker
 
     def trainable_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:

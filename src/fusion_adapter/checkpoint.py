@@ -13,6 +13,8 @@ adapter.json (format 2) holds typed fields, each written and read here and nowhe
 - ``precision``: what the adapter and side branches were trained in, as asked (``fp32``, ``bf16``, ``auto``);
 - ``frozen_sha256``: the digest of the frozen tracker and side weights, which :func:`load_fused` checks;
 - ``finetuned``: the modules trained end to end and the checksum of their weight file (or null);
+- ``sensor``: the second sensor the adapter was trained on (modality, channels, preparation, bit depth; null
+  for RGB), which tracking checks frames against (:mod:`fusion_adapter.sensor`);
 - ``weights_sha256``: the checksum of ``adapter.safetensors``;
 - ``adapter_sha256``: the adapter's identity, one digest over all of the above, so that an edit to any
   setting that changes the adapter's output (``nhead``, ``side_only``, ...) is refused on load and two
@@ -59,7 +61,9 @@ WEIGHTS_FILE = "adapter.safetensors"
 CONFIG_FILE = "adapter.json"
 FINETUNED_FILE = "finetuned.safetensors"
 #: The typed fields of adapter.json that its identity (``adapter_sha256``) covers.
-IDENTITY_FIELDS = ("adapter", "tracker", "side", "precision", "frozen_sha256", "finetuned", "weights_sha256")
+IDENTITY_FIELDS = (
+    "adapter", "tracker", "side", "precision", "frozen_sha256", "finetuned", "sensor", "weights_sha256",
+)  # fmt: skip
 
 
 class AdapterFileError(FusionAdapterError):
@@ -95,6 +99,7 @@ class AdapterInfo:
     precision: str | None = None
     frozen_sha256: str | None = None
     finetuned: FinetunedWeights | None = None
+    sensor: dict[str, Any] | None = None
     weights_sha256: str | None = None
     adapter_sha256: str | None = None
     training: dict[str, Any] = field(default_factory=dict)
@@ -166,7 +171,7 @@ def fused_identity(fused: FusedModel) -> str:
             return info.adapter_sha256
     description = _description(
         fused.adapter, weights, fused.tracker_name or fused.binding, list(fused.side), spec=fused.spec,
-        precision=fused.precision.requested,
+        precision=fused.precision.requested, sensor=fused.sensor,
         finetuned=None if tuned_sha is None else FinetunedWeights(fused.modules_to_save, tuned_sha),
     )  # fmt: skip
     return description["adapter_sha256"]
@@ -197,6 +202,7 @@ def _description(
     precision: str | None = None,
     frozen_sha256: str | None = None,
     finetuned: FinetunedWeights | None = None,
+    sensor: Mapping[str, Any] | None = None,
     training: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The description of a save: ``tracker`` (a binding or its name) records its hook spec and feature size;
@@ -223,6 +229,7 @@ def _description(
         "precision": precision,
         "frozen_sha256": frozen_sha256,
         "finetuned": None if finetuned is None else finetuned.to_dict(),
+        "sensor": None if sensor is None else dict(sensor),
         "weights_sha256": _sha256(weights),
         "training": dict(training or {}),
     }
@@ -288,6 +295,7 @@ def save_fused(fused: FusedModel, directory: str | os.PathLike, **training: Any)
         precision=fused.precision.requested,
         frozen_sha256=combined_digest(frozen_part_checksums(fused.net, list(fused.side))),
         finetuned=None if finetuned_file is None else FinetunedWeights(fused.modules_to_save, _sha256(finetuned_file)),
+        sensor=fused.sensor,
         training=training,
     )
     return _write(Path(directory), weights, description, finetuned_file)
@@ -327,7 +335,7 @@ def read_description(directory: str | os.PathLike) -> dict[str, Any]:
         raise _damaged(path, f"a JSON {type(description).__name__} where an object is expected")
     if description.get("format") != FORMAT_NAME:
         raise AdapterFileError(f"{path} is not a fusion-adapter description (format={description.get('format')!r})")
-    version = description.get("format_version", 1)
+    version = description.get("format_version")  # every release wrote it: a description without it is damaged
     if not isinstance(version, int) or isinstance(version, bool) or version < 1:
         raise _damaged(path, f"format_version must be a whole number >= 1, found {version!r}")
     if version > FORMAT_VERSION:
@@ -347,6 +355,7 @@ def read_description(directory: str | os.PathLike) -> dict[str, Any]:
         _expect(record, dict, path, f"side[{i}]", optional=False)
     for key in ("precision", "frozen_sha256", "weights_sha256", "adapter_sha256"):
         _expect(description.get(key), str, path, key)
+    _expect(description.get("sensor"), dict, path, "sensor")
     finetuned = _expect(description.get("finetuned"), dict, path, "finetuned")
     if finetuned is not None:
         _expect(finetuned.get("modules"), list, path, "finetuned.modules", optional=False)
@@ -391,6 +400,7 @@ def _info(description: dict[str, Any], directory: Path) -> AdapterInfo:
         precision=description.get("precision"),
         frozen_sha256=description.get("frozen_sha256"),
         finetuned=None if not finetuned else FinetunedWeights(tuple(finetuned["modules"]), finetuned.get("sha256")),
+        sensor=description.get("sensor"),
         weights_sha256=description.get("weights_sha256"),
         adapter_sha256=description.get("adapter_sha256") or identity_of(description),
         training=dict(description.get("training") or {}),
@@ -561,6 +571,8 @@ def load_fused(
         raise FusionAdapterError(f"{directory} records neither a tracker nor a hook spec; attach it yourself with fa.attach")
     if tuned:
         fused.load_tuned_parameters(tuned, f"{Path(directory) / FINETUNED_FILE}")
+    if info.sensor is not None:
+        fused.sensor = info.sensor  # what it was trained on, preparation included, not only what the branches say
     return fused
 
 

@@ -164,16 +164,19 @@ class TripletDataset(torch.utils.data.Dataset):
 
 
     def _channels(self, image: np.ndarray, sequence: str, frame: int) -> np.ndarray:
-        """The frame's RGB channels, plus its aux channels when the fused network reads them."""
+        """The frame's RGB channels, plus its aux channels when the fused network reads them: all of them, exactly
+        as many as the branches read (never the first few of more, which would train on part of a JET map)."""
         wanted = 3 + self.aux_channels
-        if image.ndim != 3 or image.shape[2] < wanted:
-            found = image.shape[2] if image.ndim == 3 else 1
+        found = image.shape[2] if image.ndim == 3 else 1
+        if found < 3 or (self.aux_channels and found != wanted):
+            carried = f"{found - 3} aux channel(s)" if found > 3 else "no aux channels"
             raise FrameReadError(
-                f"{sequence} frame {frame}: {found} channel(s), but the side branches read {self.aux_channels} aux "
-                f"channel(s), so training needs stacked frames HxWx{wanted}; load the dataset with a second-sensor "
-                "reader (e.g. kind 'depthtrack')"
+                f"{sequence} frame {frame}: the frame carries {carried}, but the side branches read "
+                f"{self.aux_channels}, so training needs stacked frames HxWx{wanted}; load the dataset with a "
+                "second-sensor reader (e.g. kind 'depthtrack') in the form the branches read (depth form 'gray' "
+                "gives 1 channel, 'jet' 3)"
             )
-        return image if image.shape[2] == wanted else image[:, :, :wanted]
+        return image if found == wanted else image[:, :, :wanted]
 
 
 class TripletCollate:

@@ -46,6 +46,7 @@ from ..data.sequence import FrameReadError, TrackingSequence
 from ..errors import FusionAdapterError, StateError
 from ..fileio import atomic_write_text
 from ..threads import threads_per_worker, using_threads
+from ..sensor import check_sensor, sensor_record
 from .protocol import Box, Tracker
 
 TrackerOrFactory = Tracker | Callable[[], Tracker]
@@ -340,8 +341,19 @@ def track_sequence(
 
 def tracker_frames(tracker: Tracker, sequence: TrackingSequence) -> Iterator[np.ndarray]:
     """The sequence's frames as ``tracker`` takes them: the stacked frames of a second-sensor sequence whole for
-    a tracker that reads their aux channels (its ``aux_channels``), their RGB part for any other tracker."""
+    a tracker that reads their aux channels (its ``aux_channels``), their RGB part for any other tracker.
+
+    A tracker that carries a ``sensor`` (a fused model's online tracker: what its adapter was trained on) gets
+    only frames of that sensor, prepared the same way (:func:`fusion_adapter.sensor.check_sensor`); set
+    ``tracker.sensor = None`` (``--allow-sensor-mismatch``) to run it on another sensor's frames anyway."""
     wanted, carried = int(getattr(tracker, "aux_channels", 0)), aux_channels(sequence)
+    expected = getattr(tracker, "sensor", None)
+    if wanted and carried == wanted and expected is not None:
+        check_sensor(
+            expected, sensor_record(sequence.meta.get("aux")), f"sequence {sequence.name}",
+            "load the benchmark with the reader and preparation the adapter was trained on (its adapter.json "
+            "'sensor'), or pass --allow-sensor-mismatch (tracker.sensor = None) to track on these frames anyway",
+        )  # fmt: skip
     if wanted and carried != wanted:
         raise DatasetError(
             f"the tracker's side branches read {wanted} aux channel(s) but sequence {sequence.name} carries "

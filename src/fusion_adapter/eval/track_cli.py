@@ -21,6 +21,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="results folder (<sequence>.txt, <sequence>_time.txt)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (sequences are sharded)")
     precisions.add_arguments(parser)
+    parser.add_argument(
+        "--allow-sensor-mismatch", action="store_true",
+        help="track an adapter's second sensor on frames of another sensor or preparation (checked by default)",
+    )  # fmt: skip
 
 
 def eval_command(args: argparse.Namespace) -> str:
@@ -57,6 +61,8 @@ def run(args: argparse.Namespace) -> int:
             args.adapter, precision=args.precision, autocast_tracker=args.autocast_tracker, **network_kwargs
         )
         tracker = fused.online_tracker()  # it carries its provenance: tracker, adapter identity, precision
+        if args.allow_sensor_mismatch:
+            tracker.sensor = None  # the modality and preparation checks off; the channel count still holds
         name = f"{fused.tracker_name} + {args.adapter}"
         precision = fused.precision
         whole = fused.autocast_tracker and precision.reduced

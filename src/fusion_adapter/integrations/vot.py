@@ -25,6 +25,7 @@ loop ends with :class:`TraxSessionError`.
 from __future__ import annotations
 
 import os
+import select
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -32,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import FusionAdapterError
+from ..sensor import check_sensor
 from . import require
 
 __all__ = [
@@ -97,8 +99,16 @@ def check_tracker_channels(tracker: Any, channels: Sequence[str], aux: Any = Non
     if sensors and aux is not None and aux.channels != reads:
         raise FusionAdapterError(
             f"the {sensors[0]} frames are prepared as {aux.channels} channel(s) ({aux.form}) but the side branches "
-            f"read {reads}; choose the form they were trained on (--depth-form gray: 1, jet: 3)"
+            f"read {reads}; choose the form they were trained on (--depth-form / --infrared-form gray: 1, else 3)"
         )
+    expected = getattr(tracker, "sensor", None)
+    if sensors and aux is not None and expected is not None:
+        served = {"modality": AUX_CHANNELS[sensors[0]], "channels": aux.channels, "preprocessing": aux.to_dict()}
+        check_sensor(
+            expected, served, f"the TraX session's {sensors[0]} channel",
+            "serve the sensor and preparation the adapter was trained on (its adapter.json 'sensor': --channels, "
+            "--depth-form / --infrared-form), or pass --allow-sensor-mismatch to serve these frames anyway",
+        )  # fmt: skip
 
 
 def protect_protocol_stream() -> None:
@@ -157,6 +167,11 @@ def serve(
         try:
             request = server.wait()
         except trax.TraxException as exc:
+            if _client_gone():
+                raise TraxSessionError(
+                    f"the TraX client closed the connection after {frames} frame(s) without sending quit (it exited "
+                    "or was killed); nothing is wrong with this tracker"
+                ) from None
             _close(server, f"malformed request: {exc}")
             raise TraxSessionError(f"the TraX client sent a request that could not be parsed ({exc})") from None
         try:
@@ -193,6 +208,19 @@ def serve(
         except Exception as exc:  # a fault of the tracker itself: tell the client why, then let it show
             _close(server, f"the tracker failed: {type(exc).__name__}: {exc}")
             raise
+
+
+def _client_gone() -> bool:
+    """Whether the client's end of a stdin/descriptor connection is closed (end of file, nothing left to read);
+    unknown (False) for a socket connection."""
+    if os.environ.get("TRAX_SOCKET"):
+        return False
+    descriptor = int(os.environ.get("TRAX_IN", "0"))
+    try:
+        readable, _, _ = select.select([descriptor], [], [], 0)
+        return bool(readable) and os.read(descriptor, 1) == b""
+    except (OSError, ValueError):
+        return True  # the descriptor itself is gone
 
 
 def _close(server: Any, reason: str | None) -> None:

@@ -32,8 +32,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "a second sensor (default color)",
     )
     parser.add_argument(
-        "--depth-form", default="gray", choices=("gray", "jet"),
-        help="how depth frames are prepared for the side branch: one grey channel or a JET colour map (default gray)",
+        "--depth-form", choices=("gray", "jet"),
+        help="with --channels color,depth: depth as one grey channel or a JET colour map (default gray)",
+    )
+    parser.add_argument(
+        "--infrared-form", choices=("gray", "rgb"),
+        help="with --channels color,ir: infrared as one grey channel or three (default gray)",
+    )
+    parser.add_argument(
+        "--allow-sensor-mismatch", action="store_true",
+        help="serve a sensor or preparation other than the one the adapter was trained on (checked by default)",
     )
     parser.add_argument("--device", default=None, help="torch device for the fused network, e.g. cuda (default: cpu)")
     precisions.add_arguments(parser)
@@ -42,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..cli import usage_error
-    from ..data.multimodal import DepthPreprocessing
+    from ..data.multimodal import DepthPreprocessing, ThermalPreprocessing
     from ..errors import FusionAdapterError
     from . import adapter_result_name, fused_for_tracking
     from .vot import check_channels, check_tracker_channels, protect_protocol_stream, serve
@@ -51,6 +59,9 @@ def run(args: argparse.Namespace) -> int:
         channels = check_channels(args.channels.split(","))
     except FusionAdapterError as exc:
         usage_error(str(exc))
+    for option, channel in (("depth_form", "depth"), ("infrared_form", "ir")):
+        if getattr(args, option) is not None and channel not in channels:
+            usage_error(f"--{option.replace('_', '-')} prepares the {channel} channel; pass --channels color,{channel}")
     protect_protocol_stream()  # before anything can print: the protocol owns stdout from here on
     network_kwargs: dict[str, object] = {}
     if args.checkpoint is not None:
@@ -62,7 +73,14 @@ def run(args: argparse.Namespace) -> int:
         **network_kwargs,
     )
     tracker = fused.online_tracker()
-    aux = DepthPreprocessing(form=args.depth_form) if "depth" in channels else None
+    if "depth" in channels:
+        aux = DepthPreprocessing(form=args.depth_form or "gray")
+    elif "ir" in channels:
+        aux = ThermalPreprocessing(form=args.infrared_form or "gray")
+    else:
+        aux = None
+    if args.allow_sensor_mismatch:
+        tracker.sensor = None
     try:
         check_tracker_channels(tracker, channels, aux)
     except FusionAdapterError as exc:

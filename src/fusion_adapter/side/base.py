@@ -10,7 +10,9 @@ adapter sizes itself. What the tensor holds is the branch's ``side_input`` (abse
   of stacked H x W x (3 + C) frames), as uint8 / 255 in [0, 1] with holes 0 (see :data:`AUX_SCALE`);
 * ``"both"``: the two concatenated, (B,3+C,H,W).
 
-A branch that reads aux channels also declares how many (``aux_channels``). :class:`SideBranch`
+A branch that reads aux channels also declares how many (``aux_channels``) and of which sensor
+(``aux_modality``: "depth", "thermal", ...), which the library checks against the frames it is given
+(:mod:`fusion_adapter.sensor`). :class:`SideBranch`
 implements the common part: it undoes the tracker's normalisation, applies the branch's own to the RGB
 and the aux channels, optionally resizes with kornia, and keeps itself frozen.
 """
@@ -221,6 +223,19 @@ def aux_channels_of(sides: nn.Module | Iterable[nn.Module]) -> int:
             "(H x W x (3 + C)): use branches that agree on C"
         )
     return counts.pop() if counts else 0
+
+
+def aux_modality_of(sides: nn.Module | Iterable[nn.Module]) -> str | None:
+    """The modality (``aux_modality``: "depth", "thermal", ...) the branches that read aux channels declare; None
+    when none reads them or none declares it. Branches that declare two modalities are refused."""
+    modules = [sides] if isinstance(sides, nn.Module) else list(sides)
+    declared = {getattr(side, "aux_modality", None) for side in modules if side_input_of(side)[1]} - {None}
+    if len(declared) > 1:
+        raise ContractError(
+            f"side branches read aux channels of different sensors {sorted(declared)}; stacked frames carry one "
+            "second sensor: use branches of one modality"
+        )
+    return declared.pop() if declared else None
 
 
 def feature_info_of(side: nn.Module) -> list[FeatureInfo]:

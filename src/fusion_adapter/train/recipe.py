@@ -174,6 +174,8 @@ class Recipe:
     #: the whole step under autocast in ``precision``, the frozen tracker too (faster; its features then bf16)
     autocast_tracker: bool = False
     device: str = "auto"
+    #: train although the data's second sensor (modality, preparation) is not the one the side branches read
+    allow_sensor_mismatch: bool = False
     keep_checkpoints: int = 2
     tensorboard: bool = False
     log_every: int = 1

@@ -20,6 +20,7 @@ rank 0 writes files.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import math
 import os
@@ -37,7 +38,8 @@ from ..attach import FusedModel
 from ..data.dataset import Dataset
 from ..data.processing import TripletDataset, make_loader
 from ..data.sampling import TripletSampler
-from ..errors import ExistingRunError, StateError, UnknownNameError
+from ..errors import ExistingRunError, OptionError, StateError, UnknownNameError
+from ..sensor import SensorMismatchError, check_sensor, describe_sensor, sensor_record
 from ..spec import resolve_submodule
 from ..state_dict import combined_digest, frozen_part_checksums
 from . import distributed as ddp
@@ -47,7 +49,7 @@ from .recipe import Recipe, RecipeError, check_data_roots
 logger = logging.getLogger("fusion_adapter.train")
 
 #: Recipe keys a checkpoint of an older release may lack, and the value that means.
-_RESUME_DEFAULTS = {"autocast_tracker": False}
+_RESUME_DEFAULTS = {"autocast_tracker": False, "allow_sensor_mismatch": False}
 _RESUME_IGNORED = (
     "device",
     "tensorboard",
@@ -103,6 +105,37 @@ def build_datasets(recipe: Recipe) -> dict[str, Dataset]:
     return loaded
 
 
+def training_sensor(
+    expected: Mapping[str, Any] | None, datasets: Mapping[str, Dataset], allow_mismatch: bool = False
+) -> dict[str, Any] | None:
+    """The second sensor the datasets carry (one for all of them), checked against what the side branches read
+    (``expected``); what the trained adapter records and tracking later checks frames against."""
+    found: dict[str, dict[str, Any] | None] = {}
+    for name, dataset in datasets.items():
+        records = {json.dumps(sensor_record(s.meta.get("aux")), sort_keys=True) for s in dataset}
+        if len(records) > 1:
+            raise RecipeError(
+                f"dataset {name!r} mixes sequences of different second sensors or preparations ({sorted(records)}); "
+                "load it with one reader and one preparation"
+            )
+        found[name] = json.loads(records.pop()) if records else None
+    if len({json.dumps(r, sort_keys=True) for r in found.values()}) > 1:
+        listed = "; ".join(f"{name}: {describe_sensor(r)}" for name, r in found.items())
+        raise RecipeError(f"the recipe's datasets carry different second sensors ({listed}); train on one")
+    record = next(iter(found.values()), None)
+    if not allow_mismatch:
+        try:
+            check_sensor(
+                expected, record, f"the training data ({', '.join(found)})",
+                "train on the sensor and preparation the side branch reads (the dataset kind, and e.g. depth form "
+                "'gray' for a 1-channel branch), use a branch made for this sensor, or set allow_sensor_mismatch = "
+                "true in the recipe if you mean to",
+            )  # fmt: skip
+        except SensorMismatchError as exc:
+            raise RecipeError(str(exc)) from None
+    return record
+
+
 def build_fused(recipe: Recipe, device: torch.device | str = "cpu") -> FusedModel:
     """Tracker network, side branch and a freshly initialised adapter, attached, on ``device``; the modules the
     recipe's steps fine-tune are the fused model's ``modules_to_save``.
@@ -120,8 +153,14 @@ def build_fused(recipe: Recipe, device: torch.device | str = "cpu") -> FusedMode
     tracker_kwargs = recipe.tracker.factory_kwargs()
     side_kwargs = recipe.side.factory_kwargs()
     binding = fa.trackers.get(recipe.tracker.name)
-    net = fa.trackers.create(recipe.tracker.name, **tracker_kwargs).to(device)
-    side = fa.side_branches.create(recipe.side.name, **side_kwargs).to(device)
+    try:
+        net = fa.trackers.create(recipe.tracker.name, **tracker_kwargs).to(device)
+    except OptionError as exc:
+        raise RecipeError(f"[tracker] options: {exc}") from None
+    try:
+        side = fa.side_branches.create(recipe.side.name, **side_kwargs).to(device)
+    except OptionError as exc:
+        raise RecipeError(f"[side] options: {exc}") from None
     config = recipe.adapter_config(binding, side_dims(side))
     adapter = FeatureFusionAdapter.from_config(config)
     finetuned = sorted({path for step in recipe.steps for path in step.finetune})
@@ -169,6 +208,10 @@ class TwoStepTrainer(Job):
         missing = [s.name for s in self.specs if s.name not in self.datasets]
         if missing:
             raise RecipeError(f"no loaded dataset for recipe dataset(s) {missing}; pass them in datasets=")
+        if fused.aux_channels:
+            fused.sensor = training_sensor(
+                fused.sensor, {s.name: self.datasets[s.name] for s in self.specs}, recipe.allow_sensor_mismatch
+            )
         self.device = next(fused.net.parameters()).device
         self.plan = [(index, epoch) for index, step in enumerate(recipe.steps) for epoch in range(step.epochs)]
         finetuned = sorted({path for step in recipe.steps for path in step.finetune})
