@@ -233,3 +233,16 @@ def test_bad_bases_and_unknown_recipe_names_explain_themselves(tmp_path):
     (tmp_path / "c.toml").write_text('base = 3\nname = "c"\n')
     with pytest.raises(RecipeError, match="base must be a recipe name or a path"):
         load_recipe(tmp_path / "c.toml")
+
+
+@pytest.mark.parametrize(("table", "name"), [("tracker", "tomp_tiny"), ("side", "trans2seg_tiny")])
+def test_a_typo_in_the_tracker_or_side_options_is_named_not_a_traceback(tmp_path, table, name):
+    """Regression: a typo in [side] / [tracker] options raised the builder's bare TypeError."""
+    from fusion_adapter.train import build_fused
+
+    data = base_recipe()
+    data[table]["options"] = {"pretraind": True}
+    with pytest.raises(RecipeError, match=rf"\[{table}\] options: .*'pretraind'.*did you mean 'pretrained'"):
+        build_fused(recipe_from_dict(data, {"synthetic": str(tmp_path), "tracker-pretraining": str(tmp_path)}))
+    with pytest.raises(TypeError, match="pretraind"):  # an OptionError is a TypeError too
+        (fa.trackers if table == "tracker" else fa.side_branches).create(name, pretraind=True)

@@ -69,6 +69,17 @@ def test_train_side_cli_saves_a_loadable_branch(tmp_path, capsys) -> None:
     assert side.frozen and side.feature_info[0].channels == 128
 
 
+def test_train_side_checks_its_output_before_training(tmp_path, capsys) -> None:
+    """Regression: an --out that is a folder failed with [Errno 21] after the whole training run."""
+    data = tmp_path / "data"
+    _write_dataset(data)
+    for out in (tmp_path, tmp_path / "side.pt"):
+        assert main(["train-side", str(data), "--out", str(out), "--epochs", "1"]) == 1
+        err = capsys.readouterr().err
+        assert "must name the weights file to write" in err and "checked before training" in err
+    assert not list(tmp_path.glob("*-run"))  # nothing trained
+
+
 def test_train_side_resumes_a_stopped_run_exactly(tmp_path, monkeypatch) -> None:
     import os
     import signal

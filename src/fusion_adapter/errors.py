@@ -34,6 +34,10 @@ class StateError(FusionAdapterError, RuntimeError):
     """An object is used in a state that does not allow it (detached, uninitialised, already attached)."""
 
 
+class OptionError(FusionAdapterError, TypeError):
+    """An option (keyword argument) a builder or a call does not take, or a value of the wrong type."""
+
+
 class ContractError(FusionAdapterError, RuntimeError):
     """A user's module or data does not do what it declares (a side branch's outputs, a hook point's inputs)."""
 
@@ -43,6 +47,7 @@ __all__ = [
     "ExistingRunError",
     "FusionAdapterError",
     "MissingFileError",
+    "OptionError",
     "StateError",
     "UnknownNameError",
 ]

@@ -12,6 +12,7 @@ import builtins
 import difflib
 import fnmatch
 import importlib
+import inspect
 import json
 import os
 import re
@@ -24,11 +25,12 @@ from typing import Any, Generic, TypeVar
 from torch import nn
 
 from .binding import TrackerBinding
-from .errors import FusionAdapterError, UnknownNameError
+from .errors import FusionAdapterError, OptionError, UnknownNameError
 
 T = TypeVar("T")
 
 _NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_.\-]*$")
+_REFUSED_KEYWORD = re.compile(r"unexpected keyword argument '([^']*)'")
 
 
 class Registry(Generic[T]):
@@ -95,8 +97,32 @@ class Registry(Generic[T]):
             return self._entries[name]
 
     def create(self, name: str, **kwargs: Any) -> Any:
-        """Build the thing registered under ``name``."""
-        return self._create(name, self.get(name), kwargs)
+        """Build the thing registered under ``name``; options its factory does not take are an
+        :class:`~fusion_adapter.errors.OptionError` naming the entry and its options."""
+        entry = self.get(name)
+        factory = getattr(entry, "build_network", entry)
+        unknown = _unknown_options(factory, kwargs)
+        if unknown:
+            raise self._option_error(name, factory, unknown)
+        try:
+            return self._create(name, entry, kwargs)
+        except OptionError:
+            raise
+        except TypeError as exc:  # a factory that forwards **kwargs: its callee names the option it does not take
+            refused = _REFUSED_KEYWORD.search(str(exc))
+            if refused is None or refused.group(1) not in kwargs:
+                raise
+            raise self._option_error(name, factory, [refused.group(1)], callee=str(exc).split("(")[0]) from None
+
+    def _option_error(self, name: str, factory: Callable[..., Any], unknown: list[str], callee: str = "") -> OptionError:
+        valid = _option_names(factory)
+        close = difflib.get_close_matches(unknown[0], valid, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        more = f", and those of {callee}" if callee else ""
+        return OptionError(
+            f"{self.kind} {name!r} takes no option {', '.join(map(repr, unknown))}{hint}; its options: "
+            f"{', '.join(valid) or 'none'}{more}"
+        )
 
     def __contains__(self, name: object) -> bool:
         self._ensure_loaded()
@@ -129,6 +155,26 @@ class Registry(Generic[T]):
                         RuntimeWarning,
                         stacklevel=3,
                     )
+
+
+def _option_names(factory: Callable[..., Any]) -> list[str]:
+    """The keyword options a factory names in its signature (a class: its ``__init__``'s)."""
+    try:
+        parameters = inspect.signature(factory).parameters.values()
+    except (TypeError, ValueError):
+        return []
+    return [p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+
+
+def _unknown_options(factory: Callable[..., Any], kwargs: dict[str, Any]) -> list[str]:
+    """Options a factory cannot take: none when it takes ``**kwargs`` (it checks them itself) or has no signature."""
+    try:
+        parameters = inspect.signature(factory).parameters.values()
+    except (TypeError, ValueError):
+        return []
+    if any(p.kind is p.VAR_KEYWORD for p in parameters):
+        return []
+    return sorted(set(kwargs) - set(_option_names(factory)))
 
 
 def _validate_binding(name: str, entry: Any) -> None:

@@ -1,8 +1,9 @@
 """``fusion-adapter train-side ROOT --out side.safetensors``: train a side branch on per-frame masks.
 
 ``--branch`` picks the network and what it reads (``fusion_adapter.side.training.BRANCHES``): the RGB
-branches (trans2seg_tiny, trans2seg, camouflage_tiny) read ``img/`` or ``color/`` frames, depth_tiny the
-``depth/`` frames (16-bit mm) of DepthTrack-style sequences.
+branches (trans2seg_tiny, trans2seg, camouflage_tiny) read ``img/``, ``color/`` or ``visible/`` frames, depth_tiny
+the ``depth/`` frames (16-bit mm) of DepthTrack-style sequences, thermal_tiny the ``infrared/`` frames of
+LasHeR-style ones.
 
 Checkpoints, ``train.log`` and ``metrics.jsonl`` go to ``<out stem>-run/`` beside the weights file;
 ``--resume`` continues a stopped run (Ctrl-C leaves a checkpoint) exactly.
@@ -22,8 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = SideTrainConfig()
     parser.add_argument(
         "root", type=Path,
-        help="TOTB-style root (<Class>/<Sequence>/img/00001.jpg + mask/00001.png) or DepthTrack-style "
-        "(<seq>/color/, depth/, mask/)",
+        help="TOTB-style root (<Class>/<Sequence>/img/00001.jpg + mask/00001.png), DepthTrack-style "
+        "(<seq>/color/, depth/, mask/) or LasHeR-style (<seq>/visible/, infrared/, mask/)",
     )
     parser.add_argument("--out", type=Path, required=True, help="safetensors file to write (branch + seg_head.*)")
     parser.add_argument("--branch", choices=sorted(BRANCHES), default=defaults.branch)
@@ -54,8 +55,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the command; returns the exit status."""
+    from ..errors import FusionAdapterError
     from .training import SideTrainConfig, train_side
 
+    if args.out.is_dir() or args.out.suffix != ".safetensors":
+        example = args.out / "side.safetensors" if args.out.is_dir() else args.out.with_suffix(".safetensors")
+        raise FusionAdapterError(
+            f"--out {args.out} must name the weights file to write, e.g. --out {example} (checked before training, "
+            "not after it)"
+        )
     config = SideTrainConfig(
         branch=args.branch,
         size=args.size,

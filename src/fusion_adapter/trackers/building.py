@@ -7,12 +7,13 @@
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
-from ..errors import FusionAdapterError
+from ..errors import FusionAdapterError, OptionError
 from ..weights import bundled_weights
 
 ConfigT = TypeVar("ConfigT")
@@ -25,7 +26,11 @@ def build_configured(
     valid = {f.name for f in dataclasses.fields(base)}
     unknown = sorted(set(overrides) - valid)
     if unknown:
-        raise TypeError(f"unknown {family} option(s) {unknown}; valid: checkpoint and {sorted(valid)}")
+        close = difflib.get_close_matches(unknown[0], [*valid, "checkpoint", "pretrained"], n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise OptionError(
+            f"unknown {family} option(s) {unknown}{hint}; valid: checkpoint, pretrained and {sorted(valid)}"
+        )
     return build(dataclasses.replace(base, **overrides))
 
 
