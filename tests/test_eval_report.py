@@ -66,7 +66,8 @@ def test_other_conventions_and_exclusion(setup):
 def test_missing_results(setup):
     dataset, oracle, half, _ = setup
     (half / "Bulb_1.txt").unlink()
-    with pytest.raises(FileNotFoundError, match=r"Bulb_1\.txt; run the tracker on them or pass skip_missing"):
+    with pytest.raises(FileNotFoundError, match=r"Bulb_1\.txt; run the tracker on them, or pass skip_missing=True "
+                       r"\(--skip-missing\)"):
         evaluate(dataset, {"oracle": oracle, "half": half})
     evaluation = evaluate(dataset, {"oracle": oracle, "half": half}, skip_missing=True)
     assert evaluation.missing == {"half": ["Bulb_1"]} and "Bulb_1" not in evaluation.sequences

@@ -112,7 +112,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--force", action="store_true",
-        help="score results whose record says they were made on another benchmark (other lengths or first boxes)",
+        help="score results whose record says they were made on another benchmark (other lengths, first boxes, "
+        "dataset kind, split or second sensor) or whose files changed after the run",
     )  # fmt: skip
     parser.add_argument("--per-sequence", action="store_true", help="also print every sequence's scores")
 
@@ -169,6 +170,9 @@ def _report(
 def _print_adjustments(evaluation: Evaluation | MetricEvaluation) -> None:
     for name, missing in evaluation.missing.items():
         print(f"{name}: no results for {len(missing)} sequence(s), left out for all: {', '.join(missing)}")
+    for name, notes in evaluation.notes.items():
+        for note in notes:
+            print(f"{name}: note: {note}")
     for name, notes in evaluation.adjusted.items():
         print(f"{name}: {len(notes)} sequence(s) do not fit the benchmark and were scored as asked:")
         for note in notes:

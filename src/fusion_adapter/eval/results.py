@@ -1,10 +1,11 @@
 """Score result folders against a dataset: overall, per sequence and per attribute.
 
 Results are checked against the benchmark before they are scored: a sequence whose record
-(``<name>_record.json``, written by the runner) names another frame count or first box, or whose
-results file changed after the run, is refused (``force=True`` scores it anyway); results without a
-record (pytracking, got10k) must have one row per ground-truth frame unless ``pad=True`` asks for the
-convention's padding rule.
+(``<name>_record.json``, written by the runner) names another frame count or first box, another dataset kind,
+a split that does not take the sequence or another second sensor (or preparation), or whose results file (or,
+for the long-term metric, confidence file) changed after the run, is refused (``force=True`` scores it
+anyway); results without a record (pytracking, got10k) must have one row per ground-truth frame unless
+``pad=True`` asks for the convention's padding rule.
 
 ``evaluate_longterm`` (VOT's long-term precision / recall / F-score, which also reads each sequence's
 ``<name>_confidence.txt``) and ``evaluate_rgbt`` (LasHeR's or RGBT234's scores) check result folders the same
@@ -28,7 +29,16 @@ from ..errors import FusionAdapterError, MissingFileError, UnknownNameError
 from .longterm import LongTermResult, longterm
 from .metrics import OPEResult, aggregate_ope, ope
 from .rgbt import RGBTResult, rgbt
-from .runner import confidence_path, read_record, read_results, record_path, results_path
+from .runner import (
+    MadeOn,
+    confidence_path,
+    made_on_mismatch,
+    read_record,
+    read_results,
+    record_path,
+    results_path,
+    unchecked_summary,
+)
 
 
 class ResultsMismatchError(FusionAdapterError):
@@ -57,6 +67,7 @@ class Evaluation:
     attribute_counts: dict[str, int]
     missing: dict[str, list[str]] = field(default_factory=dict)
     adjusted: dict[str, list[str]] = field(default_factory=dict)  # result set -> what force/pad let through
+    notes: dict[str, list[str]] = field(default_factory=dict)  # result set -> what was scored with a remark
 
     def __getitem__(self, name: str) -> TrackerEvaluation:
         for tracker in self.trackers:
@@ -80,12 +91,15 @@ def evaluate(
 
     A sequence without a results file is an error; with ``skip_missing`` it is left out for every
     result set (so all are compared on the same sequences) and listed in ``Evaluation.missing``.
-    Results whose record names another frame count or first box than the dataset's are refused
-    (``ResultsMismatchError``) unless ``force``; results without a record must have one row per frame
+    Results whose record names another frame count or first box than the dataset's, another dataset kind, a
+    split that does not take the sequence or another second sensor, or whose file changed after the run, are
+    refused (``ResultsMismatchError``) unless ``force``; results without a record must have one row per frame
     unless ``pad`` (or ``force``) lets the convention pad or cut them. What was let through is listed in
-    ``Evaluation.adjusted``.
+    ``Evaluation.adjusted``. ``Evaluation.notes`` says what was scored with a remark: records (of older releases)
+    that could not show an entry, and results whose sensor was prepared otherwise than this dataset reads it
+    (another depth form, say: the ground truth is the same, so they are scored).
     """
-    scored, folders, predictions, missing, adjusted = _gather(
+    scored, folders, predictions, missing, adjusted, notes = _gather(
         dataset,
         results,
         skip_missing=skip_missing,
@@ -125,6 +139,7 @@ def evaluate(
         attribute_counts=counts,
         missing=missing,
         adjusted=adjusted,
+        notes=notes,
     )
 
 
@@ -132,9 +147,21 @@ def _box(values: Sequence[float]) -> str:
     return "(" + ", ".join(f"{float(v):g}" for v in values) + ")"
 
 
-def record_mismatch(record: Mapping[str, Any], sequence: TrackingSequence, results_file: Path) -> list[str]:
-    """What differs between a results record and the sequence it is scored on (empty when they fit)."""
-    problems = []
+def record_mismatch(
+    record: Mapping[str, Any], sequence: TrackingSequence, results_file: Path, *, confidences: bool = False
+) -> list[str]:
+    """What differs between a results record and the sequence it is scored on (empty when they fit); with
+    ``confidences`` the confidence file beside ``results_file`` must be the one the record names, too."""
+    return _record_check(record, sequence, results_file, confidences).differences
+
+
+def _record_check(
+    record: Mapping[str, Any], sequence: TrackingSequence, results_file: Path, confidences: bool
+) -> MadeOn:
+    """:func:`record_mismatch`'s problems (``differences``), the sensor's other preparation, and what could not
+    be checked because the record lacks it."""
+    made_on = made_on_mismatch(record, sequence)
+    problems, unchecked = made_on.differences, made_on.unchecked
     if record.get("frames") != len(sequence):
         problems.append(f"it was tracked on {record.get('frames')} frames, the dataset has {len(sequence)}")
     try:
@@ -144,9 +171,20 @@ def record_mismatch(record: Mapping[str, Any], sequence: TrackingSequence, resul
     if recorded_box.shape != (4,) or not np.allclose(recorded_box, sequence.gt_boxes[0]):
         problems.append(f"its first box was {_box(recorded_box)}, the dataset's is {_box(sequence.gt_boxes[0])}")
     expected = record.get("results_sha256")
-    if expected and hashlib.sha256(results_file.read_bytes()).hexdigest() != expected:
+    if expected and _file_sha256(results_file) != expected:
         problems.append(f"{results_file.name} was changed after the run (its SHA-256 differs from the record's)")
-    return problems
+    if confidences:
+        scores = results_file.with_name(confidence_path(".", sequence.name).name)
+        if "confidence_sha256" not in record:
+            unchecked.append("the confidences")
+        elif scores.is_file() and _file_sha256(scores) != record["confidence_sha256"]:
+            changed = "was changed after the run" if record["confidence_sha256"] else "was not written by the run"
+            problems.append(f"{scores.name} {changed} (its SHA-256 differs from the record's)")
+    return made_on
+
+
+def _file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _made_on(record: Mapping[str, Any]) -> str:
@@ -156,11 +194,14 @@ def _made_on(record: Mapping[str, Any]) -> str:
 
 
 def _checked_results(
-    name: str, folder: Path, sequences: list[TrackingSequence], *, force: bool, pad: bool
-) -> tuple[dict[str, np.ndarray], list[str]]:
-    """Read a result set's files and check them against the sequences; refuse mismatches unless allowed."""
+    name: str, folder: Path, sequences: list[TrackingSequence], *, force: bool, pad: bool, confidences: bool
+) -> tuple[dict[str, np.ndarray], list[str], list[str]]:
+    """Read a result set's files and check them against the sequences; refuse mismatches unless allowed.
+    Returns the boxes, what force/pad let through, and what was scored with a remark."""
     boxes: dict[str, np.ndarray] = {}
     notes: list[str] = []
+    unchecked: dict[str, list[str]] = {}
+    prepared: dict[str, list[str]] = {}
     refused: list[tuple[str, str]] = []  # (message, fix)
     for sequence in sequences:
         path = results_path(folder, sequence.name)
@@ -168,7 +209,12 @@ def _checked_results(
         boxes[sequence.name] = pred
         record = read_record(folder, sequence.name)
         if record is not None:
-            problems = record_mismatch(record, sequence, path)
+            made_on = _record_check(record, sequence, path, confidences)
+            problems = made_on.differences
+            if made_on.unchecked:
+                unchecked[sequence.name] = made_on.unchecked
+            if made_on.preparation:
+                prepared[sequence.name] = made_on.preparation
             if not problems:
                 continue
             what = f"sequence {sequence.name}: " + "; ".join(problems) + f" (tracked on {_made_on(record)})"
@@ -196,7 +242,16 @@ def _checked_results(
         message, fix = refused[0]
         more = f" ({len(refused) - 1} more sequence(s) of this result set do not fit either)" * (len(refused) > 1)
         raise ResultsMismatchError(f"result set {name!r}: {message}{more}; {fix}")
-    return boxes, notes
+    remarks = []
+    if unchecked:
+        remarks.append(f"{len(unchecked)} record(s) could not show {unchecked_summary(unchecked)}; scored")
+    if prepared:
+        example = next(iter(prepared))
+        remarks.append(
+            f"{len(prepared)} sequence(s) were tracked on the sensor prepared otherwise (e.g. {example}: "
+            f"{'; '.join(prepared[example])}); scored, as their ground truth is the same"
+        )
+    return boxes, notes, remarks
 
 
 def read_confidences(path: str | Path) -> np.ndarray:
@@ -239,6 +294,7 @@ class MetricEvaluation:
     folders: dict[str, Path]
     missing: dict[str, list[str]] = field(default_factory=dict)
     adjusted: dict[str, list[str]] = field(default_factory=dict)
+    notes: dict[str, list[str]] = field(default_factory=dict)
 
     def __getitem__(self, name: str) -> LongTermResult | RGBTResult:
         if name not in self.results:
@@ -255,17 +311,21 @@ def _gather(
     pad: bool,
     caller: str = "evaluation",
     partial_hint: str = "these metrics need a box (or an absent mark) for every frame",
+    confidences: bool = False,
 ) -> tuple[
     list[TrackingSequence],
     dict[str, Path],
     dict[str, dict[str, np.ndarray]],
     dict[str, list[str]],
     dict[str, list[str]],
+    dict[str, list[str]],
 ]:
-    """The checks every evaluation makes: results for every sequence (or skip_missing), fitting the benchmark.
+    """The checks every evaluation makes: results for every sequence (or skip_missing), fitting the benchmark
+    (``confidences``: the confidence files too, for the metrics that read them).
 
-    Returns the scored sequences, folders, predictions, missing and adjusted; ``caller`` and ``partial_hint``
-    word the errors for no result set and for sequences without per-frame ground truth.
+    Returns the scored sequences, folders, predictions, missing, adjusted and notes (per result set, what was
+    scored with a remark); ``caller`` and ``partial_hint`` word the errors for no result set and
+    for sequences without per-frame ground truth.
     """
     if not results:
         raise FusionAdapterError(f"{caller} needs at least one result set: {{'name': results_dir}}")
@@ -287,7 +347,8 @@ def _gather(
         name, names = next(iter(missing.items()))
         raise MissingFileError(
             f"result set {name!r} has no results for {len(names)} sequence(s), e.g. "
-            f"{results_path(folders[name], names[0])}; run the tracker on them or pass skip_missing=True"
+            f"{results_path(folders[name], names[0])}; run the tracker on them, or pass skip_missing=True "
+            "(--skip-missing) to score only the sequences every result set has"
         )
     left_out = {n for names in missing.values() for n in names}
     scored = [s for s in sequences if s.name not in left_out]
@@ -295,11 +356,16 @@ def _gather(
         raise FusionAdapterError("no sequence has results in every result set; nothing to compare")
     predictions: dict[str, dict[str, np.ndarray]] = {}
     adjusted: dict[str, list[str]] = {}
+    remarks: dict[str, list[str]] = {}
     for name, folder in folders.items():
-        predictions[name], notes = _checked_results(name, folder, scored, force=force, pad=pad)
+        predictions[name], notes, remarked = _checked_results(
+            name, folder, scored, force=force, pad=pad, confidences=confidences
+        )
         if notes:
             adjusted[name] = notes
-    return scored, folders, predictions, missing, adjusted
+        if remarked:
+            remarks[name] = remarked
+    return scored, folders, predictions, missing, adjusted, remarks
 
 
 def _fit_length(boxes: np.ndarray, count: int, fill: float) -> np.ndarray:
@@ -334,8 +400,8 @@ def evaluate_longterm(
     frame of each sequence. Results are checked as :func:`evaluate` checks them; ``pad``/``force`` pad a
     short result with empty boxes that are never reported.
     """
-    scored, folders, predictions, missing, adjusted = _gather(
-        dataset, results, skip_missing=skip_missing, force=force, pad=pad
+    scored, folders, predictions, missing, adjusted, notes = _gather(
+        dataset, results, skip_missing=skip_missing, force=force, pad=pad, confidences=True
     )
     gts = []
     for sequence in scored:
@@ -366,6 +432,7 @@ def evaluate_longterm(
         folders=folders,
         missing=missing,
         adjusted=adjusted,
+        notes=notes,
     )
 
 
@@ -385,7 +452,7 @@ def evaluate_rgbt(
     boxes its reader keeps). Results are checked as :func:`evaluate` checks them; ``pad``/``force`` pad a
     short result with zero boxes (failures).
     """
-    scored, folders, predictions, missing, adjusted = _gather(
+    scored, folders, predictions, missing, adjusted, notes = _gather(
         dataset, results, skip_missing=skip_missing, force=force, pad=pad
     )
     gts_aux = None
@@ -412,4 +479,5 @@ def evaluate_rgbt(
         folders=folders,
         missing=missing,
         adjusted=adjusted,
+        notes=notes,
     )

@@ -40,13 +40,13 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..data.dataset import ON_ERROR, DatasetError, SkippedSequence
+from ..data.dataset import ON_ERROR, DatasetError, SkippedSequence, get_split
 from ..data.multimodal import aux_channels
 from ..data.sequence import FrameReadError, TrackingSequence
 from ..errors import FusionAdapterError, StateError
 from ..fileio import atomic_write_text
+from ..sensor import SENSOR_KEYS, check_sensor, sensor_mismatch, sensor_record
 from ..threads import threads_per_worker, using_threads
-from ..sensor import check_sensor, sensor_record
 from .protocol import Box, Tracker
 
 TrackerOrFactory = Tracker | Callable[[], Tracker]
@@ -55,6 +55,10 @@ RECORD_FORMAT = "fusion-adapter-results"
 RECORD_VERSION = 1
 #: The run settings that must agree before a resumed run may keep results already in the folder.
 IDENTITY_KEYS: tuple[str, ...] = ("tracker", "adapter_sha256", "precision", "tracker_precision")
+#: What the results were made on beside the frame count and first box, compared by resume and by ``evaluate``:
+#: the dataset's kind, the split the sequence was tracked in (it must take the sequence) and the second sensor
+#: with its preparation (``aux``). A record of an older release that lacks one is kept, with a note saying so.
+BENCHMARK_KEYS: tuple[str, ...] = ("dataset", "split", "aux")
 #: What an identity key means when a record (of an older release) lacks it.
 IDENTITY_DEFAULTS: dict[str, Any] = {"precision": "float32", "tracker_precision": "float32"}
 #: Record keys the runner fills per sequence; a caller's provenance may not use them.
@@ -73,6 +77,7 @@ class RunSummary:
     tracked: list[str] = field(default_factory=list)
     already_done: list[str] = field(default_factory=list)
     skipped: list[SkippedSequence] = field(default_factory=list)
+    unchecked: dict[str, list[str]] = field(default_factory=dict)  # kept sequence -> what its old record lacks
     frames: int = 0
     seconds: float = 0.0
     workers: int = 1
@@ -84,15 +89,27 @@ class RunSummary:
         return self.frames / self.seconds if self.seconds > 0 else float("nan")
 
     def __str__(self) -> str:
-        how = "" if self.threads is None else (
-            f" ({self.workers} worker{'s' * (self.workers > 1)} x {self.threads} thread{'s' * (self.threads > 1)})"
-        )
+        how = ""
+        if self.threads is not None:
+            plural = "s" * (self.workers > 1), "s" * (self.threads > 1)
+            how = f" ({self.workers} worker{plural[0]} x {self.threads} thread{plural[1]})"
         lines = [
             f"tracked {len(self.tracked)} sequence(s), {self.frames} frames at {self.fps:.1f} FPS{how}; "
             f"{len(self.already_done)} already finished; results in {self.results_dir}"
         ]
         lines.extend(f"skipped {s.name}: {s.reason}" for s in self.skipped)
+        if self.unchecked:
+            lines.append(
+                f"note: {len(self.unchecked)} finished sequence(s) were kept without checking "
+                f"{unchecked_summary(self.unchecked)}: their records predate these entries"
+            )
         return "\n".join(lines)
+
+
+def unchecked_summary(unchecked: Mapping[str, Sequence[str]]) -> str:
+    """``the split, the sensor (e.g. Beaker_1)``: what could not be checked, for a note over many sequences."""
+    what = sorted({item for items in unchecked.values() for item in items})
+    return f"{', '.join(what)} (e.g. {next(iter(unchecked))})"
 
 
 def results_path(results_dir: str | Path, name: str) -> Path:
@@ -130,8 +147,9 @@ def write_results(
 ) -> Path:
     """Write one sequence's boxes (tab separated, truncated to int as pytracking does) and times, atomically.
 
-    With ``record`` (see :func:`sequence_record`) ``<name>_record.json`` is written too, with the results
-    file's SHA-256, before the results file; without one a stale record of an earlier run is removed.
+    With ``record`` (see :func:`sequence_record`) ``<name>_record.json`` is written too, with the SHA-256 of the
+    results file and of the confidence file (None without one), before the results file; without one a stale
+    record of an earlier run is removed.
     ``confidences`` (one score per frame) go to ``<name>_confidence.txt``, also before the results file;
     without them a stale confidence file is removed.
     """
@@ -139,6 +157,7 @@ def write_results(
     results_dir.mkdir(parents=True, exist_ok=True)
     text = _format_rows(boxes)
     atomic_write_text(times_path(results_dir, name), "".join(f"{t:f}\n" for t in times))
+    confidence_sha = None
     if confidences is None:
         confidence_path(results_dir, name).unlink(missing_ok=True)
     else:
@@ -147,14 +166,20 @@ def write_results(
             raise FusionAdapterError(
                 f"sequence {name}: {len(scores)} confidences for {len(boxes)} boxes; give one score per frame"
             )
-        atomic_write_text(confidence_path(results_dir, name), "".join(f"{float(v)!r}\n" for v in scores))
+        confidence_text = "".join(f"{float(v)!r}\n" for v in scores)
+        confidence_sha = _sha256(confidence_text)
+        atomic_write_text(confidence_path(results_dir, name), confidence_text)
     if record is None:
         record_path(results_dir, name).unlink(missing_ok=True)
     else:
-        full = {**record, "results_sha256": hashlib.sha256(text.encode("utf-8")).hexdigest()}
+        full = {**record, "results_sha256": _sha256(text), "confidence_sha256": confidence_sha}
         atomic_write_text(record_path(results_dir, name), json.dumps(full, indent=2) + "\n")
     atomic_write_text(results_path(results_dir, name), text)
     return results_path(results_dir, name)
+
+
+def _sha256(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def read_results(path: str | Path) -> np.ndarray:
@@ -271,8 +296,62 @@ def check_first_box(sequence: TrackingSequence) -> None:
         )
 
 
-def _resume_conflict(record: Mapping[str, Any], expected: Mapping[str, Any]) -> str | None:
-    """What makes results already in the folder not those this run would write, or None."""
+def _as_json(value: Any) -> Any:
+    """``value`` as it reads back from a record (tuples as lists, paths as strings), to compare with one."""
+    return json.loads(json.dumps(value, default=str))
+
+
+@dataclass
+class MadeOn:
+    """How a results record's benchmark side (:data:`BENCHMARK_KEYS`) compares with a sequence: ``differences``
+    (another dataset kind, a split that does not take the sequence, another second sensor), ``preparation``
+    (the same sensor prepared otherwise: channels, preprocessing, bit depth) and ``unchecked`` (what the record,
+    of an older release, lacks)."""
+
+    differences: list[str] = field(default_factory=list)
+    preparation: list[str] = field(default_factory=list)
+    unchecked: list[str] = field(default_factory=list)
+
+
+def made_on_mismatch(record: Mapping[str, Any], sequence: TrackingSequence) -> MadeOn:
+    """Compare what ``record`` says its results were made on with ``sequence`` (see :class:`MadeOn`)."""
+    found = MadeOn()
+    labels = {"dataset": "the dataset kind", "split": "the split", "aux": "the sensor"}
+    found.unchecked = [labels[key] for key in BENCHMARK_KEYS if key not in record]
+    kind = sequence.dataset or None
+    if "dataset" in record and record["dataset"] != kind:
+        found.differences.append(f"it was tracked on a dataset of kind {record['dataset']!r}, this one is {kind!r}")
+    split = record.get("split")
+    if split:
+        try:
+            takes = get_split(str(split)).accepts(sequence)
+        except (FusionAdapterError, ValueError):
+            found.unchecked.append(f"the split {split!r} (not a split this release can read)")
+        else:
+            if not takes:
+                found.differences.append(
+                    f"it was tracked in split {split!r}, which does not take sequence {sequence.name}"
+                )
+    if "aux" in record:
+        recorded = _as_json(sensor_record(record["aux"]))
+        current = _as_json(sensor_record(sequence.meta.get("aux")))
+        modalities = [None if r is None else r.get("modality", "?") for r in (recorded, current)]
+        difference = sensor_mismatch(current, recorded)
+        if "?" not in modalities and modalities[0] != modalities[1]:
+            found.differences.append(f"its second sensor differs: {difference} by this sequence")
+        elif difference:
+            found.preparation.append(f"its sensor was prepared otherwise: {difference} by this sequence")
+        if recorded and current:
+            found.unchecked += [f"the sensor's {key}" for key in SENSOR_KEYS if (key in recorded) != (key in current)]
+    return found
+
+
+def _resume_conflict(
+    record: Mapping[str, Any], expected: Mapping[str, Any], sequence: TrackingSequence
+) -> tuple[str | None, list[str]]:
+    """What makes results already in the folder not those this run would write (None when they are), and what
+    could not be checked because the record lacks it."""
+
     def value(data: Mapping[str, Any], key: str) -> Any:
         return data.get(key, IDENTITY_DEFAULTS.get(key))
 
@@ -285,7 +364,9 @@ def _resume_conflict(record: Mapping[str, Any], expected: Mapping[str, Any]) -> 
         differences.append(f"{record.get('frames')} frames (the dataset has {expected['frames']})")
     elif not np.allclose(np.asarray(record.get("first_box", []), dtype=np.float64), expected["first_box"]):
         differences.append(f"first box {record.get('first_box')} (the dataset's is {expected['first_box']})")
-    return "; ".join(differences) or None
+    made_on = made_on_mismatch(record, sequence)  # a folder never mixes inputs: preparation counts here too
+    differences += [f"a record saying {what}" for what in made_on.differences + made_on.preparation]
+    return "; ".join(differences) or None, made_on.unchecked
 
 
 def is_finished(results_dir: str | Path, sequence: TrackingSequence) -> bool:
@@ -481,7 +562,7 @@ def run_tracker(
     instead of stopping. ``provenance`` (``tracker``, ``adapter``, ``adapter_sha256``, ``precision``,
     ``tracker_precision``, any JSON extras) goes into every ``<name>_record.json``; results already in the
     folder are kept only when their record names the same tracker, adapter checksum, precisions, frame
-    count and first box, and were made on the same kind of dataset, within their recorded split, from the
+    count and first box, and they were made on the same kind of dataset, within their recorded split, from the
     same sensor prepared the same way. Each record notes the ``threads`` it was tracked with.
     """
     if on_error not in ON_ERROR:
@@ -510,13 +591,17 @@ def run_tracker(
         records[sequence.name] = sequence_record(sequence, run, dataset)
         if is_finished(results_dir, sequence):
             existing = read_record(results_dir, sequence.name)
-            conflict = None if existing is None else _resume_conflict(existing, records[sequence.name])
+            conflict, unchecked = (
+                (None, []) if existing is None else _resume_conflict(existing, records[sequence.name], sequence)
+            )
             if conflict:
                 raise FusionAdapterError(
                     f"{results_path(results_dir, sequence.name)} is already there but was made with {conflict}; "
                     "write into another results folder, or delete that sequence's files to track it again"
                 )
             summary.already_done.append(sequence.name)
+            if unchecked:
+                summary.unchecked[sequence.name] = unchecked
         else:
             todo.append(sequence)
     if not todo:
@@ -558,7 +643,7 @@ def run_tracker(
 
 _SPAWN_HINT = (
     "; spawned workers import the main script again, so in a script call run_tracker under "
-    "`if __name__ == \"__main__\":`, or pass threads=1 (forked workers)"
+    '`if __name__ == "__main__":`, or pass threads=1 (forked workers)'
 )
 
 
@@ -595,9 +680,10 @@ def _run_parallel(
     queue = context.Queue()
     processes = [
         context.Process(
-            target=_worker, args=(tracker, todo[w::workers], results_dir, on_error, queue, records, threads),
+            target=_worker,
+            args=(tracker, todo[w::workers], results_dir, on_error, queue, records, threads),
             daemon=True,
-        )  # fmt: skip
+        )
         for w in range(workers)
     ]
     for process in processes:
