@@ -22,18 +22,22 @@ from fusion_adapter.data.synthetic import get_preset, portable, render_key, rend
 from fusion_adapter.data.synthetic.benchmark import SequenceKey
 
 ROOT = Path(__file__).resolve().parents[1]
-#: Sequences that exercise every code path: glass and opaque targets, refraction, camouflage, depth, blur bursts.
-KEYS = [SequenceKey("WubbleBubble", 1), SequenceKey("OpaqueBox", 1, True)]
+#: Sequences that exercise every code path: glass and opaque targets, refraction, camouflage, depth, infrared,
+#: low light, blur bursts.
+KEYS = [("rgbd-camo-tiny", SequenceKey("WubbleBubble", 1)),
+        ("rgbd-camo-tiny", SequenceKey("OpaqueBox", 1, "camouflaged")),
+        ("rgbt-tiny", SequenceKey("GlassBall", 1, "low-light"))]
 
 
 def render_digest() -> str:
-    """sha256 of the frames, masks, depth and labels of KEYS in rgbd-camo-tiny (seed 0), and two ISA-sensitive
-    library ops (linspace, sigmoid), the control that shows whether an emulation took effect."""
+    """sha256 of the frames, masks, depth, infrared and labels of KEYS (seed 0), and two ISA-sensitive library ops
+    (linspace, sigmoid), the control that shows whether an emulation took effect."""
     frames = hashlib.sha256()
-    for key in KEYS:
-        seq = render_key(get_preset("rgbd-camo-tiny"), 0, key)
-        for a in (seq.frames, seq.masks, seq.target_masks, seq.depth, seq.boxes):
-            frames.update(np.ascontiguousarray(a).tobytes())
+    for preset, key in KEYS:
+        seq = render_key(get_preset(preset), 0, key)
+        for a in (seq.frames, seq.masks, seq.target_masks, seq.depth, seq.infrared, seq.boxes):
+            if a is not None:
+                frames.update(np.ascontiguousarray(a).tobytes())
         frames.update(json.dumps(seq.attributes, sort_keys=True).encode())
     control = torch.cat([torch.linspace(-1, 1, 192), torch.sigmoid(torch.linspace(-6, 6, 1000))])
     return json.dumps({"frames": frames.hexdigest(), "control": hashlib.sha256(control.numpy().tobytes()).hexdigest(),
@@ -73,10 +77,10 @@ EXACT_OPS = {
     "contiguous", "copy_", "detach", "detach_", "div", "eq", "expand", "expand_as", "flatten", "floor", "full",
     "full_like", "gather", "ge", "gt", "index", "index_put_", "index_select", "le", "lift_fresh", "lt", "max",
     "maximum", "meshgrid", "min", "minimum", "movedim", "mul", "narrow", "ne", "neg", "ones_like", "pad", "permute",
-    "pow", "reciprocal", "repeat_interleave", "reshape", "resolve_conj", "resolve_neg", "rsub", "searchsorted",
-    "select", "slice", "sqrt", "stack", "sub", "sum", "to", "unbind", "unsqueeze", "view", "where", "zeros",
-    "zeros_like", "__and__", "__or__", "__lshift__", "bitwise_not", "logical_not", "is_nonzero", "_to_copy", "item",
-    "_local_scalar_dense",
+    "pow", "reciprocal", "repeat", "repeat_interleave", "reshape", "resolve_conj", "resolve_neg", "rsub",
+    "searchsorted", "select", "slice", "sqrt", "stack", "sub", "sum", "to", "unbind", "unsqueeze", "view", "where",
+    "zeros", "zeros_like", "__and__", "__or__", "__lshift__", "bitwise_not", "logical_not", "is_nonzero", "_to_copy",
+    "item", "_local_scalar_dense",
 }
 
 
@@ -107,7 +111,8 @@ def test_the_renderer_uses_only_exactly_rounded_torch_ops() -> None:
     with mode:
         for cls in ("WubbleBubble", "Bulb", "OpaqueMug"):
             render_sequence(cls, 96, 72, 6, np.random.default_rng(3), aim={"MB", "FM", "IV", "BC", "POC"},
-                            depth_rng=np.random.default_rng(1), camouflage_rng=np.random.default_rng(2))
+                            depth_rng=np.random.default_rng(1), camouflage_rng=np.random.default_rng(2),
+                            thermal_rng=np.random.default_rng(5), low_light_rng=np.random.default_rng(6))
     assert not mode.problems, (f"the renderer called {sorted(mode.problems)}, whose bits differ between CPUs; "
                                "use fusion_adapter.data.synthetic.portable")
 
@@ -127,7 +132,8 @@ def test_the_planning_never_calls_the_platforms_transcendental_functions(monkeyp
         monkeypatch.setattr(module, name, refuse(module, name))
     for cls in ("WubbleBubble", "OpaqueToy"):
         render_sequence(cls, 96, 72, 6, np.random.default_rng(4), aim={"MB", "FM", "SV", "ARC", "LR", "ROT", "OV"},
-                        depth_rng=np.random.default_rng(1), camouflage_rng=np.random.default_rng(2))
+                        depth_rng=np.random.default_rng(1), camouflage_rng=np.random.default_rng(2),
+                        thermal_rng=np.random.default_rng(5), low_light_rng=np.random.default_rng(6))
 
 
 def test_portable_math_is_accurate_for_tensors_arrays_and_floats() -> None:

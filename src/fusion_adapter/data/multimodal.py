@@ -93,10 +93,17 @@ class _Preprocessing:
             image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB if image.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
         return image
 
-    def read_file(self, path: Path, label: str) -> np.ndarray:
-        """Decode a file and prepare it (``prepare(decode(path))``); FrameReadError names ``label`` (frame and
-        sequence) and the fix for a file of the wrong kind."""
-        return self.prepare(self.decode(path, label), f"{label} ({path})")
+    def read_file(self, path: Path, label: str, offset: tuple[int, int] | None = None,
+                  bit_depth: int | None = None) -> np.ndarray:
+        """Decode a file, register it by ``offset`` (:func:`register`) and prepare it; FrameReadError names ``label``
+        (frame and sequence) and the fix for a file of the wrong kind, or of another ``bit_depth`` than given."""
+        raw = self.decode(path, label)
+        if bit_depth is not None and (bits := self.bit_depth(raw, label)) != bit_depth:
+            raise FrameReadError(
+                f"{label}: the {self.sensor} frame {path.name} is {bits}-bit but the sequence's first {self.sensor} "
+                f"frame is {bit_depth}-bit; they would be scaled by different rules: use files of one bit depth"
+            )
+        return self.prepare(raw if offset is None else register(raw, offset), f"{label} ({path})")
 
 
 @dataclass(frozen=True)
@@ -278,15 +285,7 @@ class StackedFrames:
         label = f"frame {index} of sequence {self.sequence}"
         color_path, aux_path = self.color_paths[index], self.aux_paths[index]
         color = cv2.cvtColor(decode_image_file(color_path, cv2.IMREAD_COLOR, what=f"colour {label}"), cv2.COLOR_BGR2RGB)
-        raw = self.prepare.decode(aux_path, label)
-        if self.bit_depth is not None and (bits := ThermalPreprocessing.bit_depth(raw, label)) != self.bit_depth:
-            raise FrameReadError(
-                f"{label}: the infrared frame {aux_path.name} is {bits}-bit but the sequence's first infrared frame is "
-                f"{self.bit_depth}-bit; they would be scaled by different rules: use files of one bit depth"
-            )
-        if self.offset is not None:
-            raw = register(raw, self.offset)
-        aux = self.prepare.prepare(raw, f"{label} ({aux_path})")
+        aux = self.prepare.read_file(aux_path, label, self.offset, self.bit_depth)
         if aux.shape[:2] != color.shape[:2]:
             (h, w), (ah, aw), sensor = color.shape[:2], aux.shape[:2], self.prepare.sensor
             raise FrameReadError(
@@ -607,8 +606,10 @@ def load_vot_rgbd(
 INFRARED_OFFSET = "infrared_offset.txt"
 
 
-def _read_offset(path: Path) -> tuple[int, int] | None:
-    """The (dx, dy) of an offset file (None when there is none): two whole numbers of pixels on one line."""
+def read_infrared_offset(sequence_dir: Path) -> tuple[int, int] | None:
+    """The (dx, dy) of a sequence's ``infrared_offset.txt`` (None when it has none): two whole numbers of pixels
+    on one line; DatasetError names the file otherwise."""
+    path = sequence_dir / INFRARED_OFFSET
     if not path.is_file():
         return None
     lines = [line for line in _read_text(path, "infrared offset").splitlines() if line.strip()]
@@ -653,7 +654,7 @@ def _load_rgbt(
             prepare=prepare,
             masks=True,
             check_frames=check_frames,
-            offset=_read_offset(folder / INFRARED_OFFSET),
+            offset=read_infrared_offset(folder),
         )
         if extra_meta is not None:
             sequence.meta.update(extra_meta(folder, len(sequence.gt_boxes)))

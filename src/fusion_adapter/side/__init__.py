@@ -6,7 +6,7 @@ of the same crops, or both (its ``side_input``, see :mod:`.base`) to one feature
 declares ``feature_info`` (channels, stride per output) so adapters size themselves.
 """
 
-from . import camouflage  # noqa: F401  (registers camouflage_tiny)
+from . import camouflage, thermal  # noqa: F401  (register camouflage_tiny and thermal_tiny)
 from .base import (
     AUX_SCALE,
     IMAGENET_MEAN,

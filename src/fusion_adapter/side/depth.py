@@ -78,6 +78,8 @@ class DepthResNetBranch(SideBranch):
     the [0, 1] aux channels (None: :func:`default_aux_normalisation`); ``input_size`` resizes first.
     """
 
+    aux_modality = "depth"  # the sensor whose channels it reads
+
     def __init__(
         self,
         config: DepthResNetConfig = RESNET18,
@@ -219,9 +221,13 @@ def load_depth_branch(path: str | Path, **kwargs: Any) -> DepthResNetBranch:
 
 
 def _build(
-    config: DepthResNetConfig, checkpoint: str | Path | Mapping[str, torch.Tensor] | None, strict: bool, **kwargs: Any
+    config: DepthResNetConfig,
+    checkpoint: str | Path | Mapping[str, torch.Tensor] | None,
+    strict: bool,
+    branch_class: type[DepthResNetBranch] = DepthResNetBranch,
+    **kwargs: Any,
 ) -> DepthResNetBranch:
-    branch = DepthResNetBranch(config, **kwargs)
+    branch = branch_class(config, **kwargs)
     if checkpoint is not None:
         load_depth_resnet_weights(branch, checkpoint, strict=strict)
     return branch

@@ -2,11 +2,14 @@
 
 The data are sequence folders with masks, as the synthetic benchmarks write them: TOTB-style
 ``<root>/<Class>/<Class>_<N>/img/00001.jpg`` with ``mask/00001.png`` (uint8, 0 background, 255 object;
-the class level may be absent), or DepthTrack-style ``<root>/<seq>/color/00000001.jpg`` with
-``depth/00000001.png`` (16-bit millimetres) and ``mask/00000001.png``. :data:`BRANCHES` says what each
-trainable branch is built from and reads: RGB branches get the frames in the tracker's normalisation,
-depth branches the depth frames prepared as the readers prepare them (:func:`~fusion_adapter.data.
-multimodal.prepare_depth`), as uint8 x ``AUX_SCALE``, and learn the object mask from depth alone.
+the class level may be absent), DepthTrack-style ``<root>/<seq>/color/00000001.jpg`` with
+``depth/00000001.png`` (16-bit millimetres) and ``mask/00000001.png``, or LasHeR-style
+``<root>/<seq>/visible/v000000.jpg`` with ``infrared/i000000.png`` and ``mask/000000.png`` (masks pair with
+frames by the number that ends their names). :data:`BRANCHES` says what each trainable branch is built from
+and reads: RGB branches get the frames in the tracker's normalisation, depth and thermal branches the depth or
+infrared frames prepared as the readers prepare them (:class:`~fusion_adapter.data.multimodal.
+DepthPreprocessing`, :class:`~fusion_adapter.data.multimodal.ThermalPreprocessing`; infrared registered by the
+sequence's ``infrared_offset.txt``), as uint8 x ``AUX_SCALE``, and learn the object mask from that sensor alone.
 Sequences, not frames, are split into training and held-out sets, so the reported mIoU (mean over
 background and object of the IoU accumulated over the held-out frames) measures frames of unseen
 sequences. A small segmentation head on the branch's features exists only for training; it is saved
@@ -18,6 +21,7 @@ from __future__ import annotations
 import fnmatch
 import logging
 import random
+import re
 import shlex
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -34,24 +38,32 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..binding import IMAGENET
-from ..data.multimodal import DepthPreprocessing
+from ..data.multimodal import DepthPreprocessing, ThermalPreprocessing, read_infrared_offset
 from ..errors import FusionAdapterError, MissingFileError
 from ..train.loop import Job, Optimization, TrainingLoop
 from .base import AUX_SCALE, SideBranch, side_input_of
 from .depth import TINY as DEPTH_TINY
 from .depth import DepthResNetBranch
+from .thermal import ThermalResNetBranch
 from .trans2seg import MEDIUM, TINY, Trans2SegBranch
 
 logger = logging.getLogger("fusion_adapter.train")
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
-Reads = Literal["rgb", "depth"]
+Reads = Literal["rgb", "depth", "thermal"]
+#: The frame folders each kind of input is read from, and the suffixes of its files.
+_INPUTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "rgb": (("img", "color", "visible"), IMAGE_SUFFIXES),
+    "depth": (("depth",), (".png",)),
+    "thermal": (("infrared",), IMAGE_SUFFIXES + (".tif", ".tiff")),
+}
+_FRAME_NUMBER = re.compile(r"(\d+)$")
 
 
 @dataclass(frozen=True)
 class TrainableBranch:
     """A branch train-side trains: its factory (given the run's options, returns it unfrozen), what it reads
-    (``"rgb"`` frames or ``"depth"`` frames) and what its masks show (for the log)."""
+    (``"rgb"``, ``"depth"`` or ``"thermal"`` frames) and what its masks show (for the log)."""
 
     build: Callable[[SideTrainConfig], SideBranch]
     reads: Reads
@@ -62,19 +74,24 @@ def _depth_tiny(config: SideTrainConfig) -> SideBranch:
     return DepthResNetBranch(DEPTH_TINY, aux_channels=config.depth_preprocessing.channels, frozen=False)
 
 
+def _thermal_tiny(config: SideTrainConfig) -> SideBranch:
+    return ThermalResNetBranch(DEPTH_TINY, aux_channels=1, frozen=False)
+
+
 #: The branches `fusion-adapter train-side --branch NAME` trains.
 BRANCHES: dict[str, TrainableBranch] = {
     "trans2seg_tiny": TrainableBranch(lambda c: Trans2SegBranch(TINY, frozen=False), "rgb", "transparent object"),
     "trans2seg": TrainableBranch(lambda c: Trans2SegBranch(MEDIUM, frozen=False), "rgb", "transparent object"),
     "camouflage_tiny": TrainableBranch(lambda c: Trans2SegBranch(TINY, frozen=False), "rgb", "camouflaged target"),
     "depth_tiny": TrainableBranch(_depth_tiny, "depth", "target from depth"),
+    "thermal_tiny": TrainableBranch(_thermal_tiny, "thermal", "target from infrared"),
 }
 
 
 @dataclass(frozen=True)
 class MaskedSequence:
     """One sequence folder's frames that have a mask, as (input path, mask path) pairs in frame order; the
-    input is the RGB image, or the depth frame for a depth branch."""
+    input is the RGB image, or the depth or infrared frame for a depth or thermal branch."""
 
     name: str
     frames: tuple[tuple[Path, Path], ...]
@@ -83,16 +100,16 @@ class MaskedSequence:
 def find_mask_sequences(
     root: str | Path, reads: Reads = "rgb", include: Sequence[str] = ()
 ) -> list[MaskedSequence]:
-    """Every folder under ``root`` with ``img/`` (or ``color/``) and ``mask/`` subfolders, sorted by path; for
-    ``reads="depth"`` the folders with ``depth/`` and ``mask/``. ``include``: shell patterns (fnmatch) of the
-    sequence names (paths relative to ``root``) to keep; empty keeps all."""
+    """Every folder under ``root`` with ``img/`` (or ``color/``, ``visible/``) and ``mask/`` subfolders, sorted by
+    path; for ``reads="depth"`` the folders with ``depth/`` and ``mask/``, for ``"thermal"`` those with
+    ``infrared/`` and ``mask/``. Masks pair with frames by the number that ends their names. ``include``: shell
+    patterns (fnmatch) of the sequence names (paths relative to ``root``) to keep; empty keeps all."""
     root = Path(root)
     if not root.is_dir():
         raise MissingFileError(f"dataset root {str(root)!r} is not a directory")
-    if reads not in ("rgb", "depth"):
-        raise FusionAdapterError(f"reads must be 'rgb' or 'depth', got {reads!r}")
-    inputs = ("img", "color") if reads == "rgb" else ("depth",)
-    suffixes = IMAGE_SUFFIXES if reads == "rgb" else (".png",)
+    if reads not in _INPUTS:
+        raise FusionAdapterError(f"reads must be one of {', '.join(map(repr, _INPUTS))}, got {reads!r}")
+    inputs, suffixes = _INPUTS[reads]
     sequences = []
     for mask_dir in sorted(root.rglob("mask")):
         if not mask_dir.is_dir():
@@ -101,24 +118,31 @@ def find_mask_sequences(
         name = str(mask_dir.parent.relative_to(root))
         if input_dir is None or (include and not any(fnmatch.fnmatchcase(name, p) for p in include)):
             continue
-        masks = {p.stem: p for p in mask_dir.iterdir() if p.suffix.lower() == ".png"}
+        masks = {_number(p): p for p in mask_dir.iterdir() if p.suffix.lower() == ".png"}
         frames = tuple(
-            (path, masks[path.stem])
+            (path, masks[_number(path)])
             for path in sorted(input_dir.iterdir())
-            if path.suffix.lower() in suffixes and path.stem in masks
+            if path.suffix.lower() in suffixes and _number(path) in masks
         )
         if frames:
             sequences.append(MaskedSequence(name, frames))
     if not sequences:
-        layout = (
-            "<Sequence>/img/00001.jpg with <Sequence>/mask/00001.png (render some with `fusion-adapter synth`)"
-            if reads == "rgb"
-            else "<Sequence>/depth/00000001.png (16-bit millimetres) with <Sequence>/mask/00000001.png (render some "
-            "with `fusion-adapter synth --preset rgbd-camo-mini`)"
-        )
+        layout = {
+            "rgb": "<Sequence>/img/00001.jpg with <Sequence>/mask/00001.png (render some with `fusion-adapter synth`)",
+            "depth": "<Sequence>/depth/00000001.png (16-bit millimetres) with <Sequence>/mask/00000001.png (render "
+            "some with `fusion-adapter synth --preset rgbd-camo-mini`)",
+            "thermal": "<Sequence>/infrared/i000000.png with <Sequence>/mask/000000.png (render some with "
+            "`fusion-adapter synth --preset rgbt-mini`)",
+        }[reads]
         selected = f" matching {list(include)}" if include else ""
         raise MissingFileError(f"no sequences{selected} with masks under {str(root)!r}: expected {layout}")
     return sequences
+
+
+def _number(path: Path) -> int | None:
+    """The frame number that ends a file's name (``00001``, ``v000000``, ``i000000``), None without one."""
+    match = _FRAME_NUMBER.search(path.stem)
+    return int(match.group(1)) if match else None
 
 
 def split_sequences(
@@ -142,10 +166,12 @@ def _pick(frames: tuple[tuple[Path, Path], ...], limit: int | None) -> list[tupl
     return [frames[i] for i in positions]
 
 
-def _read_input(path: Path, depth: DepthPreprocessing | None) -> torch.Tensor | None:
-    """(1,C,H,W) float 0..255: the RGB image, or the depth frame (16-bit mm) prepared as the readers prepare it."""
-    if depth is not None:
-        return kornia.image.image_to_tensor(depth.read_file(path, f"frame {path.stem}"), keepdim=False).float()
+def _read_input(path: Path, aux: DepthPreprocessing | ThermalPreprocessing | None) -> torch.Tensor | None:
+    """(1,C,H,W) float 0..255: the RGB image, or the depth (16-bit mm) or infrared frame prepared as the readers
+    prepare it (infrared registered by its sequence's ``infrared_offset.txt``)."""
+    if aux is not None:
+        offset = read_infrared_offset(path.parent.parent) if isinstance(aux, ThermalPreprocessing) else None
+        return kornia.image.image_to_tensor(aux.read_file(path, f"frame {path.stem}", offset), keepdim=False).float()
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         return None
@@ -156,15 +182,15 @@ def load_frames(
     sequences: list[MaskedSequence],
     size: int,
     frames_per_sequence: int | None,
-    depth: DepthPreprocessing | None = None,
+    aux: DepthPreprocessing | ThermalPreprocessing | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, list[dict[str, Any]]]:
     """uint8 inputs (N,C,S,S) and masks (N,1,S,S) in {0,1}, resized to ``size`` (kornia), and which sequence
-    and frame each one is. Inputs are RGB, or with ``depth`` the sequences' depth frames so prepared."""
+    and frame each one is. Inputs are RGB, or with ``aux`` the sequences' depth or infrared frames so prepared."""
     images, masks, names = [], [], []
     for sequence in sequences:
         for image_path, mask_path in _pick(sequence.frames, frames_per_sequence):
             names.append({"sequence": sequence.name, "frames": [image_path.stem]})
-            image = _read_input(image_path, depth)
+            image = _read_input(image_path, aux)
             mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
             if image is None or mask is None:
                 raise OSError(f"cannot decode {image_path if image is None else mask_path}")
@@ -274,13 +300,19 @@ class SideTrainConfig:
 
     @property
     def reads(self) -> Reads:
-        """What the branch trains on: 'rgb' frames or 'depth' frames."""
+        """What the branch trains on: 'rgb', 'depth' or 'thermal' frames."""
         return BRANCHES[self.branch].reads
 
     @property
     def depth_preprocessing(self) -> DepthPreprocessing:
         """How depth frames become the branch's aux channels (the readers' default clip, ``depth_form``)."""
         return DepthPreprocessing(form=self.depth_form)
+
+    @property
+    def aux_preprocessing(self) -> DepthPreprocessing | ThermalPreprocessing | None:
+        """How the branch's second-sensor frames are prepared (None for an RGB branch): depth as above, infrared
+        as the RGB-T readers prepare it by default (one grey channel)."""
+        return {"rgb": None, "depth": self.depth_preprocessing, "thermal": ThermalPreprocessing()}[self.reads]
 
     def command(self, root: str | Path, out: str | Path) -> str:
         """The `fusion-adapter train-side` command line that runs these options."""
@@ -428,7 +460,8 @@ def train_side(
 ) -> SideTrainResult:
     """Train the branch with a segmentation head on ``root``'s masks; save safetensors to ``out``.
 
-    RGB branches read the sequences' images, depth branches their depth frames (:data:`BRANCHES`).
+    RGB branches read the sequences' images, depth and thermal branches their depth or infrared frames
+    (:data:`BRANCHES`).
     Checkpoints, log and metrics go to :func:`side_run_dir`; ``resume`` continues a stopped run exactly.
     """
     config = config or SideTrainConfig()
@@ -437,9 +470,9 @@ def train_side(
     device = torch.device(auto if config.device == "auto" else config.device)
     sequences_found = find_mask_sequences(root, config.reads, config.include)
     train_seqs, val_seqs = split_sequences(sequences_found, config.val_fraction, config.seed)
-    depth = config.depth_preprocessing if config.reads == "depth" else None
-    train_frames = load_frames(train_seqs, config.size, config.frames_per_sequence, depth)
-    val_images, val_masks, _ = load_frames(val_seqs, config.size, config.frames_per_sequence, depth)
+    aux = config.aux_preprocessing
+    train_frames = load_frames(train_seqs, config.size, config.frames_per_sequence, aux)
+    val_images, val_masks, _ = load_frames(val_seqs, config.size, config.frames_per_sequence, aux)
     logger.info(
         "train-side: %d frames of %d sequences; held out %d of %d",
         len(train_frames[0]),
@@ -465,7 +498,7 @@ def train_side(
     job.branch.freeze()
     head_state = {f"seg_head.{k}": v for k, v in job.head.state_dict().items()}
     result.seconds = time.perf_counter() - started
-    extra_meta = {"depth_preprocessing": depth.to_dict()} if depth is not None else {}
+    extra_meta = {f"{aux.modality}_preprocessing": aux.to_dict()} if aux is not None else {}
     result.path = job.branch.to("cpu").save(
         out,
         extra=head_state,

@@ -4,6 +4,7 @@
     render_benchmark("synth", preset="totb-mini", seed=0)
     contact_sheet("synth", "sheet.png")
     render_benchmark("rgbd", preset="rgbd-camo-mini", seed=0)   # RGB-D, half camouflaged, DepthTrack layout
+    render_benchmark("rgbt", preset="rgbt-mini", seed=0)        # RGB-T, low-light and camouflaged, LasHeR layout
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from .benchmark import (
     render_key,
     sequence_names,
     write_depthtrack_sequence,
+    write_lasher_sequence,
     write_sequence,
 )
 from .contact import contact_sheet
@@ -38,5 +40,6 @@ __all__ = [
     "render_sequence",
     "sequence_names",
     "write_depthtrack_sequence",
+    "write_lasher_sequence",
     "write_sequence",
 ]

@@ -20,31 +20,45 @@ from tqdm import tqdm
 
 from ...errors import FusionAdapterError
 from ...fileio import atomic_write_text
+from ..multimodal import INFRARED_OFFSET
 from .presets import SynthPreset, get_preset
 from .scene import ATTRIBUTES, TRANSPARENT_CLASSES, RenderedSequence, render_sequence
 
 MANIFEST = "manifest.json"
 PARTIAL = ".partial"
-CAMOUFLAGE_PREFIX = "Camo"
 CAMOUFLAGE_LIST = "camouflage.txt"
+LOW_LIGHT_LIST = "low_light.txt"
 SEQUENCE_LIST = "list.txt"
+#: Where each layout keeps a sequence's colour frames.
+FRAME_FOLDERS = {"totb": "img", "depthtrack": "color", "lasher": "visible"}
+#: The colour frames' conditions and the prefix of their sequences' names (ordinary sequences have none).
+CONDITION_PREFIXES = {"ordinary": "", "camouflaged": "Camo", "low-light": "LowLight"}
 
 
 class SequenceKey(NamedTuple):
-    """One sequence of a preset: its class, its number within the class and whether it is camouflaged."""
+    """One sequence of a preset: its class, its number within the class and the colour frames' condition
+    (``"ordinary"``, ``"camouflaged"`` or ``"low-light"``)."""
 
     class_name: str
     index: int
-    camouflaged: bool = False
+    condition: str = "ordinary"
+
+    @property
+    def camouflaged(self) -> bool:
+        return self.condition == "camouflaged"
+
+    @property
+    def low_light(self) -> bool:
+        return self.condition == "low-light"
 
     @property
     def stem(self) -> str:
-        """The class part of the name and of the random key: ``Camo<Class>`` for a camouflaged sequence."""
-        return f"{CAMOUFLAGE_PREFIX}{self.class_name}" if self.camouflaged else self.class_name
+        """The class part of the name and of the random key: ``Camo<Class>``, ``LowLight<Class>`` or ``<Class>``."""
+        return f"{CONDITION_PREFIXES[self.condition]}{self.class_name}"
 
     @property
     def name(self) -> str:
-        """The sequence's folder name: ``<Class>_<N>`` or ``Camo<Class>_<N>``."""
+        """The sequence's folder name: ``<Class>_<N>``, ``Camo<Class>_<N>`` or ``LowLight<Class>_<N>``."""
         return f"{self.stem}_{self.index}"
 
 
@@ -68,8 +82,8 @@ def sequence_names(preset: SynthPreset, classes: Sequence[str] | None = None) ->
 
 
 def planned_sequences(preset: SynthPreset, classes: Sequence[str] | None = None) -> list[SequenceKey]:
-    """Every sequence of the preset (per class: the ordinary ones, then the camouflaged ones), optionally for some
-    classes only."""
+    """Every sequence of the preset (per class: the ordinary ones, then the camouflaged, then the low-light ones),
+    optionally for some classes only."""
     wanted = list(preset.transparent_classes) + list(preset.opaque_classes)
     if classes is not None:
         unknown = [c for c in classes if c not in wanted]
@@ -82,7 +96,8 @@ def planned_sequences(preset: SynthPreset, classes: Sequence[str] | None = None)
     for name in wanted:
         count = preset.sequences_per_class if name in TRANSPARENT_CLASSES else preset.opaque_sequences_per_class
         out.extend(SequenceKey(name, i) for i in range(1, count + 1))
-        out.extend(SequenceKey(name, i, True) for i in range(1, preset.camouflaged_per_class + 1))
+        out.extend(SequenceKey(name, i, "camouflaged") for i in range(1, preset.camouflaged_per_class + 1))
+        out.extend(SequenceKey(name, i, "low-light") for i in range(1, preset.low_light_per_class + 1))
     return out
 
 
@@ -96,6 +111,18 @@ def _masks(seq: RenderedSequence, mask: str) -> np.ndarray:
     return seq.masks
 
 
+def _imwrite(path: Path, image: np.ndarray, jpeg_quality: int) -> None:
+    """An RGB frame as JPEG (``.jpg``), or a mask, depth or infrared frame as a PNG of its own bit depth."""
+    jpeg = path.suffix == ".jpg"
+    options = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if jpeg else [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    if not cv2.imwrite(str(path), image[..., ::-1] if jpeg else image, options):
+        raise OSError(f"could not write {path}")
+
+
+def _write_attributes(seq: RenderedSequence, folder: Path) -> None:
+    (folder / "attributes.txt").write_text(_line(np.array([seq.attributes[a] for a in ATTRIBUTES])))
+
+
 def _write_frames(seq: RenderedSequence, folder: Path, jpeg_quality: int, mask: str, rgb: str, digits: int) -> None:
     """RGB frames (JPEG) in ``rgb/``, masks (8-bit PNG 0/255) in ``mask/`` and depth (16-bit PNG, mm) in ``depth/``."""
     (folder / rgb).mkdir(parents=True)
@@ -104,14 +131,11 @@ def _write_frames(seq: RenderedSequence, folder: Path, jpeg_quality: int, mask: 
         (folder / "depth").mkdir()
     for i, (frame, mask_image) in enumerate(zip(seq.frames, _masks(seq, mask)), start=1):
         stem = f"{i:0{digits}d}"
-        if not cv2.imwrite(str(folder / rgb / f"{stem}.jpg"), frame[..., ::-1],
-                           [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]):
-            raise OSError(f"could not write {folder / rgb / f'{stem}.jpg'}")
-        cv2.imwrite(str(folder / "mask" / f"{stem}.png"), mask_image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        if seq.depth is not None and not cv2.imwrite(str(folder / "depth" / f"{stem}.png"), seq.depth[i - 1],
-                                                     [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-            raise OSError(f"could not write {folder / 'depth' / f'{stem}.png'}")
-    (folder / "attributes.txt").write_text(_line(np.array([seq.attributes[a] for a in ATTRIBUTES])))
+        _imwrite(folder / rgb / f"{stem}.jpg", frame, jpeg_quality)
+        _imwrite(folder / "mask" / f"{stem}.png", mask_image, jpeg_quality)
+        if seq.depth is not None:
+            _imwrite(folder / "depth" / f"{stem}.png", seq.depth[i - 1], jpeg_quality)
+    _write_attributes(seq, folder)
 
 
 def write_sequence(seq: RenderedSequence, folder: Path, jpeg_quality: int, mask: str = "transparent") -> None:
@@ -142,9 +166,27 @@ def write_depthtrack_sequence(seq: RenderedSequence, folder: Path, jpeg_quality:
     (folder / "camouflage.tag").write_text(_tag(np.full(len(seq.frames), camouflaged)))
 
 
+def write_lasher_sequence(seq: RenderedSequence, folder: Path, jpeg_quality: int, mask: str = "target") -> None:
+    """Write one sequence in LasHeR's layout: ``visible/v000000.jpg``, ``infrared/i000000.png`` (16-bit raw counts,
+    offset from the colour camera by ``infrared_offset.txt``), ``init.txt`` (one box per frame pair, 0,0,0,0 where
+    the target is absent, as LasHeR marks it), plus ``mask/000000.png`` and TOTB's ``attributes.txt``."""
+    if seq.infrared is None:
+        raise FusionAdapterError("the lasher layout needs infrared frames: render with a thermal generator")
+    for sub in ("visible", "infrared", "mask"):
+        (folder / sub).mkdir(parents=True)
+    for i, (frame, infrared, mask_image) in enumerate(zip(seq.frames, seq.infrared, _masks(seq, mask))):
+        _imwrite(folder / "visible" / f"v{i:06d}.jpg", frame, jpeg_quality)
+        _imwrite(folder / "infrared" / f"i{i:06d}.png", infrared, jpeg_quality)
+        _imwrite(folder / "mask" / f"{i:06d}.png", mask_image, jpeg_quality)
+    absent = seq.full_occlusion | seq.out_of_view
+    (folder / "init.txt").write_text("".join("0,0,0,0\n" if gone else _line(b) for b, gone in zip(seq.boxes, absent)))
+    (folder / INFRARED_OFFSET).write_text(_line(np.array(seq.info["thermal"]["offset_px"])))
+    _write_attributes(seq, folder)
+
+
 def _final(preset: SynthPreset, root: Path, key: SequenceKey) -> Path:
-    """Where a complete sequence lives: ``<root>/<Class>/<name>`` (TOTB) or ``<root>/<name>`` (DepthTrack)."""
-    return root / key.name if preset.layout == "depthtrack" else root / key.class_name / key.name
+    """Where a complete sequence lives: ``<root>/<Class>/<name>`` (TOTB) or ``<root>/<name>`` (DepthTrack, LasHeR)."""
+    return root / key.class_name / key.name if preset.layout == "totb" else root / key.name
 
 
 def _entry(preset: SynthPreset, key: SequenceKey, folder: Path, root: Path, frames: int,
@@ -154,12 +196,14 @@ def _entry(preset: SynthPreset, key: SequenceKey, folder: Path, root: Path, fram
              "attributes": attributes, "render_seconds": render_seconds}
     if preset.extended:
         entry["camouflage"] = key.camouflaged
+    if preset.low_light_per_class:
+        entry["condition"] = key.condition
     return entry
 
 
 def _entry_from_files(preset: SynthPreset, key: SequenceKey, folder: Path, root: Path) -> dict[str, Any]:
     values = [int(x) for x in (folder / "attributes.txt").read_text().strip().split(",")]
-    frames = len(list((folder / ("color" if preset.layout == "depthtrack" else "img")).glob("*.jpg")))
+    frames = len(list((folder / FRAME_FOLDERS[preset.layout]).glob("*.jpg")))
     return _entry(preset, key, folder, root, frames, [a for a, v in zip(ATTRIBUTES, values) if v], None)
 
 
@@ -171,10 +215,14 @@ def render_key(preset: SynthPreset, seed: int, key: SequenceKey) -> RenderedSequ
     """Render one sequence of a preset in memory, exactly as ``render_benchmark`` writes it."""
     rng = sequence_rng(preset, seed, key.stem, key.index)
     n = int(rng.integers(preset.min_frames, preset.max_frames + 1))
-    depth_rng = sequence_rng(preset, seed, key.stem, key.index, "depth") if preset.depth else None
-    camouflage_rng = sequence_rng(preset, seed, key.stem, key.index, "camouflage") if key.camouflaged else None
-    return render_sequence(key.class_name, preset.width, preset.height, n, rng, depth_rng=depth_rng,
-                           camouflage_rng=camouflage_rng)
+
+    def extra(purpose: str, wanted: bool) -> np.random.Generator | None:
+        return sequence_rng(preset, seed, key.stem, key.index, purpose) if wanted else None
+
+    return render_sequence(key.class_name, preset.width, preset.height, n, rng, depth_rng=extra("depth", preset.depth),
+                           camouflage_rng=extra("camouflage", key.camouflaged),
+                           thermal_rng=extra("thermal", preset.thermal),
+                           low_light_rng=extra("low-light", key.low_light))
 
 
 def _render_one(preset: SynthPreset, seed: int, key: SequenceKey, root: Path) -> dict[str, Any]:
@@ -187,6 +235,8 @@ def _render_one(preset: SynthPreset, seed: int, key: SequenceKey, root: Path) ->
         shutil.rmtree(tmp)
     if preset.layout == "depthtrack":
         write_depthtrack_sequence(seq, tmp, preset.jpeg_quality, key.camouflaged, preset.mask)
+    elif preset.layout == "lasher":
+        write_lasher_sequence(seq, tmp, preset.jpeg_quality, preset.mask)
     else:
         write_sequence(seq, tmp, preset.jpeg_quality, preset.mask)
     final.parent.mkdir(exist_ok=True)
@@ -197,11 +247,15 @@ def _render_one(preset: SynthPreset, seed: int, key: SequenceKey, root: Path) ->
 
 
 def _write_lists(preset: SynthPreset, root: Path, entries: list[dict[str, Any]]) -> None:
-    """The benchmark-level lists: ``list.txt`` (DepthTrack layout) and ``camouflage.txt`` (camouflaged names)."""
-    if preset.layout == "depthtrack":
+    """The benchmark-level lists: ``list.txt`` (DepthTrack and LasHeR layouts), ``camouflage.txt`` and
+    ``low_light.txt`` (the names of those sequences)."""
+    if preset.layout != "totb":
         atomic_write_text(root / SEQUENCE_LIST, "".join(f"{e['path']}\n" for e in entries))
     if preset.camouflaged_per_class:
         atomic_write_text(root / CAMOUFLAGE_LIST, "".join(f"{e['path']}\n" for e in entries if e.get("camouflage")))
+    if preset.low_light_per_class:
+        atomic_write_text(root / LOW_LIGHT_LIST,
+                          "".join(f"{e['path']}\n" for e in entries if e.get("condition") == "low-light"))
 
 
 def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset = "totb-mini", seed: int = 0,

@@ -1,4 +1,4 @@
-"""``fusion-adapter synth``: render a synthetic TOTB- or DepthTrack-layout benchmark (and a contact sheet)."""
+"""``fusion-adapter synth``: render a synthetic TOTB-, DepthTrack- or LasHeR-layout benchmark (and a contact sheet)."""
 
 from __future__ import annotations
 
@@ -34,8 +34,10 @@ def run(args: argparse.Namespace) -> int:
     count = len(manifest["sequences"])
     frames = sum(e["frames"] for e in manifest["sequences"])
     camouflaged = sum(bool(e.get("camouflage")) for e in manifest["sequences"])
-    extra = f" ({camouflaged} camouflaged)" if camouflaged else ""
-    layout = " in DepthTrack's layout" if manifest["format"] == "depthtrack" else ""
+    low_light = sum(e.get("condition") == "low-light" for e in manifest["sequences"])
+    conditions = [f"{camouflaged} camouflaged"] * bool(camouflaged) + [f"{low_light} low-light"] * bool(low_light)
+    extra = f" ({', '.join(conditions)})" if conditions else ""
+    layout = {"depthtrack": " in DepthTrack's layout", "lasher": " in LasHeR's layout"}.get(manifest["format"], "")
     print(f"{count} sequences{extra}, {frames} frames in {args.out}{layout} "
           f"({manifest['rendered_this_run']} rendered in {manifest['render_seconds_this_run']:.1f} s)")
     if args.contact_sheet:

@@ -1,4 +1,4 @@
-"""Contact sheets: a PNG grid of frames with the ground-truth box drawn (and depth below, if rendered)."""
+"""Contact sheets: a PNG grid of frames with the ground-truth box drawn (and depth or infrared below, if rendered)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from ...errors import MissingFileError
+from ..multimodal import ThermalPreprocessing, read_infrared_offset, register
 
 
 def _flags(folder: Path, totb: str, vot: str, n: int) -> np.ndarray:
@@ -26,9 +27,13 @@ def _sequences(root: Path) -> list[tuple[str, list[str], str]]:
     manifest = root / "manifest.json"
     if manifest.exists():
         data = json.loads(manifest.read_text())
-        return [(e["path"], e["attributes"] + (["camouflage"] if e.get("camouflage") else []),
-                 e["class"] + ("/camouflage" if e.get("camouflage") else "")) for e in data["sequences"]]
-    found = sorted(root.glob("*/*/img")) + sorted(root.glob("*/color"))
+        out = []
+        for e in data["sequences"]:
+            condition = e.get("condition", "camouflaged" if e.get("camouflage") else "ordinary")
+            label = [] if condition == "ordinary" else ["camouflage" if condition == "camouflaged" else condition]
+            out.append((e["path"], e["attributes"] + label, e["class"] + ("" if not label else f"/{label[0]}")))
+        return out
+    found = sorted(root.glob("*/*/img")) + sorted(root.glob("*/color")) + sorted(root.glob("*/visible"))
     return [(p.parent.relative_to(root).as_posix(), [], p.parent.relative_to(root).parts[0]) for p in found]
 
 
@@ -43,6 +48,14 @@ def _depth_tile(path: Path) -> np.ndarray:
     tile = cv2.applyColorMap(scaled, cv2.COLORMAP_JET)
     tile[~valid] = 0
     return tile
+
+
+def _infrared_tile(path: Path, offset: tuple[int, int] | None) -> np.ndarray:
+    """An infrared frame registered to the colour frame and scaled as the RGB-T readers scale it, in grey."""
+    options = ThermalPreprocessing()
+    raw = options.decode(path, "frame")
+    grey = options.prepare(raw if offset is None else register(raw, offset), "frame")
+    return cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
 
 
 def contact_sheet(root: str | os.PathLike[str], out_path: str | os.PathLike[str],
@@ -74,10 +87,13 @@ def contact_sheet(root: str | os.PathLike[str], out_path: str | os.PathLike[str]
     strips = []
     for path in chosen:
         folder = root / path
-        frames = folder / "img" if (folder / "img").is_dir() else folder / "color"
+        frames = next(folder / f for f in ("img", "color", "visible") if (folder / f).is_dir())
         images = sorted(frames.glob("*.jpg"))
         depths = sorted((folder / "depth").glob("*.png"))
-        boxes = np.loadtxt(folder / "groundtruth.txt", delimiter=",", ndmin=2)
+        infrared = sorted((folder / "infrared").glob("*.png"))
+        offset = read_infrared_offset(folder) if infrared else None
+        truth = folder / "groundtruth.txt" if (folder / "groundtruth.txt").exists() else folder / "init.txt"
+        boxes = np.loadtxt(truth, delimiter=",", ndmin=2)
         foc = _flags(folder, "full_occlusion.txt", "full-occlusion.tag", len(images))
         ov = _flags(folder, "out_of_view.txt", "out-of-frame.tag", len(images))
         picks = np.linspace(0, len(images) - 1, frames_per_sequence).round().astype(int)
@@ -91,12 +107,16 @@ def contact_sheet(root: str | os.PathLike[str], out_path: str | os.PathLike[str]
             x, y, w, h = boxes[i]
             hidden = bool(foc[i] or ov[i])
             color = (0, 150, 255) if hidden else (60, 230, 60)
-            if np.isfinite(boxes[i]).all():  # DepthTrack's NaN row: target absent, no box to draw
+            if np.isfinite(boxes[i]).all() and w > 0:  # DepthTrack's NaN row, LasHeR's 0,0,0,0: target absent
                 cv2.rectangle(img, (int(x - 1), int(y - 1)), (int(x + w - 2), int(y + h - 2)), color, 1)
             tag = f"#{i + 1}" + (" FOC" if foc[i] else "") + (" OV" if ov[i] else "")
             cv2.putText(img, tag, (3, img.shape[0] - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1,
                         cv2.LINE_AA)
-            tiles.append(np.concatenate([img, _depth_tile(depths[i])], axis=0) if len(depths) == len(images) else img)
+            if len(depths) == len(images):
+                img = np.concatenate([img, _depth_tile(depths[i])], axis=0)
+            elif len(infrared) == len(images):
+                img = np.concatenate([img, _infrared_tile(infrared[i], offset)], axis=0)
+            tiles.append(img)
         strip = np.concatenate(tiles, axis=1)
         label = np.full((16, strip.shape[1], 3), 32, np.uint8)
         text = f"{folder.name}  {' '.join(by_path.get(path, []))}"

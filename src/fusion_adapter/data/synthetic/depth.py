@@ -38,14 +38,15 @@ class DepthLayer:
     size: np.ndarray  # (T,) half size in pixels
 
 
-def _smooth(rng: np.random.Generator, n: int, height: int, width: int, cells: float) -> np.ndarray:
+def smooth_field(rng: np.random.Generator, n: int, height: int, width: int, cells: float) -> np.ndarray:
     """Smooth random fields (n, height, width): bilinearly upsampled uniform noise with ``cells`` bumps across."""
     gw, gh = max(2, round(cells)), max(2, round(cells * height / width))
     coarse = torch.from_numpy(rng.random((n, 1, gh, gw), dtype=np.float32))
     return P.resize(coarse, (height, width))[:, 0].numpy()
 
 
-def _wave(rng: np.random.Generator, n: int, amplitude: float) -> np.ndarray:
+def wave(rng: np.random.Generator, n: int, amplitude: float) -> np.ndarray:
+    """A slow sinusoid over the n frames (random period of 0.8 to 2 sequence lengths and phase)."""
     t = np.arange(n, dtype=np.float64)
     period = rng.uniform(0.8, 2.0) * max(n, 8)
     return amplitude * P.sin(2 * np.pi * t / period + rng.uniform(0, 2 * np.pi))
@@ -53,7 +54,7 @@ def _wave(rng: np.random.Generator, n: int, amplitude: float) -> np.ndarray:
 
 def background_plane(rng: np.random.Generator, n: int, height: int, width: int) -> np.ndarray:
     """A tilted plane (n, height, width) in mm, nearer towards the bottom like a floor seen at an angle."""
-    d0 = rng.uniform(3600, 5000) * (1 + _wave(rng, n, 0.02))
+    d0 = rng.uniform(3600, 5000) * (1 + wave(rng, n, 0.02))
     gx, gy = rng.uniform(-0.15, 0.15), rng.uniform(-0.3, 0.0)
     xs = (np.arange(width) / width - 0.5)[None, None, :]
     ys = (np.arange(height) / height - 0.5)[None, :, None]
@@ -65,14 +66,14 @@ def plan_depths(rng: np.random.Generator, layers: list[DepthLayer], n: int, back
     """Per-frame depth (mm) of every layer: the target's follows its screen size, the others stay in order."""
     target = next(layer for layer in layers if layer.role == "target")
     ratio = target.size[0] / np.maximum(target.size, 1e-3)
-    z_target = np.clip(rng.uniform(900, 2000) * ratio * (1 + _wave(rng, n, rng.uniform(0.03, 0.08))), *TARGET_MM)
+    z_target = np.clip(rng.uniform(900, 2000) * ratio * (1 + wave(rng, n, rng.uniform(0.03, 0.08))), *TARGET_MM)
     out = []
     for layer in layers:
         if layer.role == "target":
             out.append(z_target)
         elif layer.role == "distractor":
             lo, hi = z_target.max() + 150, background_min - 150
-            out.append(np.clip(rng.uniform(lo, hi) + _wave(rng, n, 40.0), lo, hi))
+            out.append(np.clip(rng.uniform(lo, hi) + wave(rng, n, 40.0), lo, hi))
         else:
             hi = z_target.min() - 150
             out.append(np.full(n, rng.uniform(max(400.0, 0.45 * z_target.min()), hi)))
@@ -98,7 +99,7 @@ def render_depth(rng: np.random.Generator, layers: list[DepthLayer], n: int, hei
         holes &= ~opaque
         if glass.any():
             fraction = rng.uniform(0.15, 0.35)
-            field = _smooth(rng, n, height, width, width / 12)
+            field = smooth_field(rng, n, height, width, width / 12)
             lost = glass & (field < np.quantile(field[glass], fraction))
             returns = glass & ~lost & (rng.random(depth.shape, dtype=np.float32) < 0.05)
             depth = np.where(returns, surface, depth)

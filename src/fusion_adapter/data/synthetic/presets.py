@@ -8,10 +8,14 @@ from typing import Any
 from ...errors import FusionAdapterError
 from .scene import OPAQUE_CLASSES, TRANSPARENT_CLASSES
 
-LAYOUTS = ("totb", "depthtrack")
+LAYOUTS = ("totb", "depthtrack", "lasher")
 MASKS = ("transparent", "target")
 #: Fields added after the first presets, with their defaults: left out of the manifest while at the default.
-LATER_FIELDS: dict[str, Any] = {"depth": False, "camouflaged_per_class": 0, "layout": "totb", "mask": "transparent"}
+LATER_FIELDS: dict[str, Any] = {"depth": False, "camouflaged_per_class": 0, "layout": "totb", "mask": "transparent",
+                                "thermal": False, "low_light_per_class": 0}
+#: The RGB-T presets' classes: the opaque set and eight transparent classes of distinct shapes.
+RGBT_CLASSES = ("Beaker", "Bulb", "GlassBall", "GlassBottle", "GlassCup", "MagnifyingGlass", "WineGlass",
+                "WubbleBubble")
 
 #: The bundled tomp_tiny's training set (docs/results.md): opaque classes only, 40 sequences each.
 TOMP_PRETRAIN = dict(width=192, height=144, sequences_per_class=0, opaque_sequences_per_class=40,
@@ -26,9 +30,11 @@ class SynthPreset:
     it render the same sequence for the same class, index, frame size and seed, so a smaller preset can
     hold exactly the first sequences of a larger one.
 
-    ``depth`` adds a depth channel, ``camouflaged_per_class`` adds that many camouflaged sequences per class
-    (``Camo<Class>_<N>``), ``layout`` is ``"totb"`` or ``"depthtrack"`` (which needs depth) and ``mask`` what the
-    masks mark: ``"transparent"`` (TOTB's transparent body) or ``"target"`` (the whole visible target).
+    ``depth`` adds a depth channel and ``thermal`` an infrared one; ``camouflaged_per_class`` adds that many
+    camouflaged sequences per class (``Camo<Class>_<N>``) and ``low_light_per_class`` that many low-light ones
+    (``LowLight<Class>_<N>``); ``layout`` is ``"totb"``, ``"depthtrack"`` (which needs depth) or ``"lasher"``
+    (which needs thermal) and ``mask`` what the masks mark: ``"transparent"`` (TOTB's transparent body) or
+    ``"target"`` (the whole visible target).
     """
 
     name: str
@@ -46,6 +52,8 @@ class SynthPreset:
     camouflaged_per_class: int = 0
     layout: str = "totb"
     mask: str = "transparent"
+    thermal: bool = False
+    low_light_per_class: int = 0
 
     def __post_init__(self) -> None:
         if not self.stream:
@@ -56,11 +64,16 @@ class SynthPreset:
         if self.layout == "depthtrack" and not self.depth:
             raise FusionAdapterError(f"preset {self.name!r}: the depthtrack layout stores depth frames; "
                                      "set depth=True (or use layout='totb')")
+        if (self.layout == "lasher") != self.thermal or (self.thermal and self.depth):
+            raise FusionAdapterError(f"preset {self.name!r}: infrared frames are written in the lasher layout, which "
+                                     "stores colour and infrared frames only: set thermal=True, depth=False and "
+                                     "layout='lasher' together")
         if self.mask not in MASKS:
             raise FusionAdapterError(f"preset {self.name!r}: mask must be one of {', '.join(MASKS)}, got {self.mask!r}")
-        if self.camouflaged_per_class < 0:
-            raise FusionAdapterError(f"preset {self.name!r}: camouflaged_per_class must be 0 or more, got "
-                                     f"{self.camouflaged_per_class}")
+        for count in ("camouflaged_per_class", "low_light_per_class"):
+            if getattr(self, count) < 0:
+                raise FusionAdapterError(f"preset {self.name!r}: {count} must be 0 or more, got "
+                                         f"{getattr(self, count)}")
         if self.width < 32 or self.height < 32:
             raise FusionAdapterError(
                 f"preset {self.name!r}: frames must be at least 32x32, got {self.width}x{self.height}"
@@ -86,7 +99,8 @@ class SynthPreset:
 
     @property
     def extended(self) -> bool:
-        """Whether the preset renders more than TOTB's RGB sequences (depth, camouflage or another layout)."""
+        """Whether the preset renders more than TOTB's RGB sequences (depth, infrared, camouflage, low light or
+        another layout)."""
         return any(getattr(self, name) != default for name, default in LATER_FIELDS.items())
 
 
@@ -106,6 +120,15 @@ PRESETS: dict[str, SynthPreset] = {
     "rgbd-camo-tiny": SynthPreset("rgbd-camo-tiny", 96, 72, 2, 2, 6, 8, transparent_classes=("GlassBall",),
                                   opaque_classes=("OpaqueBox",), depth=True, camouflaged_per_class=2,
                                   layout="depthtrack", mask="target"),
+    # RGB-T in LasHeR's layout: per class 2 ordinary, 2 camouflaged and 2 low-light sequences, a warm target in the
+    # 16-bit infrared: the data of the thermal side branch and of the RGB-T demo.
+    "rgbt-mini": SynthPreset("rgbt-mini", 160, 120, 2, 2, 30, 60, transparent_classes=RGBT_CLASSES,
+                             camouflaged_per_class=2, low_light_per_class=2, thermal=True, layout="lasher",
+                             mask="target"),
+    # rgbt-mini cut to seconds (one glass and one opaque class, one sequence per condition), for the tests.
+    "rgbt-tiny": SynthPreset("rgbt-tiny", 96, 72, 1, 1, 6, 8, transparent_classes=("GlassBall",),
+                             opaque_classes=("OpaqueBox",), camouflaged_per_class=1, low_light_per_class=1,
+                             thermal=True, layout="lasher", mask="target"),
 }
 
 

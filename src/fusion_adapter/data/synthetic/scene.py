@@ -25,6 +25,7 @@ from .backgrounds import make_scene, object_texture, wood
 from .camouflage import camouflage_target
 from .depth import DepthLayer, render_depth
 from .shapes import OPAQUE_FAMILIES, TRANSPARENT_FAMILIES, ShapeFamily, pole
+from .thermal import low_light, render_thermal
 
 Tensor = torch.Tensor
 
@@ -67,6 +68,7 @@ class RenderedSequence:
     info: dict[str, Any] = field(default_factory=dict)
     target_masks: np.ndarray | None = None  # (T, H, W) uint8, 255 on the target's whole visible silhouette
     depth: np.ndarray | None = None  # (T, H, W) uint16 millimetres, 0 = no reading (only when asked for)
+    infrared: np.ndarray | None = None  # (T, H, W) uint16 raw counts, offset by info["thermal"]["offset_px"]
 
 
 @dataclass
@@ -566,15 +568,18 @@ def measure(boxes: np.ndarray, visible: np.ndarray, occluded: np.ndarray, full_o
 
 def render_sequence(class_name: str, width: int, height: int, n: int, rng: np.random.Generator,
                     aim: Iterable[str] | None = None, *, depth_rng: np.random.Generator | None = None,
-                    camouflage_rng: np.random.Generator | None = None) -> RenderedSequence:
+                    camouflage_rng: np.random.Generator | None = None,
+                    thermal_rng: np.random.Generator | None = None,
+                    low_light_rng: np.random.Generator | None = None) -> RenderedSequence:
     """Plan, render and label one sequence of ``n`` frames of the given class.
 
     ``aim`` names attributes to stage (e.g. ``{"FOC", "SV"}``; default: drawn at random); labels are measured.
-    ``depth_rng`` adds a depth channel and ``camouflage_rng`` dresses the target in the background; each draws
-    only from its own generator, so ``rng`` (and everything else in the frames) stays as without them.
+    ``depth_rng`` adds a depth channel, ``thermal_rng`` an infrared one (:mod:`.thermal`), ``camouflage_rng``
+    dresses the target in the background and ``low_light_rng`` darkens the colour frames; each draws only from
+    its own generator, so ``rng`` (and everything else in the frames) stays as without them.
     """
     with single_thread(), torch.inference_mode():
-        return _render(class_name, width, height, n, rng, aim, depth_rng, camouflage_rng)
+        return _render(class_name, width, height, n, rng, aim, depth_rng, camouflage_rng, thermal_rng, low_light_rng)
 
 
 @contextlib.contextmanager
@@ -590,7 +595,8 @@ def single_thread() -> Iterator[None]:
 
 def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Generator,
             aim: Iterable[str] | None, depth_rng: np.random.Generator | None = None,
-            camouflage_rng: np.random.Generator | None = None) -> RenderedSequence:
+            camouflage_rng: np.random.Generator | None = None, thermal_rng: np.random.Generator | None = None,
+            low_light_rng: np.random.Generator | None = None) -> RenderedSequence:
     glass = class_name in TRANSPARENT_FAMILIES
     if not glass and class_name not in OPAQUE_FAMILIES:
         known = ", ".join(TRANSPARENT_CLASSES + OPAQUE_CLASSES)
@@ -628,7 +634,7 @@ def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Gen
     camouflage = None
     if camouflage_rng is not None:
         camouflage = camouflage_target(camouflage_rng, target, canvas, view)
-    layers: list[DepthLayer] | None = [] if depth_rng is not None else None
+    layers: list[DepthLayer] | None = [] if depth_rng is not None or thermal_rng is not None else None
 
     def draw(actor: Actor, role: str) -> tuple[Tensor, Tensor]:
         nonlocal image
@@ -653,6 +659,9 @@ def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Gen
     image = image * light * falloff
     for i in np.nonzero(blur_len > 1)[0]:
         image[i:i + 1] = P.motion_blur(image[i:i + 1], int(blur_len[i]), *blur_direction[i])
+    night = None
+    if low_light_rng is not None:
+        image, night = low_light(low_light_rng, image)
     frames = (image.clamp(0, 1) * 255 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).contiguous().numpy()
 
     sil = silhouette[:, 0] > 0.5
@@ -686,10 +695,14 @@ def _render(class_name: str, width: int, height: int, n: int, rng: np.random.Gen
     attributes, values = measure(boxes, visible, occluded, full_occ, out_of_view, width, height, extras)
     info = {"scene": scene_kind, "planned": [k for k in ATTRIBUTES if plan[k]], "distractors": distractor_info,
             "occluder": None if occluder is None else ("full" if plan["FOC"] else "partial"), "measured": values}
-    depth = None
+    depth = infrared = None
     if layers is not None and depth_rng is not None:
         depth, info["depth"] = render_depth(depth_rng, layers, n, height, width)
+    if layers is not None and thermal_rng is not None:
+        infrared, info["thermal"] = render_thermal(thermal_rng, layers, n, height, width)
     if camouflage is not None:
         info["camouflage_params"] = camouflage
+    if night is not None:
+        info["low_light"] = night
     return RenderedSequence(frames, masks.astype(np.uint8), boxes, full_occ, out_of_view, attributes, info,
-                            target_masks.astype(np.uint8), depth)
+                            target_masks.astype(np.uint8), depth, infrared)
