@@ -1,5 +1,6 @@
 # make demo / make test: each creates .venv when missing and installs the project (editable) with
-# constraints.txt, which pins torch to the CPU build this project's machines hold on disk.
+# constraints.txt, which pins torch to the CPU build this project's machines hold on disk. The demos write under
+# runs/ (ignored by git): runs/demo and runs/demo-rgbd.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -24,10 +25,10 @@ test: $(STAMP)
 	$(PORTABLE_ENV) $(BIN)/python -m pytest $(PORTABLE_TESTS)
 
 demo: $(STAMP)
-	$(BIN)/fusion-adapter demo
+	$(BIN)/fusion-adapter demo --out runs/demo
 
 demo-rgbd: $(STAMP)
-	$(BIN)/fusion-adapter demo --recipe tomp_tiny-depth-camouflage --out demo-rgbd-output
+	$(BIN)/fusion-adapter demo --recipe tomp_tiny-depth-camouflage --out runs/demo-rgbd
 
 clean:
-	rm -rf $(VENV) demo-output demo-rgbd-output .pytest_cache
+	rm -rf $(VENV) runs/demo runs/demo-rgbd .pytest_cache

@@ -35,3 +35,32 @@ def test_track_with_an_adapter_directory_runs_the_fused_tracker(synthetic_tiny, 
             "--split", "classes:Beaker,GlassBall", "--out", str(out)]
     assert main(args) == 0
     assert sorted(p.name for p in out.glob("*_1.txt")) == ["Beaker_1.txt", "GlassBall_1.txt"]
+
+
+def test_track_takes_threads_per_worker_and_records_them(synthetic_tiny, tmp_path, capsys):
+    """Regression: track had no --threads, and its workers oversubscribed the cores with torch's default threads."""
+    import json
+
+    import pytest
+
+    out = tmp_path / "results"
+    args = ["track", "--tracker", "tomp_tiny", "--pretrained", "--dataset-root", str(synthetic_tiny), "--out", str(out),
+            "--split", "classes:Beaker,GlassBall", "--workers", "2", "--threads", "1"]  # fmt: skip
+    assert main(args) == 0
+    assert "(2 workers x 1 thread)" in capsys.readouterr().out
+    assert json.loads((out / "Beaker_1_record.json").read_text())["threads"] == 1
+    for command in ("track", "train", "train-side", "vot", "demo", "pretrain-tracker"):
+        with pytest.raises(SystemExit) as stopped:
+            main([command, "--threads", "0"])
+        assert stopped.value.code == 2
+        assert "argument --threads: threads must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_the_demos_write_under_runs_by_default():
+    from pathlib import Path
+
+    from fusion_adapter.demo import default_out
+    from fusion_adapter.train import recipe_path
+
+    assert default_out(recipe_path("tomp_tiny-synthetic")) == Path("runs/demo")
+    assert default_out(recipe_path("tomp_tiny-depth-camouflage")) == Path("runs/demo-tomp_tiny-depth-camouflage")

@@ -12,7 +12,9 @@
 5. print SUC / PRE / NPRE side by side (and the long-term F-score where targets leave the view), the
    per-attribute table of TOTB, write the report, plots, a qualitative strip and ``results.json``.
 
-Every stage resumes: a second run reuses the rendered frames, finished result files and the adapter.
+Outputs go to ``--out`` (default ``runs/demo``, or ``runs/demo-<recipe>`` for another recipe: a folder the
+checkout ignores). Every stage resumes: a second run reuses the rendered frames, finished result files and the
+adapter.
 The stages are functions so that ``benchmarks/results.py`` can repeat them over seeds and ablations.
 ``--precision`` trains the adapter and runs the fused tracker's adapter and side branch in that precision
 (``--autocast-tracker``: the frozen tracker too, in the baseline and the fused run); runs in another
@@ -27,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from . import precision as precisions
+from . import threads
 from .errors import FusionAdapterError
 
 DEFAULT_RECIPE = "tomp_tiny-synthetic"
@@ -79,8 +82,18 @@ def demo_benchmark(recipe_path: Path) -> DemoBenchmark:
     return DEMO_BENCHMARKS[kinds.pop()]
 
 
+def default_out(recipe: Path) -> Path:
+    """Where the demo writes without ``--out``: ``runs/demo`` for the default recipe, ``runs/demo-<recipe>`` else."""
+    from fusion_adapter.train import recipe_path
+
+    default = recipe.resolve() == recipe_path(DEFAULT_RECIPE).resolve()
+    return Path("runs") / ("demo" if default else f"demo-{recipe.stem}")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=Path("demo-output"), help="output folder (default: demo-output)")
+    parser.add_argument(
+        "--out", type=Path, help="output folder (default: runs/demo, or runs/demo-<recipe> for another recipe)"
+    )
     parser.add_argument("--benchmark", type=Path, help="synthetic benchmark folder (default: OUT/synthetic)")
     parser.add_argument(
         "--pretraining-data", type=Path, help="tracker-pretraining sequences (default: OUT/tracker-pretraining)"
@@ -99,6 +112,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"adapter recipe: a bundled name (fusion-adapter list) or a TOML file (default: {DEFAULT_RECIPE})",
     )  # fmt: skip
     parser.add_argument("--workers", type=int, default=2, help="tracking worker processes (default: 2)")
+    threads.add_argument(
+        parser, "1 for the training and for each tracking worker when there are several, as the recorded runs used; "
+        "else torch's",
+    )  # fmt: skip
     precisions.add_arguments(parser, "the adapter (training and tracking; overrides the recipe's) and side branch")
 
 
@@ -115,10 +132,15 @@ def demo_splits(
 
 
 def track_baseline(
-    recipe_path: Path, splits: dict[str, list], results: Path, workers: int, precision: str = "fp32"
+    recipe_path: Path,
+    splits: dict[str, list],
+    results: Path,
+    workers: int,
+    precision: str = "fp32",
+    threads: int | None = None,
 ) -> None:
     """Track every test sequence with the recipe's frozen tracker (finished sequences are kept); a reduced
-    ``precision`` runs the whole tracker under autocast in it."""
+    ``precision`` runs the whole tracker under autocast in it; ``threads`` per worker (default: the runner's)."""
     import fusion_adapter as fa
     from fusion_adapter.train import load_recipe
 
@@ -129,7 +151,7 @@ def track_baseline(
     if resolved.reduced:
         tracker = precisions.AutocastTracker(tracker, resolved)
     sequences = [s for split in splits.values() for s in split]
-    fa.eval.run_tracker(tracker, sequences, results, workers=workers, provenance=provenance)
+    fa.eval.run_tracker(tracker, sequences, results, workers=workers, provenance=provenance, threads=threads)
 
 
 def data_roots(
@@ -182,6 +204,7 @@ def track_fused(
     workers: int,
     precision: str = "fp32",
     autocast_tracker: bool = False,
+    threads: int | None = None,
 ) -> None:
     """Track every test sequence with the recipe's tracker fused with a trained adapter, the adapter and side
     branch in ``precision`` (``autocast_tracker``: the whole tracker); the records name the precision."""
@@ -192,7 +215,7 @@ def track_fused(
     fused = fa.load_fused(adapter, precision=precision, autocast_tracker=autocast_tracker, **network_kwargs)
     fused.print_trainable_parameters()
     sequences = [s for split in splits.values() for s in split]
-    fa.eval.run_tracker(fused.online_tracker(), sequences, results, workers=workers)
+    fa.eval.run_tracker(fused.online_tracker(), sequences, results, workers=workers, threads=threads)
 
 
 def score(splits: dict[str, list], results: dict[str, Path], longterm: bool = False) -> dict[str, Numbers]:
@@ -236,10 +259,12 @@ def run(args: argparse.Namespace) -> int:
     except FusionAdapterError as exc:
         usage_error(str(exc))
     preset = args.preset or demo.preset
-    out: Path = args.out
+    out: Path = args.out or default_out(args.recipe)
     benchmark = args.benchmark or out / "synthetic"
     pretraining = args.pretraining_data or out / "tracker-pretraining"
-    torch.set_num_threads(1 if args.workers > 1 else torch.get_num_threads())
+    # training and each tracking worker: --threads, else one with several workers (the runs docs/results.md
+    # records; threads change the numbers slightly), else torch's
+    torch.set_num_threads(args.threads or (1 if args.workers > 1 else torch.get_num_threads()))
 
     print(f"[1/5] synthetic benchmark ({preset}, seed {args.render_seed}) in {benchmark}; "
           f"tracker-pretraining sequences ({args.pretraining_preset}) in {pretraining} if the recipe uses them")
@@ -257,12 +282,17 @@ def run(args: argparse.Namespace) -> int:
     print(f"      precision: {precision.describe()} for the adapter and side branch"
           + (", and the whole tracker" if whole else ""))
     print(f"[2/5] frozen {tracker_name} on {sum(map(len, splits.values()))} test sequences")
-    track_baseline(args.recipe, splits, results["baseline"], args.workers, precision.name if whole else "fp32")
+    track_baseline(
+        args.recipe, splits, results["baseline"], args.workers, precision.name if whole else "fp32", args.threads
+    )
     run_dir = out / (f"adapter-seed{args.seed}" + (f"-{precision.name}" if precision.reduced else ""))
     print(f"[3/5] training the adapter ({args.recipe.stem}, seed {args.seed}) into {run_dir}")
     adapter = train_adapter(args.recipe, roots, args.seed, run_dir, precision.name)
     print("[4/5] fused tracker on the same sequences")
-    track_fused(args.recipe, adapter, splits, results["fused"], args.workers, precision.name, args.autocast_tracker)
+    track_fused(
+        args.recipe, adapter, splits, results["fused"], args.workers, precision.name, args.autocast_tracker,
+        args.threads,
+    )  # fmt: skip
 
     print("[5/5] report")
     report_dir = out / "report"

@@ -50,11 +50,13 @@ def using_threads(threads: int) -> Iterator[int]:
         torch.set_num_threads(before)
 
 
-def add_argument(parser: argparse.ArgumentParser, default_help: str = "torch's default, one per core") -> None:
-    """The ``--threads N`` option: intra-op CPU threads (per worker process where the command has workers)."""
+def add_argument(
+    parser: argparse.ArgumentParser, default_help: str = "torch's default, one per core", per_worker: bool = False
+) -> None:
+    """The ``--threads N`` option: intra-op CPU threads (of each worker process, ``per_worker``)."""
     parser.add_argument(
         "--threads", type=_positive, default=None, metavar="N",
-        help=f"torch CPU threads{' per worker' if 'worker' in default_help else ''} (default: {default_help})",
+        help=f"torch CPU threads{' per worker' * per_worker} (default: {default_help})",
     )  # fmt: skip
 
 

@@ -7,6 +7,7 @@ import shlex
 from pathlib import Path
 
 from .. import precision as precisions
+from .. import threads
 from .cli import add_dataset_arguments, load_dataset_from_args
 
 
@@ -20,6 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     weights.add_argument("--pretrained", action="store_true", help="use the weights bundled with the package")
     parser.add_argument("--out", required=True, type=Path, help="results folder (<sequence>.txt, <sequence>_time.txt)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (sequences are sharded)")
+    threads.add_argument(parser, "the cores shared out over the workers, at least 1", per_worker=True)
     precisions.add_arguments(parser)
     parser.add_argument(
         "--allow-sensor-mismatch", action="store_true",
@@ -80,8 +82,9 @@ def run(args: argparse.Namespace) -> int:
         provenance.update(precisions.record(precision, args.autocast_tracker))
     print(f"precision: {precision.describe()} for {scope}")
     summary = run_tracker(
-        tracker, dataset, args.out, workers=args.workers, on_error=args.on_error, provenance=provenance
-    )
+        tracker, dataset, args.out, workers=args.workers, on_error=args.on_error, provenance=provenance,
+        threads=args.threads,
+    )  # fmt: skip
     print(f"{name}: {summary}")
     print(f"results in {args.out}; score them with: {eval_command(args)}")
     return 0

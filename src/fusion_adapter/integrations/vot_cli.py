@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from .. import precision as precisions
+from .. import threads
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,6 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="serve a sensor or preparation other than the one the adapter was trained on (checked by default)",
     )
     parser.add_argument("--device", default=None, help="torch device for the fused network, e.g. cuda (default: cpu)")
+    threads.add_argument(parser)
     precisions.add_arguments(parser)
     parser.add_argument("--name", default=None, help="tracker name announced to the client (default: tracker, run folder, adapter identity prefix)")
 
@@ -63,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
         if getattr(args, option) is not None and channel not in channels:
             usage_error(f"--{option.replace('_', '-')} prepares the {channel} channel; pass --channels color,{channel}")
     protect_protocol_stream()  # before anything can print: the protocol owns stdout from here on
+    threads.apply(args)
     network_kwargs: dict[str, object] = {}
     if args.checkpoint is not None:
         network_kwargs["checkpoint"] = args.checkpoint

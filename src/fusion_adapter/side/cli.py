@@ -15,6 +15,8 @@ import argparse
 import json
 from pathlib import Path
 
+from .. import threads
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the command's options."""
@@ -49,6 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--device", default=defaults.device, help="'auto' (CUDA when available), 'cpu', 'cuda', ...")
     parser.add_argument("--resume", action="store_true", help="continue the stopped run that writes --out exactly")
+    threads.add_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars or console log")
     parser.add_argument("--json", action="store_true", help="print the result as JSON on the last line")
 
@@ -64,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
             f"--out {args.out} must name the weights file to write, e.g. --out {example} (checked before training, "
             "not after it)"
         )
+    threads.apply(args)
     config = SideTrainConfig(
         branch=args.branch,
         size=args.size,

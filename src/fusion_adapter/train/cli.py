@@ -13,6 +13,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from .. import threads
 from ..precision import PRECISIONS
 
 
@@ -52,6 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--autocast-tracker", action="store_true", default=None,
         help="the whole step under autocast in the precision, the frozen tracker too (recipe key autocast_tracker)",
     )  # fmt: skip
+    threads.add_argument(parser)
     parser.add_argument(
         "--quiet", action="store_true", help="no progress bars or console log (the files are still written)"
     )
@@ -113,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
     argv = getattr(args, "command_line", None) or sys.argv[1:]  # cli.main records the arguments it parsed
     joined = False
     out: Path | None = None
+    threads.apply(args)
     try:
         recipe = load_recipe(args.recipe, dict(args.data))
         if args.device:

@@ -18,6 +18,8 @@ from typing import Any
 
 import tomllib
 
+from .. import threads
+
 
 def _option(text: str) -> tuple[str, Any]:
     """``KEY=VALUE`` with VALUE a TOML literal (0.0, true, "text", [1, 2]); a bare word stays a string."""
@@ -99,7 +101,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument("--seed", type=int, default=d.seed, help="initialisation, sampling and dropout seed")
     parser.add_argument("--workers", type=int, default=d.num_workers, help="DataLoader worker processes")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    threads.add_argument(parser)
     parser.add_argument("--restart", action="store_true", help="ignore the checkpoints in --out and start over")
     parser.add_argument(
         "--stop-after",
