@@ -17,7 +17,7 @@ def test_bundled_weights_resolve_inside_the_package():
         assert bundled_weights(path.stem) == path
 
 
-@pytest.mark.parametrize("name", ["tomp_tiny", "dimp_tiny", "atom_tiny"])
+@pytest.mark.parametrize("name", ["tomp_tiny", "dimp_tiny", "atom_tiny", "ostrack_tiny"])
 def test_bundled_tracker_weights_load_with_pretrained_and_record_how_they_were_made(name):
     import json
 
