@@ -12,23 +12,21 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__version__ = "0.1.0"
-
-from . import trackers  # noqa: E402
-from .adapter import AdapterConfig, FeatureFusionAdapter  # noqa: E402
-from .attach import FusedModel, attach  # noqa: E402
-from .binding import (  # noqa: E402
+from . import side_branches, trackers
+from ._version import __version__
+from .adapter import AdapterConfig, FeatureFusionAdapter
+from .attach import FusedModel, attach
+from .binding import (
     IMAGENET,
     CropSettings,
     ImageNormalization,
     Objective,
     TrackerBinding,
 )
-from .checkpoint import AdapterInfo, load_adapter, load_fused, save_adapter  # noqa: E402
-from .errors import FusionAdapterError  # noqa: E402
-from .registry import SIDE_BRANCHES as side_branches  # noqa: E402
-from .registry import register_side_branch, register_tracker  # noqa: E402
-from .spec import HookSpec, TokenMap  # noqa: E402
+from .checkpoint import AdapterInfo, load_adapter, load_fused, save_adapter
+from .errors import FusionAdapterError
+from .registry import register_side_branch, register_tracker
+from .spec import HookSpec, TokenMap
 
 _LAZY_ATTRIBUTES = {
     "export_onnx": ("fusion_adapter.export", "export_onnx"),

@@ -347,8 +347,8 @@ class FeatureFusionAdapter(nn.Module):
     def for_tracker(cls, tracker: str | TrackerBinding, side: nn.Module | Sequence[nn.Module], **options: Any):
         """An adapter sized for a tracker binding and side branches: ``main_dim`` and the output norm from the
         binding (``adapter_defaults``), ``side_dims`` from the branches' ``feature_info``; ``options`` override."""
+        from .branch import side_dims
         from .registry import resolve_binding
-        from .side.base import side_dims
 
         return cls(side_dims=side_dims(side), **{**resolve_binding(tracker).adapter_defaults(), **options})
 

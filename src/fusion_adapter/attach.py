@@ -60,10 +60,10 @@ from torch import nn
 
 from . import precision as precisions
 from .adapter import FeatureFusionAdapter
+from .branch import aux_channels_of, aux_modality_of, declared_side_dims, run_sides
 from .errors import ContractError, FusionAdapterError, StateError
 from .precision import LowPrecisionWeights, Precision
 from .registry import TrackerBinding, resolve_binding
-from .side.base import aux_channels_of, aux_modality_of, declared_side_dims, run_sides
 from .spec import (
     HookSpec,
     check_input,

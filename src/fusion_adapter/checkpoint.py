@@ -44,7 +44,7 @@ from safetensors.torch import load as load_safetensors_bytes
 from safetensors.torch import save as save_safetensors_bytes
 from torch import nn
 
-from . import __version__
+from ._version import __version__
 from .adapter import AdapterConfig, FeatureFusionAdapter
 from .errors import FusionAdapterError, MissingFileError
 from .fileio import atomic_write_files

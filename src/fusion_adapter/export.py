@@ -31,11 +31,11 @@ import torch
 from torch import nn
 
 from .adapter import FeatureFusionAdapter
+from .branch import aux_channels_of, declared_side_dims, run_sides
 from .errors import FusionAdapterError
 from .fileio import atomic_output
 from .precision import check_precision
 from .registry import TrackerBinding, resolve_binding
-from .side.base import aux_channels_of, declared_side_dims, run_sides
 from .spec import (
     HookSpec,
     call_with_input,

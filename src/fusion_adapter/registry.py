@@ -215,7 +215,7 @@ def _create_side(name: str, factory: Callable[..., nn.Module], kwargs: dict[str,
     return module
 
 
-def tracker_registry(builtins_module: str = "fusion_adapter.trackers") -> Registry[TrackerBinding]:
+def tracker_registry(builtins_module: str = "fusion_adapter.trackers.builtin") -> Registry[TrackerBinding]:
     """A registry of tracker bindings (``fa.trackers`` is the one with the built-in families)."""
     return Registry("tracker", "fusion_adapter.trackers", builtins_module, _validate_binding, _create_network)
 

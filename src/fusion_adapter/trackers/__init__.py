@@ -49,7 +49,3 @@ def create_tracker(name: str, **network_kwargs: Any) -> Any:
 def unregister(name: str) -> None:
     """Remove a registered binding (for tests and interactive sessions)."""
     TRACKERS.unregister(name)
-
-
-# Each family registers its bindings when imported.
-from . import atom, dimp, ostrack, tomp  # noqa: E402,F401  (atom*, dimp*, ostrack*, tomp*: each family's __init__)
