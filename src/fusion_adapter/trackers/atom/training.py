@@ -18,17 +18,17 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ...binding import CropSettings, check_batch
+from ...binding import CropSettings
 from ...errors import FusionAdapterError
+from ..common.objective import FamilyObjective
 from ..common.proposals import PROPOSAL_MIN_IOU, PROPOSAL_SIGMA_FACTORS, best_proposal_iou, sample_proposals
 from ..common.proposals import batch_seed as common_batch_seed
-from .network import ATOMConfig
 
 __all__ = [
     "CENTER_JITTER",
@@ -58,34 +58,21 @@ def batch_seed(batch: Mapping[str, Any]) -> int:
 
 
 @dataclass
-class ATOMObjective:
+class ATOMObjective(FamilyObjective):
     """ATOM's IoU-Net training objective for a network of the given geometry (see the module docstring)."""
 
     crop: CropSettings = field(default_factory=lambda: atom_crop(288))
-    feature_sz: int = 18
-    stride: int = 16
-    num_train_frames: int = 1
-    num_test_frames: int = 1
     proposals_per_frame: int = PROPOSALS_PER_FRAME
     proposal_min_iou: float = PROPOSAL_MIN_IOU
     proposal_sigma_factors: tuple[float, ...] = PROPOSAL_SIGMA_FACTORS
 
-    def __post_init__(self) -> None:
-        if self.feature_sz * self.stride != self.crop.crop_size:
-            raise FusionAdapterError(
-                f"crop_size ({self.crop.crop_size}) must equal feature_sz * stride ({self.feature_sz} * {self.stride})"
-            )
-        if self.proposals_per_frame < 1 or self.num_train_frames < 1 or self.num_test_frames < 1:
-            raise FusionAdapterError(
-                f"proposals_per_frame, num_train_frames and num_test_frames must be positive, got "
-                f"{self.proposals_per_frame}, {self.num_train_frames}, {self.num_test_frames}"
-            )
-        self.proposal_sigma_factors = tuple(float(s) for s in self.proposal_sigma_factors)
+    family: ClassVar[str] = "ATOM"
 
-    @property
-    def crop_size(self) -> int:
-        """Side of the square training crops in pixels."""
-        return self.crop.crop_size
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.proposals_per_frame < 1:
+            raise FusionAdapterError(f"proposals_per_frame must be positive, got {self.proposals_per_frame}")
+        self.proposal_sigma_factors = tuple(float(s) for s in self.proposal_sigma_factors)
 
     def targets(self, boxes: torch.Tensor, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """Proposals (frames, B, P, 4) around boxes (frames, B, 4) in crop pixels, their ``proposal_iou`` (frames, B, P)
@@ -100,20 +87,10 @@ class ATOMObjective:
         )
         return {"proposals": proposals, "proposal_iou": ious, "iou_target": 2.0 * ious - 1.0}
 
-    def _check(self, net: nn.Module, batch: Mapping[str, Any]) -> None:
-        check_batch(batch, self, self.crop_size, "ATOM objective")
-        config = _atom_config(net)
-        if config is not None and (config.feature_sz, config.stride) != (self.feature_sz, self.stride):
-            raise FusionAdapterError(
-                f"ATOM objective for {self.feature_sz}x{self.feature_sz} features at stride {self.stride} got a "
-                f"network built for {config.feature_sz}x{config.feature_sz} at {config.stride}; use that network's "
-                "binding objective"
-            )
-
     def forward(self, net: nn.Module, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """The training pass: test-frame proposals (seeded by :func:`batch_seed`), then the network on the train and
         test frames. Returns the targets plus ``iou_pred`` (F_te, B, P)."""
-        self._check(net, batch)
+        self.check(net, batch)
         generator = torch.Generator().manual_seed(batch_seed(batch))
         test = self.targets(batch["test_boxes"], generator)
         iou_pred = net(batch["train_images"], batch["test_images"], batch["train_boxes"], test["proposals"])
@@ -136,11 +113,3 @@ class ATOMObjective:
             "mean_iou": best_proposal_iou(iou_pred, out["proposal_iou"]),
         }
 
-
-def _atom_config(net: nn.Module) -> ATOMConfig | None:
-    """The ATOM configuration of ``net`` or of the network inside a wrapper (FusedModel, DDP), if it has one."""
-    for candidate in (net, *(getattr(net, name, None) for name in ("net", "module", "model"))):
-        config = getattr(candidate, "config", None) if isinstance(candidate, nn.Module) else None
-        if isinstance(config, ATOMConfig):
-            return config
-    return None

@@ -12,9 +12,10 @@ WRAPPER_ATTRIBUTES = ("model", "net", "module")
 
 
 def inner_network(net: nn.Module, *required: str) -> nn.Module | None:
-    """``net`` or the module a wrapper keeps in one of :data:`WRAPPER_ATTRIBUTES`, the first that has every
-    attribute in ``required``; None when neither has them."""
-    for candidate in (net, *(getattr(net, name, None) for name in WRAPPER_ATTRIBUTES)):
+    """The module a wrapper keeps in one of :data:`WRAPPER_ATTRIBUTES`, else ``net`` itself: the first that has
+    every attribute in ``required``; None when neither has them. The wrapped network comes first, so a wrapper
+    whose attribute access falls through to it (a FusedModel) still gives the network itself."""
+    for candidate in (*(getattr(net, name, None) for name in WRAPPER_ATTRIBUTES), net):
         if isinstance(candidate, nn.Module) and all(hasattr(candidate, name) for name in required):
             return candidate
     return None

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
@@ -27,6 +27,7 @@ from .iou_refine import IoUPredictor, iounet_modulation, iounet_predictor, refin
 from .localization import Localization, localize, peak
 from .params import OnlineTrackerParams
 from .patches import Patch, place_patch, sample_patch
+from .tracker import FamilyTracker
 
 __all__ = ["InitialSamples", "OnlineTracker"]
 
@@ -54,7 +55,7 @@ class InitialSamples:
         return torch.cat([feats, dropout_copies(feats, num, prob, generator)])
 
 
-class OnlineTracker:
+class OnlineTracker(FamilyTracker):
     """The online-tracking skeleton of DiMP and ATOM over a plain or fused network; see the module docstring."""
 
     params_class: ClassVar[type[OnlineTrackerParams]] = OnlineTrackerParams
@@ -64,44 +65,16 @@ class OnlineTracker:
     gradient_steps: ClassVar[str] = "refines boxes by gradient ascent"
 
     def __init__(self, net: nn.Module, params: OnlineTrackerParams | None = None, **overrides: Any) -> None:
-        valid = [f.name for f in fields(self.params_class)]
-        unknown = sorted(set(overrides) - set(valid))
-        if unknown:
-            raise TypeError(f"unknown {self.family} tracker parameter(s) {unknown}; valid: {valid}")
-        self.params = replace(params if params is not None else self.params_class(), **overrides)
-        self.net = net
-        net.eval()  # tracking runs the network (and any attached adapter) in inference mode
-        self.inner = self._find_network(net)
+        super().__init__(net, params, **overrides)
         self.bb_regressor = self.inner.bb_regressor
-        config = getattr(self.inner, "config", None)
-        if config is None:
-            raise TypeError(f"the {self.family} network has no .config (build it with fa.trackers.create)")
-        self.config = config
-        self.stride = int(config.stride)
-        self.sample_size = int(self.params.image_sample_size or config.crop_size)
+        self.stride = int(self.config.stride)
+        self.sample_size = int(self.params.image_sample_size or self.config.crop_size)
         if self.sample_size % self.stride:
             raise FusionAdapterError(
                 f"image_sample_size {self.sample_size} must be a multiple of the network's stride {self.stride}"
             )
         self.feature_sz = self.sample_size // self.stride
-        self.aux_channels = int(getattr(net, "aux_channels", 0))
-        first = next(iter(net.parameters()), None)
-        default = first.device if first is not None else torch.device("cpu")
-        self.device = torch.device(self.params.device) if self.params.device else default
         self.frame_num = 0
-
-    @classmethod
-    def _find_network(cls, net: nn.Module) -> nn.Module:
-        """The family's network itself, also through a wrapper that keeps it as ``.net`` (a FusedModel)."""
-        for candidate in (*(getattr(net, n, None) for n in ("net", "model", "module")), net):
-            if isinstance(candidate, nn.Module) and all(hasattr(candidate, a) for a in cls.network_attributes):
-                return candidate
-        needs = ", ".join("." + a for a in cls.network_attributes)
-        article = "an" if cls.family[:1] in "AEIOU" else "a"
-        raise TypeError(
-            f"{type(net).__name__} is not {article} {cls.family} network (it needs {needs}; "
-            "build one with fa.trackers.create)"
-        )
 
     # ------------------------------------------------------------------ family hooks
     def _scores(self, test_x: Tensor) -> Tensor:

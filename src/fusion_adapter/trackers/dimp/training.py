@@ -26,15 +26,16 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ...binding import CropSettings, check_batch
+from ...binding import CropSettings
 from ...errors import FusionAdapterError
 from ...nn.losses import lbhinge_loss
+from ..common.objective import FamilyObjective
 from ..common.proposals import (
     PROPOSAL_MIN_IOU,
     PROPOSAL_SIGMA_FACTORS,
@@ -98,16 +99,14 @@ def batch_seed(batch: Mapping[str, Any]) -> int:
 
 
 @dataclass
-class DiMPObjective:
+class DiMPObjective(FamilyObjective):
     """DiMP's training objective for a network of the given geometry (see the module docstring)."""
 
     crop: CropSettings = field(default_factory=lambda: dimp_crop(288))
-    feature_sz: int = 18
-    stride: int = 16
-    filter_size: int = 4
-    output_sigma_factor: float = OUTPUT_SIGMA_FACTOR
     num_train_frames: int = 3
     num_test_frames: int = 3
+    filter_size: int = 4
+    output_sigma_factor: float = OUTPUT_SIGMA_FACTOR
     proposals_per_frame: int = PROPOSALS_PER_FRAME
     proposal_min_iou: float = PROPOSAL_MIN_IOU
     proposal_sigma_factors: tuple[float, ...] = PROPOSAL_SIGMA_FACTORS
@@ -117,11 +116,11 @@ class DiMPObjective:
     clf_iter_weight: float = LOSS_WEIGHTS["test_iter_clf"]
     hinge_threshold: float = 0.05
 
+    family: ClassVar[str] = "DiMP"
+    geometry: ClassVar[tuple[str, ...]] = ("feature_sz", "stride", "filter_size")
+
     def __post_init__(self) -> None:
-        if self.feature_sz * self.stride != self.crop.crop_size:
-            raise FusionAdapterError(
-                f"crop_size ({self.crop.crop_size}) must equal feature_sz * stride ({self.feature_sz} * {self.stride})"
-            )
+        super().__post_init__()
         if self.filter_size < 1 or self.proposals_per_frame < 1:
             raise FusionAdapterError(
                 f"filter_size and proposals_per_frame must be positive, got {self.filter_size}, "
@@ -130,14 +129,9 @@ class DiMPObjective:
         self.proposal_sigma_factors = tuple(float(s) for s in self.proposal_sigma_factors)
 
     @property
-    def crop_size(self) -> int:
-        """Side of the square training crops in pixels."""
-        return self.crop.crop_size
-
-    @property
     def sigma(self) -> float:
         """Label standard deviation in cells (0.9 for DiMP's 288 px crops)."""
-        return self.crop.label_sigma(self.output_sigma_factor, self.feature_sz)
+        return self.label_sigma(self.output_sigma_factor)
 
     @property
     def score_sz(self) -> int:
@@ -160,23 +154,11 @@ class DiMPObjective:
             "iou_target": 2.0 * ious - 1.0,
         }
 
-    def _check(self, net: nn.Module, batch: Mapping[str, Any]) -> None:
-        check_batch(batch, self, self.crop_size, "DiMP objective")
-        config = _dimp_config(net)
-        if config is not None:
-            built = (config.feature_sz, config.stride, config.filter_size)
-            if built != (self.feature_sz, self.stride, self.filter_size):
-                raise FusionAdapterError(
-                    f"DiMP objective for {self.feature_sz}x{self.feature_sz} features at stride {self.stride} with a "
-                    f"{self.filter_size}x{self.filter_size} filter got a network built for {built[0]} at {built[1]} "
-                    f"with {built[2]}; use that network's binding objective"
-                )
-
     def forward(self, net: nn.Module, batch: Mapping[str, Any]) -> dict[str, Any]:
         """The training pass: test-frame targets (proposals seeded by :func:`batch_seed`), then the network on
         3 train + 3 test frames. Returns the targets plus ``target_scores`` (list over filter iterates, each
         (F_te, B, n, n)) and ``iou_pred`` (F_te, B, P)."""
-        self._check(net, batch)
+        self.check(net, batch)
         generator = torch.Generator().manual_seed(batch_seed(batch))
         test = self.targets(batch["test_boxes"], generator)
         target_scores, iou_pred = net(
@@ -208,11 +190,3 @@ class DiMPObjective:
             "mean_iou": best_proposal_iou(iou_pred, out["proposal_iou"]),
         }
 
-
-def _dimp_config(net: nn.Module) -> Any:
-    """The DiMP configuration of ``net`` or of the network inside a wrapper (FusedModel, DDP), if it has one."""
-    for candidate in (net, *(getattr(net, name, None) for name in ("net", "module", "model"))):
-        config = getattr(candidate, "config", None) if isinstance(candidate, nn.Module) else None
-        if config is not None and all(hasattr(config, k) for k in ("feature_sz", "stride", "filter_size")):
-            return config
-    return None

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -35,8 +35,8 @@ from ...binding import IMAGENET, label_sigma
 from ...errors import FusionAdapterError, StateError
 from ..common.frames import check_box, check_frame_size, frame_to_tensor
 from ..common.localization import LocalizationParams, localize
-from ..common.networks import inner_network
 from ..common.patches import sample_patch
+from ..common.tracker import FamilyTracker
 from .training import SEARCH_AREA_FACTOR, gaussian_labels, ltrb_targets
 
 _LOCALIZE = LocalizationParams()  # the localisation defaults, which ToMP's parameter file shares
@@ -70,38 +70,20 @@ class ToMPTrackerParams:
             raise FusionAdapterError("search_area_scale must be > 0 and patch_max_scale_change >= 1")
 
 
-def _tomp_network(net: nn.Module) -> nn.Module:
-    """The ToMP network itself, also through a wrapper that keeps it as an attribute (e.g. a FusedModel)."""
-    inner = inner_network(net, "feature_extractor", "head")
-    if inner is None:
-        raise TypeError(f"{type(net).__name__} is not a ToMP network (it needs .feature_extractor and .head)")
-    return inner
-
-
-class ToMPTracker:
+class ToMPTracker(FamilyTracker):
     """Single-object online tracker for a (plain or fused) ToMP network; see the module docstring."""
 
+    params_class = ToMPTrackerParams
+    family = "ToMP"
+    network_attributes = ("feature_extractor", "head")
+
     def __init__(self, net: nn.Module, params: ToMPTrackerParams | None = None, **overrides: Any) -> None:
-        self.net = net
-        valid = [f.name for f in fields(ToMPTrackerParams)]
-        unknown = sorted(set(overrides) - set(valid))
-        if unknown:
-            raise TypeError(f"unknown ToMP tracker parameter(s) {unknown}; valid: {valid}")
-        self.params = replace(params if params is not None else ToMPTrackerParams(), **overrides)
-        net.eval()  # tracking runs the network (and any attached adapter) in inference mode
-        inner = _tomp_network(net)
-        self.backbone, self.head = inner.feature_extractor, inner.head
-        config = getattr(inner, "config", None)
-        if config is None:
-            raise TypeError("the ToMP network has no .config (build it with fa.trackers.create)")
-        self.head_layer = config.head_layer
-        self.stride = config.stride
-        self.feature_sz = config.feature_sz
-        self.crop_size = config.crop_size
-        self.aux_channels = int(getattr(net, "aux_channels", 0))
-        first = next(iter(net.parameters()), None)
-        default = first.device if first is not None else torch.device("cpu")
-        self.device = torch.device(self.params.device) if self.params.device else default
+        super().__init__(net, params, **overrides)
+        self.backbone, self.head = self.inner.feature_extractor, self.inner.head
+        self.head_layer = self.config.head_layer
+        self.stride = self.config.stride
+        self.feature_sz = self.config.feature_sz
+        self.crop_size = self.config.crop_size
         self.sigma = label_sigma(self.params.output_sigma_factor, self.params.search_area_scale, self.feature_sz)
         self.frame_num = 0
 

@@ -12,14 +12,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import nn
 
-from ...binding import CropSettings, check_batch
+from ...binding import CropSettings
 from ...errors import FusionAdapterError
 from ...nn.losses import lbhinge_loss
+from ..common.objective import FamilyObjective
 
 SEARCH_AREA_FACTOR = 5.0
 CENTER_JITTER = {"train": 0.0, "test": 4.5}
@@ -90,35 +91,23 @@ def giou_loss(
 
 
 @dataclass
-class ToMPObjective:
+class ToMPObjective(FamilyObjective):
     """ToMP's training objective for a network of the given geometry (see the module docstring)."""
 
     crop: CropSettings = field(default_factory=lambda: tomp_crop(288))
-    feature_sz: int = 18
-    stride: int = 16
-    output_sigma_factor: float = 0.25
     num_train_frames: int = 2
-    num_test_frames: int = 1
+    output_sigma_factor: float = 0.25
     giou_weight: float = 1.0
     clf_weight: float = 100.0
     hinge_threshold: float = 0.05
     giou_smooth: float = 1.0
 
-    def __post_init__(self) -> None:
-        if self.feature_sz * self.stride != self.crop.crop_size:
-            raise FusionAdapterError(
-                f"crop_size ({self.crop.crop_size}) must equal feature_sz * stride ({self.feature_sz} * {self.stride})"
-            )
-
-    @property
-    def crop_size(self) -> int:
-        """Side of the square training crops in pixels."""
-        return self.crop.crop_size
+    family: ClassVar[str] = "ToMP"
 
     @property
     def sigma(self) -> float:
         """Label standard deviation in feature cells."""
-        return self.crop.label_sigma(self.output_sigma_factor, self.feature_sz)
+        return self.label_sigma(self.output_sigma_factor)
 
     def targets(self, boxes: torch.Tensor) -> dict[str, torch.Tensor]:
         """Labels of boxes (frames, B, 4) in crop pixels: ``label`` (frames, B, F, F), ``ltrb_target``
@@ -130,18 +119,9 @@ class ToMPObjective:
             "sample_region": region,
         }
 
-    def _check_batch(self, net: nn.Module, batch: Mapping[str, Any]) -> None:
-        check_batch(batch, self, self.crop_size, "ToMP objective")
-        config = getattr(_tomp_module(net), "config", None)
-        if config is not None and (config.feature_sz, config.stride) != (self.feature_sz, self.stride):
-            raise FusionAdapterError(
-                f"ToMP objective for {self.feature_sz}x{self.feature_sz} features at stride {self.stride} got a network "
-                f"built for {config.feature_sz} at {config.stride}; use that network's binding objective"
-            )
-
     def forward(self, net: nn.Module, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """The training pass: labels from the train boxes, the network on 2 train + 1 test frames."""
-        self._check_batch(net, batch)
+        self.check(net, batch)
         train = self.targets(batch["train_boxes"])
         target_scores, bbox_preds = net(
             batch["train_images"], batch["test_images"], batch["train_boxes"], train["label"], train["ltrb_target"]
@@ -161,12 +141,3 @@ class ToMPObjective:
             "loss_clf": loss_clf.detach(),
             "mean_iou": ious.detach().mean() if ious.numel() else loss_giou.new_zeros(()),
         }
-
-
-def _tomp_module(net: nn.Module) -> nn.Module:
-    """The ToMPnet inside a wrapper (e.g. a FusedModel) or the net itself."""
-    for name in ("model", "net", "module"):
-        inner = getattr(net, name, None)
-        if isinstance(inner, nn.Module) and hasattr(inner, "head"):
-            return inner
-    return net
