@@ -38,10 +38,20 @@ from .nn.linear import linear
 from .nn.normalization import InstanceL2Norm
 from .precision import compute_dtype
 
-CONFIG_VERSION = 1
+#: The newest config version this release reads. A config is written with the oldest version that describes it:
+#: 1 for the forms every release knows (the paper's module and its ablations), 2 for a residual form, so that an
+#: older release refuses a residual adapter (asking for an upgrade) instead of computing it as the paper's module.
+CONFIG_VERSION = 2
 FUSIONS = ("transformer", "ffn")
 PROJECTIONS = ("mlp", "none")
 OUT_NORMS = ("l2", "instance", "none")
+#: "none": the paper's module (its output replaces the features); "zero": the features plus the module's output,
+#: whose last layer starts at zero; "gated": that output weighted per pixel by a gate read from the input tokens.
+RESIDUALS = ("none", "zero", "gated")
+#: Fields a version-1 config does not have, with the value that means their absence.
+_VERSION_2_DEFAULTS = {"residual": "none"}
+
+
 def head_indicators(d_model: int, nhead: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(d, h) and (h, d) 0/1 matrices mapping channels to their attention head: per-head sums as matmuls.
 
@@ -60,6 +70,12 @@ class AdapterConfig:
     transformer's parameter count); ``use_query=False`` reads the output at the main token;
     ``projection="none"`` drops phi; ``side_only=True`` is step 1 of the recipe, in which the first
     side stream stands in for the main features.
+
+    ``residual`` (not in the paper) makes the fusion do no harm at the start: ``"zero"`` adds the module's output
+    to the frozen features instead of replacing them, with phi's last layer initialised to zero, so the fused
+    features start equal to the frozen ones (up to the output norm's rounding); ``"gated"`` also weights that
+    output per pixel by a gate in (0, 1), an MLP over the pixel's input tokens (main and side streams), which
+    decides where to fuse. ``version`` is the config's format version (see :data:`CONFIG_VERSION`).
     """
 
     main_dim: int
@@ -77,11 +93,14 @@ class AdapterConfig:
     out_norm_scale: float | None = None
     ffn_layers: int = 8
     side_only: bool = False
-    version: int = field(default=CONFIG_VERSION)
+    residual: str = "none"
+    version: int = field(default=1)
 
     def __post_init__(self) -> None:
         self.side_dims = tuple(int(c) for c in self.side_dims)
         self.validate()
+        if any(getattr(self, key) != value for key, value in _VERSION_2_DEFAULTS.items()):
+            self.version = max(self.version, 2)
 
     def validate(self) -> None:
         """Raise ValueError naming the first inconsistent option and how to fix it."""
@@ -116,6 +135,13 @@ class AdapterConfig:
             raise FusionAdapterError("fusion='ffn' needs ffn_layers >= 2 (input and output layers)")
         if not 0.0 <= self.dropout < 1.0:
             raise FusionAdapterError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.residual not in RESIDUALS:
+            raise FusionAdapterError(f"unknown residual {self.residual!r}; choose one of {RESIDUALS}")
+        if self.residual != "none" and self.projection == "none":
+            raise FusionAdapterError(
+                f'residual={self.residual!r} starts from a zero-initialised last layer of phi, so it needs '
+                'projection="mlp"; keep phi or use residual="none"'
+            )
 
     @property
     def num_tokens(self) -> int:
@@ -123,8 +149,13 @@ class AdapterConfig:
         return 1 + len(self.side_dims) + int(self.use_query and self.fusion == "transformer")
 
     def to_dict(self) -> dict:
+        """Plain data (adapter.json); fields at the value that means their absence are left out, so a config of
+        the paper's forms is written exactly as releases before them wrote it (and keeps its identity)."""
         data = asdict(self)
         data["side_dims"] = list(self.side_dims)
+        for key, value in _VERSION_2_DEFAULTS.items():
+            if data[key] == value:
+                del data[key]
         return data
 
     @classmethod
@@ -334,6 +365,13 @@ class FeatureFusionAdapter(nn.Module):
             )
         else:
             self.phi = None
+        # The gated residual's gate: per pixel, an MLP over the input tokens (main and side streams) to one value.
+        inputs = (1 + len(cfg.side_dims)) * d_model
+        self.gate = (
+            nn.Sequential(nn.Linear(inputs, d_model), nn.ReLU(inplace=True), nn.Linear(d_model, 1))
+            if cfg.residual == "gated"
+            else None
+        )
         if cfg.out_norm == "l2":
             scale = cfg.out_norm_scale if cfg.out_norm_scale is not None else math.sqrt(1.0 / cfg.main_dim)
             self.out_norm = InstanceL2Norm(scale=scale)
@@ -377,6 +415,9 @@ class FeatureFusionAdapter(nn.Module):
                 nn.init.zeros_(module.bias)
         if self.query is not None:
             nn.init.xavier_uniform_(self.query)
+        if self.config.residual != "none":  # the fused features start as the frozen ones
+            nn.init.zeros_(self.phi[2].weight)
+            nn.init.zeros_(self.phi[2].bias)
 
     def flops(self, height: int, width: int) -> int:
         """Multiply-add FLOPs (2 per MAC) the module must do for one image on a height x width grid."""
@@ -393,6 +434,8 @@ class FeatureFusionAdapter(nn.Module):
             macs += sum(layer.in_features * layer.out_features for layer in self.ffn.layers)
         if self.phi is not None:
             macs += d * cfg.projection_dim + cfg.projection_dim * cfg.main_dim
+        if self.gate is not None:
+            macs += self.gate[0].in_features * d + d
         return 2 * macs * height * width
 
     def forward(self, main: torch.Tensor, sides: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -414,6 +457,7 @@ class FeatureFusionAdapter(nn.Module):
             if self.main_in is not None:
                 main_tokens = self.main_in(main_tokens).to(dtype)
         tokens = [main_tokens, *side_tokens]
+        gate = torch.sigmoid(self.gate(torch.cat(tokens, dim=1))) if self.gate is not None else None
         if self.query is not None:
             tokens.append(self.query.to(dtype).expand(num_pixels, -1))
         block = torch.stack(tokens)
@@ -430,10 +474,14 @@ class FeatureFusionAdapter(nn.Module):
                 out = linear(linear(out, first.weight, first.bias, relu=True), last.weight, last.bias)
             else:
                 out = self.phi(out)
-        fused = out.view(batch, height, width, cfg.main_dim).permute(0, 3, 1, 2)
         # The output norm sums over a whole map: float32 (or main's wider dtype) at least, then main's dtype.
         wide = torch.promote_types(main.dtype, torch.float32)
-        return self.out_norm(fused.to(wide).contiguous()).to(main.dtype)
+        fused = out.view(batch, height, width, cfg.main_dim).permute(0, 3, 1, 2).to(wide)
+        if cfg.residual != "none":  # the frozen features themselves (also in step 1) plus the (gated) change
+            if gate is not None:
+                fused = fused * gate.view(batch, height, width, 1).permute(0, 3, 1, 2).to(wide)
+            fused = main.to(wide) + fused
+        return self.out_norm(fused.contiguous()).to(main.dtype)
 
     def _weight(self) -> torch.Tensor:
         """A matrix-multiply weight: its dtype is the one the adapter computes in outside autocast."""
