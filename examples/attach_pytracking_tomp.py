@@ -42,7 +42,7 @@ def head_features(net: nn.Module, images: torch.Tensor) -> torch.Tensor:
 
 def main(
     checkpoint: Path | None = None,
-    out_dir: Path = Path("attach-output"),
+    out_dir: Path = Path("runs/attach-example"),
     side_checkpoint: Path | None = None,
 ) -> AttachReport:
     """Attach, compare with the untouched network, save, reload and detach; returns what was checked."""
@@ -58,7 +58,8 @@ def main(
     binding = fa.trackers.get(tracker_name)
 
     adapter = fa.FeatureFusionAdapter(main_dim=binding.feature_dim, side_dims=side_dims(side))
-    images = torch.randn(2, 3, binding.crop.crop_size, binding.crop.crop_size, generator=torch.Generator().manual_seed(0))
+    size = binding.crop.crop_size
+    images = torch.randn(2, 3, size, size, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         original = head_features(net, images)
 
@@ -104,7 +105,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=existing_file, help="pytracking ToMP-50 .pth.tar (default: tomp_tiny)")
     parser.add_argument("--side-checkpoint", type=existing_file, help="Trans2Seg weights of the side branch (tomp50)")
-    parser.add_argument("--out", type=Path, default=Path("attach-output"), help="where the adapter checkpoint goes")
+    parser.add_argument(
+        "--out", type=Path, default=Path("runs/attach-example"),
+        help="where the adapter checkpoint goes (default: runs/attach-example)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     if args.side_checkpoint is not None and args.checkpoint is None:
         parser.error("--side-checkpoint goes with --checkpoint (tomp_tiny uses the bundled trans2seg_tiny)")

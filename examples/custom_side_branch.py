@@ -3,10 +3,12 @@
 Transparent and camouflaged targets show up in image gradients more than in colour. This branch turns
 the tracker's images into two maps at the tracker's feature stride, Sobel gradient magnitude and
 Laplacian energy of the grey image, and registers itself so ``fa.side_branches.create("edge_cue")``
-builds it. Run: ``python examples/custom_side_branch.py``.
+builds it. Run: ``python examples/custom_side_branch.py`` (it writes nothing).
 """
 
 from __future__ import annotations
+
+import argparse
 
 import kornia
 import torch
@@ -43,5 +45,11 @@ def main() -> torch.Tensor:
     return fused
 
 
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Command-line options of the example: none but ``--help``."""
+    return argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)
+
+
 if __name__ == "__main__":
+    parse_args()
     main()

@@ -3,10 +3,11 @@
 Exports a trained adapter (a directory written by ``fa.save_adapter`` or by training, e.g.
 ``runs/tomp_tiny-synthetic/adapter``) or, without one, a freshly built adapter of the size the
 ``tomp_tiny`` recipe trains. The file takes the tracker's head features ``main`` and the side maps
-``side0, side1, ...`` (batch and spatial sizes dynamic) and returns the fused features. Run:
+``side0, side1, ...`` (batch and spatial sizes dynamic) and returns the fused features into ``--out`` (default
+``runs/export-example``). Run:
 
-    python examples/export_onnx.py --out export-output
-    python examples/export_onnx.py --adapter runs/tomp_tiny-synthetic/adapter --out export-output
+    python examples/export_onnx.py
+    python examples/export_onnx.py --adapter runs/tomp_tiny-synthetic/adapter --out runs/export-trained
 """
 
 from __future__ import annotations
@@ -32,17 +33,22 @@ class ExportReport:
     max_abs_difference: float
 
 
+OUT = Path("runs/export-example")
+
+
 def fresh_adapter() -> fa.FeatureFusionAdapter:
-    """An untrained adapter for tomp_tiny + trans2seg_tiny, sized from the binding and the side branch."""
+    """An untrained adapter for tomp_tiny + trans2seg_tiny, sized from the binding and the side branch, with the
+    settings of the bundled recipe tomp_tiny-synthetic (its [adapter] table)."""
     side = fa.side_branches.create("trans2seg_tiny")
     main_dim = fa.trackers.get("tomp_tiny").feature_dim
     return fa.FeatureFusionAdapter(
-        main_dim=main_dim, side_dims=side_dims(side), d_model=64, num_layers=2, nhead=4, dim_feedforward=256
-    )
+        main_dim=main_dim, side_dims=side_dims(side), d_model=64, num_layers=2, nhead=4, dim_feedforward=256,
+        projection_dim=256,
+    )  # fmt: skip
 
 
 def main(
-    out_dir: Path = Path("export-output"),
+    out_dir: Path = OUT,
     adapter_dir: Path | None = None,
     feature_size: tuple[int, int] = (10, 10),
 ) -> ExportReport:
@@ -81,7 +87,7 @@ def adapter_directory(text: str) -> Path:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """Command-line options of the example."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("export-output"), help="folder for adapter.onnx")
+    parser.add_argument("--out", type=Path, default=OUT, help=f"folder for adapter.onnx (default: {OUT})")
     parser.add_argument("--adapter", type=adapter_directory, help="trained adapter directory (default: a fresh one)")
     parser.add_argument("--feature-size", type=int, nargs=2, default=(10, 10), metavar=("H", "W"),
                         help="feature-map size to trace with (tomp_tiny: 10 10, tomp50: 18 18)")

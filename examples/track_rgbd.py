@@ -4,8 +4,9 @@ Renders the synthetic RGB-D benchmark (DepthTrack layout, camouflaged targets), 
 H x W x 4 frames (RGB + grey depth), attaches an adapter that fuses the bundled ``depth_tiny`` into the
 bundled ``tomp_tiny``, tracks the test sequences frozen and fused, and scores both with OPE's SUC and the
 long-term F-score. Pass ``--adapter`` to use a trained adapter (e.g. from ``fusion-adapter demo --recipe
-tomp_tiny-depth-camouflage``); without it a fresh, untrained adapter shows the plumbing.
-Run: ``python examples/track_rgbd.py [--adapter demo-rgbd/adapter-seed0/adapter]``.
+tomp_tiny-depth-camouflage``, or ``make demo-rgbd``); without it a fresh, untrained adapter shows the plumbing.
+Outputs go to ``--out`` (default ``runs/rgbd-example``).
+Run: ``python examples/track_rgbd.py [--adapter runs/demo-rgbd/adapter-seed0/adapter]``.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ class Report:
 
 
 def main(
-    out_dir: Path = Path("rgbd-example"), preset: str = "rgbd-camo-mini", split: str = "videos:2",
+    out_dir: Path = Path("runs/rgbd-example"), preset: str = "rgbd-camo-mini", split: str = "videos:2",
     adapter_dir: Path | None = None,
 ) -> Report:
     render_benchmark(out_dir / "benchmark", preset=preset)
@@ -60,7 +61,9 @@ def main(
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", type=Path, default=Path("rgbd-example"), help="output folder")
+    parser.add_argument(
+        "--out", type=Path, default=Path("runs/rgbd-example"), help="output folder (default: runs/rgbd-example)"
+    )
     parser.add_argument("--preset", default="rgbd-camo-mini", help="synthetic RGB-D preset (default: rgbd-camo-mini)")
     parser.add_argument("--split", default="videos:2", help="sequences to track (default: videos:2, the test ones)")
     parser.add_argument("--adapter", type=Path, help="a trained adapter folder (default: a fresh adapter)")

@@ -3,11 +3,13 @@
 Renders the synthetic TOTB-format benchmark, trains the adapter of
 the bundled recipe ``tomp_tiny-synthetic`` (bundled tomp_tiny + trans2seg_tiny; only the adapter trains),
 tracks the evaluation sequences with the frozen tracker (the fused one under ``disabled()``) and with
-the fused tracker, and prints SUC / PRE / NPRE side by side. Run (a few minutes on a CPU):
+the fused tracker, and prints SUC / PRE / NPRE side by side. A second run reuses the rendered frames, the
+trained adapter and the finished results. Run from the repository's root folder (outputs go to
+``runs/train-and-evaluate``, which git ignores; a few minutes on a CPU):
 
-    python examples/train_and_evaluate.py --out train-eval-output
+    python examples/train_and_evaluate.py
     python examples/train_and_evaluate.py --preset tiny --pretraining-preset tiny \
-        --recipe tests/data/demo-tiny.toml                                                   # seconds
+        --recipe tests/data/demo-tiny.toml --out runs/train-and-evaluate-tiny                # a minute
 """
 
 from __future__ import annotations
@@ -39,8 +41,11 @@ def shrink(
     return dataclasses.replace(recipe, steps=steps, data=data)
 
 
+OUT = Path("runs/train-and-evaluate")
+
+
 def main(
-    out_dir: Path = Path("train-eval-output"),
+    out_dir: Path = OUT,
     preset: str = "totb-mini",
     recipe_path: str | Path = RECIPE,
     pretraining_preset: str = PRETRAINING_PRESET,
@@ -63,7 +68,7 @@ def main(
     recipe = shrink(recipe, epochs, samples_per_epoch, batch_size, num_workers)
     fused = build_fused(recipe)
     run_dir = out_dir / "run"
-    rerun = any((run_dir / "checkpoints").glob("*.pt"))   # a second run continues (or reuses) the first
+    rerun = any((run_dir / "checkpoints").glob("*.safetensors"))   # a second run continues (or reuses) the first
     result = TwoStepTrainer(fused, recipe, out_dir=run_dir, progress=progress).fit(resume=rerun)
     print(f"adapter saved in {result.adapter_dir} after {result.steps} steps")
 
@@ -92,9 +97,9 @@ def positive_int(text: str) -> int:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """Command-line options of the example."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("train-eval-output"), help="output folder")
+    parser.add_argument("--out", type=Path, default=OUT, help=f"output folder (default: {OUT})")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="totb-mini", help="synthetic benchmark size")
-    parser.add_argument("--recipe", default=RECIPE, help="adapter recipe, a bundled name or a file (default: tomp_tiny-synthetic)")
+    parser.add_argument("--recipe", default=RECIPE, help=f"a bundled recipe or a file (default: {RECIPE})")
     parser.add_argument("--pretraining-preset", choices=sorted(PRESETS), default=PRETRAINING_PRESET,
                         help="preset of the tracker-pretraining sequences the recipe trains on")
     parser.add_argument("--eval-split", default="totem-test", help="sequences to score (docs/datasets.md splits)")

@@ -40,11 +40,12 @@ def test_attach_example_cli_rejects_a_missing_checkpoint(tmp_path, capsys) -> No
 
 def test_train_and_evaluate_example_scores_frozen_and_fused(tmp_path, synthetic_tiny, capsys) -> None:
     example = load_example("train_and_evaluate")
-    evaluation = example.main(
+    options = dict(
         out_dir=tmp_path, benchmark=synthetic_tiny, recipe_path=DEMO_TINY_RECIPE,
         pretraining_preset="tiny", eval_split="classes:GlassBall",
         epochs=1, samples_per_epoch=2, batch_size=2, num_workers=0, progress=False,
     )
+    evaluation = example.main(**options)
     assert [t.name for t in evaluation.trackers] == ["tomp_tiny", "tomp_tiny+adapter"]
     assert all(0 <= t.overall.success_auc <= 100 for t in evaluation.trackers)
     assert (tmp_path / "run" / "adapter" / "adapter.json").is_file()
@@ -52,6 +53,9 @@ def test_train_and_evaluate_example_scores_frozen_and_fused(tmp_path, synthetic_
     assert (tmp_path / "results" / "fused" / "GlassBall_1.txt").is_file()
     printed = capsys.readouterr().out
     assert "tomp_tiny+adapter" in printed and "SUC" in printed
+    # regression: a second run looked for *.pt checkpoints (they are .safetensors) and ended in ExistingRunError
+    again = example.main(**options)
+    assert [t.overall.success_auc for t in again.trackers] == [t.overall.success_auc for t in evaluation.trackers]
 
 
 def test_train_and_evaluate_example_cli_rejects_bad_sizes(capsys) -> None:
@@ -60,6 +64,29 @@ def test_train_and_evaluate_example_cli_rejects_bad_sizes(capsys) -> None:
         with pytest.raises(SystemExit):
             example.parse_args(bad)
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_examples_write_under_runs_by_default_and_answer_help(capsys) -> None:
+    """Regression: the examples wrote attach-output, train-eval-output, ... into the current folder (the checkout),
+    and custom_side_branch.py ignored --help."""
+    for name in ("attach_pytracking_tomp", "train_and_evaluate", "export_onnx", "track_rgbd"):
+        out = load_example(name).parse_args([]).out
+        assert out.parts[0] == "runs" and len(out.parts) == 2, (name, out)
+    for name in ("attach_pytracking_tomp", "train_and_evaluate", "export_onnx", "track_rgbd", "custom_side_branch"):
+        with pytest.raises(SystemExit) as stopped:
+            load_example(name).parse_args(["--help"])
+        assert stopped.value.code == 0 and "usage:" in capsys.readouterr().out
+
+
+def test_export_example_builds_the_adapter_the_tiny_recipe_trains() -> None:
+    """Regression: the docstring promised the tomp_tiny recipe's size, but projection_dim was left at its default."""
+    import dataclasses
+
+    from fusion_adapter.train import load_recipe
+
+    recipe = load_recipe("tomp_tiny-synthetic", data_roots={"synthetic": "x", "tracker-pretraining": "y"})
+    config = dataclasses.asdict(load_example("export_onnx").fresh_adapter().config)
+    assert {key: config[key] for key in recipe.adapter} == recipe.adapter
 
 
 def test_export_example_matches_pytorch_in_onnxruntime(tmp_path) -> None:
