@@ -164,19 +164,20 @@ def test_find_sequences_reads_depth_and_filters_by_name(tmp_path) -> None:
 
 
 def test_train_side_depth_tiny_on_rgbd_frames(tmp_path, capsys) -> None:
-    data, out = tmp_path / "data", tmp_path / "depth.safetensors"
+    data, run = tmp_path / "data", tmp_path / "depth-run"
     _write_rgbd(data)
     code = main([
-        "train-side", str(data), "--out", str(out), "--branch", "depth_tiny", "--size", "32", "--epochs", "1",
+        "train-side", "--data", str(data), "--out", str(run), "--branch", "depth_tiny", "--size", "32", "--epochs", "1",
         "--batch-size", "3", "--val-fraction", "0.25", "--json", "--no-progress",
     ])
+    out = run / "depth_tiny.safetensors"
     assert code == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert 0.0 <= result["miou"] <= 1.0 and result["train_frames"] == 9 and result["val_frames"] == 3
     with safe_open(str(out), framework="pt") as handle:
         metadata = handle.metadata()
     assert json.loads(metadata["depth_preprocessing"])["form"] == "gray"
-    assert metadata["command"].startswith(f"fusion-adapter train-side {data} --out {out} --branch depth_tiny")
+    assert metadata["command"].startswith(f"fusion-adapter train-side --data {data} --out {run} --branch depth_tiny")
     side = fa.side_branches.create("depth_tiny", checkpoint=out)
     assert side.load_report.ok and side.load_report.ignored.keys() == {"head"}
     rebuilt = load_depth_branch(out)

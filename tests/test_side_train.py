@@ -51,33 +51,39 @@ def test_mean_iou_from_confusion() -> None:
 
 
 def test_train_side_cli_saves_a_loadable_branch(tmp_path, capsys) -> None:
-    data, out = tmp_path / "data", tmp_path / "side.safetensors"
+    data, out = tmp_path / "data", tmp_path / "run"
     _write_dataset(data)
     code = main([
-        "train-side", str(data), "--out", str(out), "--size", "48", "--epochs", "2", "--batch-size", "4",
+        "train-side", "--data", str(data), "--out", str(out), "--size", "48", "--epochs", "2", "--batch-size", "4",
         "--val-fraction", "0.25", "--json",
     ])
     assert code == 0
     lines = capsys.readouterr().out.strip().splitlines()
     result = json.loads(lines[-1])
     assert 0.0 <= result["miou"] <= 1.0 and result["train_frames"] == 9 and result["val_frames"] == 3
+    assert result["epochs"] == 2 and result["weights"] == str(out / "trans2seg_tiny.safetensors")
     assert any("held-out mIoU" in line for line in lines)
-    with safe_open(str(out), framework="pt") as handle:
+    weights = out / "trans2seg_tiny.safetensors"  # the product beside what every run writes
+    assert (out / "train.log").is_file() and (out / "metrics.jsonl").is_file() and (out / "checkpoints").is_dir()
+    with safe_open(str(weights), framework="pt") as handle:
         keys, metadata = set(handle.keys()), handle.metadata()
     assert any(k.startswith("seg_head.") for k in keys) and json.loads(metadata["result"])["miou"] == result["miou"]
-    side = fa.side_branches.create("trans2seg_tiny", checkpoint=out)
+    side = fa.side_branches.create("trans2seg_tiny", checkpoint=weights)
     assert side.frozen and side.feature_info[0].channels == 128
+    assert main(["train-side", "--data", str(data), "--out", str(out), "--epochs", "1"]) == 1  # a used folder
+    assert "already holds a train-side trans2seg_tiny run" in capsys.readouterr().err
 
 
 def test_train_side_checks_its_output_before_training(tmp_path, capsys) -> None:
-    """Regression: an --out that is a folder failed with [Errno 21] after the whole training run."""
+    """Regression: an --out the run could not write failed with [Errno 21] after the whole training run; --out is
+    the run folder, as for every command that trains."""
     data = tmp_path / "data"
     _write_dataset(data)
-    for out in (tmp_path, tmp_path / "side.pt"):
-        assert main(["train-side", str(data), "--out", str(out), "--epochs", "1"]) == 1
-        err = capsys.readouterr().err
-        assert "must name the weights file to write" in err and "checked before training" in err
-    assert not list(tmp_path.glob("*-run"))  # nothing trained
+    (tmp_path / "a-file").write_text("")
+    for out, message in ((tmp_path / "side.safetensors", "writes into a run folder"), (tmp_path / "a-file", "is a file")):
+        assert main(["train-side", "--data", str(data), "--out", str(out), "--epochs", "1"]) == 1
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "side.safetensors").exists()  # nothing trained
 
 
 def test_train_side_resumes_a_stopped_run_exactly(tmp_path, monkeypatch) -> None:
@@ -87,13 +93,13 @@ def test_train_side_resumes_a_stopped_run_exactly(tmp_path, monkeypatch) -> None
     import torch
 
     from fusion_adapter.side import training
-    from fusion_adapter.side.training import SideTrainConfig, side_run_dir, train_side
-    from fusion_adapter.train.loop import TrainingInterrupted
+    from fusion_adapter.side.training import SideTrainConfig, train_side
+    from fusion_adapter.train.interrupts import TrainingInterrupted
 
     data = tmp_path / "data"
     _write_dataset(data)
     config = SideTrainConfig(size=48, epochs=2, batch_size=4, val_fraction=0.25)
-    straight = train_side(data, tmp_path / "straight.safetensors", config, progress=False)
+    straight = train_side(data, tmp_path / "straight", config, progress=False)
 
     calls = {"n": 0}
     loss = training.segmentation_loss
@@ -105,15 +111,16 @@ def test_train_side_resumes_a_stopped_run_exactly(tmp_path, monkeypatch) -> None
         return loss(logits, masks)
 
     monkeypatch.setattr(training, "segmentation_loss", interrupted_at_third_step)
-    out = tmp_path / "resumed.safetensors"
+    out = tmp_path / "resumed"
     with pytest.raises(TrainingInterrupted):
         train_side(data, out, config, progress=False)
-    assert (side_run_dir(out) / "checkpoints" / "interrupted.safetensors").is_file() and not out.exists()
+    weights = out / "trans2seg_tiny.safetensors"
+    assert (out / "checkpoints" / "interrupted.safetensors").is_file() and not weights.exists()
     with pytest.raises(FileExistsError, match="--resume"):
         train_side(data, out, config, progress=False)
     resumed = train_side(data, out, config, resume=True, progress=False)
     assert resumed.epoch_losses == straight.epoch_losses and resumed.miou == straight.miou
     from safetensors.torch import load_file
 
-    a, b = load_file(str(tmp_path / "straight.safetensors")), load_file(str(out))
+    a, b = load_file(str(tmp_path / "straight" / "trans2seg_tiny.safetensors")), load_file(str(weights))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -46,12 +46,14 @@ def test_resume_gives_identical_weights(opaque_data: fa.data.Dataset, tmp_path: 
     straight = pretrain([opaque_data], tmp_path / "straight", _config(), progress=False)
     first = pretrain([opaque_data], tmp_path / "resumed", _config(), progress=False, stop_after=1)
     assert not first.complete and not first.weights.exists()
-    resumed = pretrain([opaque_data], tmp_path / "resumed", _config(), progress=False)
+    with pytest.raises(FileExistsError, match=r"already holds a pretrain tomp_tiny run.*--resume.*--restart"):
+        pretrain([opaque_data], tmp_path / "resumed", _config(), progress=False)  # a used folder, not said what to do
+    resumed = pretrain([opaque_data], tmp_path / "resumed", _config(), progress=False, resume=True)
     a, b = load_file(str(straight.weights)), load_file(str(resumed.weights))
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a)
     with pytest.raises(PretrainError, match="other settings"):
-        pretrain([opaque_data], tmp_path / "resumed", _config(lr=5e-4), progress=False)
+        pretrain([opaque_data], tmp_path / "resumed", _config(lr=5e-4), progress=False, resume=True)
 
 
 def test_weights_load_into_the_binding(opaque_data: fa.data.Dataset, tmp_path: Path) -> None:
@@ -110,8 +112,8 @@ def test_command_trains_and_resumes(
         "--no-progress",
     ]
     assert pretrain_cli.run(parser.parse_args([*argv, "--stop-after", "1"])) == 0
-    assert "rerun the same command" in capsys.readouterr().out
-    assert pretrain_cli.run(parser.parse_args(argv)) == 0
+    assert "continue with the same command plus --resume" in capsys.readouterr().out
+    assert pretrain_cli.run(parser.parse_args([*argv, "--resume"])) == 0
     assert json.loads((tmp_path / "tomp_tiny.json").read_text())["epochs"] == 2
 
 

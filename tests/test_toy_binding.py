@@ -28,7 +28,7 @@ import fusion_adapter as fa
 from fusion_adapter.binding import check_batch, label_sigma
 from fusion_adapter.nn import InstanceL2Norm
 from fusion_adapter.train import TwoStepTrainer, build_fused, recipe_from_dict
-from fusion_adapter.train.loop import TrainingInterrupted
+from fusion_adapter.train.interrupts import TrainingInterrupted
 
 CROP = fa.CropSettings(64, 3.0, {"train": 0.0, "test": 1.0}, {"train": 0.0, "test": 0.2})
 STRIDE, FEATURES, CHANNELS = 8, 8, 16

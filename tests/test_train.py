@@ -22,7 +22,8 @@ from fusion_adapter.train import (
     TwoStepTrainer,
     build_fused,
 )
-from fusion_adapter.train.loop import TrainingInterrupted, list_checkpoints, load_checkpoint
+from fusion_adapter.train.checkpoints import list_checkpoints, load_checkpoint
+from fusion_adapter.train.interrupts import TrainingInterrupted
 from tests.helpers import TINY_RECIPE, tiny_recipe
 
 

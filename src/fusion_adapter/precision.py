@@ -343,12 +343,15 @@ def _to_float32(value: object) -> object:
     return value
 
 
-def add_arguments(parser: argparse.ArgumentParser, what: str = "the adapter and side branches") -> None:
-    """``--precision`` and ``--autocast-tracker``: the options of every command that runs a fused tracker."""
+def add_arguments(
+    parser: argparse.ArgumentParser,
+    what: str = "the adapter and side branches",
+    default_help: str = "what the adapter was trained in, fp32 without one",
+) -> None:
+    """``--precision`` and ``--autocast-tracker``: the options of every command that runs or trains a fused tracker."""
     parser.add_argument(
         "--precision", default=None, choices=PRECISIONS,
-        help=f"what {what} compute in (default: what the adapter was trained in, fp32 without one; auto: bf16 "
-        "where this machine runs it fast, else fp32)",
+        help=f"what {what} compute in (default: {default_help}; auto: bf16 where this machine runs it fast, else fp32)",
     )  # fmt: skip
     parser.add_argument(
         "--autocast-tracker", action="store_true",

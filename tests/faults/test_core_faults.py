@@ -18,7 +18,7 @@ from fusion_adapter.checkpoint import CONFIG_FILE, WEIGHTS_FILE
 from fusion_adapter.errors import ContractError, FusionAdapterError, StateError
 from fusion_adapter.trackers.pytracking_checkpoint import load_pytracking_checkpoint
 from fusion_adapter.train import trainer as trainer_module
-from fusion_adapter.train.loop import INTERRUPTED, ResumeWarning, UnreadableCheckpointError, list_checkpoints
+from fusion_adapter.train.checkpoints import INTERRUPTED, ResumeWarning, UnreadableCheckpointError, list_checkpoints
 from fusion_adapter.weights import bundled_weights
 from tests.helpers import TINY_RECIPE, tiny_recipe
 from tests.test_tomp_tracker import synthetic_sequence

@@ -29,7 +29,8 @@ from fusion_adapter import fileio
 from fusion_adapter.checkpoint import CONFIG_FILE, WEIGHTS_FILE
 from fusion_adapter.cli import main
 from fusion_adapter.eval.runner import read_results, write_results
-from fusion_adapter.train.loop import LOCK_FILE, RunLock, RunLockedError, load_checkpoint, save_checkpoint
+from fusion_adapter.train.checkpoints import load_checkpoint, save_checkpoint
+from fusion_adapter.train.lock import LOCK_FILE, RunLock, RunLockedError
 from tests.helpers import TINY_RECIPE, tiny_recipe
 from tests.test_tomp_tracker import synthetic_sequence
 from tests.test_train import train

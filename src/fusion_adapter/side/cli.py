@@ -1,12 +1,13 @@
-"""``fusion-adapter train-side ROOT --out side.safetensors``: train a side branch on per-frame masks.
+"""``fusion-adapter train-side --data ROOT --out DIR``: train a side branch on per-frame masks.
 
 ``--branch`` picks the network and what it reads (``fusion_adapter.side.training.BRANCHES``): the RGB
 branches (trans2seg_tiny, trans2seg, camouflage_tiny) read ``img/``, ``color/`` or ``visible/`` frames, depth_tiny
 the ``depth/`` frames (16-bit mm) of DepthTrack-style sequences, thermal_tiny the ``infrared/`` frames of
 LasHeR-style ones.
 
-Checkpoints, ``train.log`` and ``metrics.jsonl`` go to ``<out stem>-run/`` beside the weights file;
-``--resume`` continues a stopped run (Ctrl-C leaves a checkpoint) exactly.
+``--out`` is the run folder, as for every command that trains: checkpoints/, ``train.log``, ``metrics.jsonl`` and
+the product, ``<branch>.safetensors``. A folder that holds a run is refused unless ``--resume`` (continue a stopped
+run, e.g. after Ctrl-C, exactly) or ``--restart`` (start over).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
-from .. import threads
+from .. import options, threads
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,21 +24,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from .training import BRANCHES, SideTrainConfig
 
     defaults = SideTrainConfig()
-    parser.add_argument(
-        "root", type=Path,
-        help="TOTB-style root (<Class>/<Sequence>/img/00001.jpg + mask/00001.png), DepthTrack-style "
-        "(<seq>/color/, depth/, mask/) or LasHeR-style (<seq>/visible/, infrared/, mask/)",
+    options.add_data(
+        parser,
+        "the sequences to train on: a TOTB-style root (<Class>/<Sequence>/img/00001.jpg + mask/00001.png), "
+        "DepthTrack-style (<seq>/color/, depth/, mask/) or LasHeR-style (<seq>/visible/, infrared/, mask/)",
     )
-    parser.add_argument("--out", type=Path, required=True, help="safetensors file to write (branch + seg_head.*)")
+    parser.add_argument("root", type=Path, nargs="?", help=argparse.SUPPRESS)  # the older spelling of --data
+    parser.add_argument("--out", type=Path, required=True, help="run folder (the weights go to OUT/<branch>.safetensors)")
     parser.add_argument("--branch", choices=sorted(BRANCHES), default=defaults.branch)
     parser.add_argument(
         "--include", action="append", default=[], metavar="PATTERN",
         help="train only on sequences whose name (path under ROOT) matches this shell pattern (repeatable)",
     )
-    parser.add_argument(
-        "--depth-form", choices=("gray", "jet"), default=defaults.depth_form,
-        help="depth branches: depth as 1 grey channel or 3 JET channels (clipped as the readers do)",
-    )
+    options.add_depth_form(parser, "depth branches' frames (clipped as the readers do)")
     parser.add_argument("--size", type=int, default=defaults.size, help="square training resolution (multiple of 16)")
     parser.add_argument("--epochs", type=int, default=defaults.epochs)
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
@@ -49,10 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="frames taken evenly from each sequence (0: all)",
     )
     parser.add_argument("--seed", type=int, default=defaults.seed)
-    parser.add_argument("--device", default=defaults.device, help="'auto' (CUDA when available), 'cpu', 'cuda', ...")
-    parser.add_argument("--resume", action="store_true", help="continue the stopped run that writes --out exactly")
+    options.add_device(parser, default=defaults.device)
+    options.add_resume(parser, "side-branch training")
     threads.add_argument(parser)
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars or console log")
+    options.add_quiet(parser)
     parser.add_argument("--json", action="store_true", help="print the result as JSON on the last line")
 
 
@@ -61,12 +60,11 @@ def run(args: argparse.Namespace) -> int:
     from ..errors import FusionAdapterError
     from .training import SideTrainConfig, train_side
 
-    if args.out.is_dir() or args.out.suffix != ".safetensors":
-        example = args.out / "side.safetensors" if args.out.is_dir() else args.out.with_suffix(".safetensors")
-        raise FusionAdapterError(
-            f"--out {args.out} must name the weights file to write, e.g. --out {example} (checked before training, "
-            "not after it)"
-        )
+    roots = [d.path for d in args.data] + ([args.root] if args.root is not None else [])
+    if len(roots) != 1:
+        raise FusionAdapterError(f"train-side trains on one folder: give --data ROOT once (got {len(roots)})")
+    if args.root is not None:
+        print(f"note: train-side ROOT is spelt --data {args.root} now")
     threads.apply(args)
     config = SideTrainConfig(
         branch=args.branch,
@@ -80,10 +78,12 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         device=args.device,
         include=tuple(args.include),
-        depth_form=args.depth_form,
+        depth_form=args.depth_form or "gray",
     )
-    result = train_side(args.root, args.out, config, resume=args.resume, progress=not args.no_progress)
-    print(f"saved {result.path} (held-out mIoU {result.miou:.4f}, {result.seconds:.1f} s)")
+    result = train_side(
+        roots[0], args.out, config, resume=args.resume, restart=args.restart, progress=not args.quiet
+    )
+    print(f"saved {result.weights} (held-out mIoU {result.miou:.4f}, {result.seconds:.1f} s)")
     if args.json:
         print(json.dumps(result.to_dict()))
     return 0

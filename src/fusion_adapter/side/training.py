@@ -41,6 +41,7 @@ from ..binding import IMAGENET
 from ..data.multimodal import DepthPreprocessing, ThermalPreprocessing, read_infrared_offset
 from ..errors import FusionAdapterError, MissingFileError
 from ..train.loop import Job, Optimization, TrainingLoop
+from ..train.run import RunResult, RunSettings, Schedule
 from .base import AUX_SCALE, SideBranch, side_input_of
 from .depth import TINY as DEPTH_TINY
 from .depth import DepthResNetBranch
@@ -261,8 +262,8 @@ def evaluate(
     return mean_iou(confusion)
 
 
-@dataclass
-class SideTrainConfig:
+@dataclass(kw_only=True)
+class SideTrainConfig(RunSettings):
     """Options of `fusion-adapter train-side` (defaults train trans2seg_tiny in minutes on a CPU).
 
     ``include``: shell patterns of sequence names to train and hold out on (empty: all); ``depth_form``:
@@ -272,10 +273,7 @@ class SideTrainConfig:
 
     branch: str = "trans2seg_tiny"
     size: int = 128
-    epochs: int = 10
     batch_size: int = 8
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
     val_fraction: float = 0.2
     frames_per_sequence: int | None = 16
     seed: int = 0
@@ -284,6 +282,7 @@ class SideTrainConfig:
     depth_form: Literal["gray", "jet"] = "gray"
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.branch not in BRANCHES:
             raise FusionAdapterError(f"train-side trains one of {sorted(BRANCHES)}, got {self.branch!r}")
         if isinstance(self.include, str):
@@ -295,8 +294,6 @@ class SideTrainConfig:
             raise FusionAdapterError(
                 f"size must be a multiple of 16 (the branch's stride), at least 32; got {self.size}"
             )
-        if self.epochs < 1 or self.batch_size < 1:
-            raise FusionAdapterError("epochs and batch_size must be positive")
 
     @property
     def reads(self) -> Reads:
@@ -316,7 +313,7 @@ class SideTrainConfig:
 
     def command(self, root: str | Path, out: str | Path) -> str:
         """The `fusion-adapter train-side` command line that runs these options."""
-        words = ["fusion-adapter", "train-side", str(root), "--out", str(out), "--branch", self.branch]
+        words = ["fusion-adapter", "train-side", "--data", str(root), "--out", str(out), "--branch", self.branch]
         for option, value in (
             ("size", self.size), ("epochs", self.epochs), ("batch-size", self.batch_size), ("lr", self.lr),
             ("weight-decay", self.weight_decay), ("val-fraction", self.val_fraction),
@@ -331,23 +328,25 @@ class SideTrainConfig:
 
 
 @dataclass
-class SideTrainResult:
-    """Held-out mIoU (and per-class IoU), data sizes, the loss per epoch and where the weights went."""
+class SideTrainResult(RunResult):
+    """The run's result plus the held-out mIoU (and per-class IoU), data sizes, the loss per epoch and where the
+    weights went."""
 
-    miou: float
-    iou: list[float]
-    train_frames: int
-    val_frames: int
-    train_sequences: list[str]
-    val_sequences: list[str]
+    miou: float = float("nan")
+    iou: list[float] = field(default_factory=list)
+    train_frames: int = 0
+    val_frames: int = 0
+    train_sequences: list[str] = field(default_factory=list)
+    val_sequences: list[str] = field(default_factory=list)
     epoch_losses: list[float] = field(default_factory=list)
     seconds: float = 0.0
-    path: Path | None = None
+    weights: Path | None = None
 
     def to_dict(self) -> dict:
         """A JSON-ready dict (printed by --json and stored in the weights' metadata)."""
-        data = asdict(self)
-        data["path"] = None if self.path is None else str(self.path)
+        data = {k: v for k, v in asdict(self).items() if k != "history"}
+        data["out_dir"] = str(self.out_dir)
+        data["weights"] = None if self.weights is None else str(self.weights)
         return data
 
 
@@ -374,10 +373,9 @@ class SideTrainingJob(Job):
         parameters = [*self.branch.parameters(), *self.head.parameters()]
         optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
         self.steps_per_epoch = max(1, len(self.images) // config.batch_size)
-        scheduler = torch.optim.lr_scheduler.OneCycleLR(
-            optimizer, max_lr=config.lr, total_steps=config.epochs * self.steps_per_epoch, pct_start=0.1
-        )
-        self._optimization = Optimization("adamw", optimizer, parameters, scheduler, "step")
+        schedule = Schedule("one-cycle", peak_fraction=0.1)
+        scheduler = schedule.build(optimizer, config.epochs, self.steps_per_epoch)
+        self._optimization = Optimization("adamw", optimizer, parameters, scheduler, schedule.interval)
         # colour jitter is for RGB only: depth values are distances, not colours
         jitter = [K.ColorJitter(0.2, 0.2, 0.2, 0.02, p=0.5)] if config.reads == "rgb" else []
         self.augment = K.AugmentationSequential(
@@ -444,27 +442,31 @@ class SideTrainingJob(Job):
         return {"total": segmentation_loss(self.head(self.branch(x), x.shape[-2:]), (mask > 0.5).float())}
 
 
-def side_run_dir(out: str | Path) -> Path:
-    """The run folder (checkpoints, log, metrics) of a train-side run writing ``out``: ``<out stem>-run/`` beside it."""
-    out = Path(out)
-    return out.parent / f"{out.stem}-run"
-
-
 def train_side(
     root: str | Path,
-    out: str | Path,
+    out_dir: str | Path,
     config: SideTrainConfig | None = None,
     *,
     resume: bool = False,
+    restart: bool = False,
     progress: bool = True,
 ) -> SideTrainResult:
-    """Train the branch with a segmentation head on ``root``'s masks; save safetensors to ``out``.
+    """Train the branch with a segmentation head on ``root``'s masks, in the run folder ``out_dir``.
 
     RGB branches read the sequences' images, depth and thermal branches their depth or infrared frames
-    (:data:`BRANCHES`).
-    Checkpoints, log and metrics go to :func:`side_run_dir`; ``resume`` continues a stopped run exactly.
+    (:data:`BRANCHES`). The folder holds what every run writes (checkpoints/, train.log, metrics.jsonl) and the
+    product, ``<branch>.safetensors`` (branch and ``seg_head.*``). A folder that holds a run is refused unless
+    ``resume`` (continue it exactly) or ``restart`` (start it over).
     """
     config = config or SideTrainConfig()
+    out_dir = Path(out_dir)
+    if out_dir.suffix == ".safetensors":
+        raise FusionAdapterError(
+            f"train-side writes into a run folder: give --out {out_dir.with_suffix('')} (the weights go to "
+            f"{out_dir.with_suffix('') / f'{config.branch}.safetensors'}), not the weights file"
+        )
+    if out_dir.is_file():
+        raise FusionAdapterError(f"--out {out_dir} is a file; give the run folder to write into")
     started = time.perf_counter()
     auto = "cuda" if torch.cuda.is_available() else "cpu"
     device = torch.device(auto if config.device == "auto" else config.device)
@@ -482,11 +484,16 @@ def train_side(
     )
     sequences = {"train": [s.name for s in train_seqs], "val": [s.name for s in val_seqs]}
     job = SideTrainingJob(config, train_frames, sequences, device)
-    run = TrainingLoop(job, side_run_dir(out), device=device, progress=progress).run(resume=resume)
+    run = TrainingLoop(job, out_dir, device=device, progress=progress).run(resume=resume, restart=restart)
     miou, ious = evaluate(job.branch, job.head, val_images, val_masks, config.batch_size)
     target = BRANCHES[config.branch].target
     logger.info("held-out mIoU %.4f (background %.4f, %s %.4f)", miou, ious[0], target, ious[1])
     result = SideTrainResult(
+        out_dir,
+        len(run.history),
+        run.step,
+        run.history[-1]["losses"] if run.history else {},
+        run.history,
         miou=miou,
         iou=ious,
         train_frames=len(train_frames[0]),
@@ -499,13 +506,13 @@ def train_side(
     head_state = {f"seg_head.{k}": v for k, v in job.head.state_dict().items()}
     result.seconds = time.perf_counter() - started
     extra_meta = {f"{aux.modality}_preprocessing": aux.to_dict()} if aux is not None else {}
-    result.path = job.branch.to("cpu").save(
-        out,
+    result.weights = job.branch.to("cpu").save(
+        out_dir / f"{config.branch}.safetensors",
         extra=head_state,
         branch=config.branch,
         train_config=asdict(config),
         result=result.to_dict(),
-        command=config.command(root, out),
+        command=config.command(root, out_dir),
         **extra_meta,
     )
     return result

@@ -13,17 +13,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from .. import threads
-from ..precision import PRECISIONS
-
-
-def _data_root(text: str) -> tuple[str, str]:
-    name, sep, path = text.partition("=")
-    if not sep or not name or not path:
-        raise argparse.ArgumentTypeError(
-            f"expected NAME=PATH (a dataset name of the recipe and its folder), got {text!r}"
-        )
-    return name, path
+from .. import options, threads
+from .. import precision as precisions
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,11 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "recipe", help="a bundled recipe's name (fusion-adapter list shows them, e.g. tomp50-trans2seg) or a TOML file"
     )
     parser.add_argument("--out", type=Path, metavar="DIR", help="output directory (default: runs/<recipe name>)")
-    parser.add_argument("--resume", action="store_true", help="continue the newest checkpoint in --out exactly")
-    parser.add_argument(
-        "--data", type=_data_root, action="append", default=[], metavar="NAME=PATH",
-        help="root folder of the recipe's dataset NAME (repeatable), e.g. --data totb=/data/TOTB",
-    )  # fmt: skip
+    options.add_resume(parser, "training")
+    options.add_data(parser, "the folder of the recipe's dataset NAME (repeatable), e.g. --data totb=/data/TOTB")
     parser.add_argument(
         "--tracker-checkpoint",
         help="tracker weights (e.g. pytracking's tomp50.pth.tar); overrides the recipe's checkpoint and pretrained",
@@ -44,19 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--side-checkpoint",
         help="side-branch weights (safetensors or state dict); overrides the recipe's checkpoint and pretrained",
     )
-    parser.add_argument("--device", choices=("auto", "cpu", "cuda"), help="override the recipe's device")
-    parser.add_argument(
-        "--precision", choices=PRECISIONS,
-        help="override the recipe's precision (what the adapter and side branch train in; auto: bf16 where fast)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--autocast-tracker", action="store_true", default=None,
-        help="the whole step under autocast in the precision, the frozen tracker too (recipe key autocast_tracker)",
-    )  # fmt: skip
+    options.add_device(parser, default=None, default_help="the recipe's device")
+    precisions.add_arguments(parser, "the adapter and side branch train", default_help="the recipe's precision")
     threads.add_argument(parser)
-    parser.add_argument(
-        "--quiet", action="store_true", help="no progress bars or console log (the files are still written)"
-    )
+    options.add_quiet(parser)
 
 
 def _is_resume_flag(arg: str) -> bool:
@@ -87,7 +66,8 @@ def _program() -> str:
 
 def _interrupted(exc: KeyboardInterrupt, out: Path, argv: Sequence[str]) -> KeyboardInterrupt:
     """The one line Ctrl-C ends with: where the run's last checkpoint is and the command that continues it."""
-    from .loop import TrainingInterrupted, checkpoint_candidates
+    from .checkpoints import checkpoint_candidates
+    from .interrupts import TrainingInterrupted
 
     checkpoint = getattr(exc, "checkpoint", None)
     if checkpoint is None:  # a second Ctrl-C stopped at once: the run continues from its last checkpoint
@@ -109,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     import torch.distributed as dist
 
     from . import distributed as ddp
-    from .recipe import check_data_roots, load_recipe
+    from .recipe import RecipeError, check_data_roots, load_recipe
     from .trainer import TwoStepTrainer, build_fused
 
     argv = getattr(args, "command_line", None) or sys.argv[1:]  # cli.main records the arguments it parsed
@@ -117,7 +97,12 @@ def run(args: argparse.Namespace) -> int:
     out: Path | None = None
     threads.apply(args)
     try:
-        recipe = load_recipe(args.recipe, dict(args.data))
+        unnamed = [str(d.path) for d in args.data if d.name is None]
+        if unnamed:
+            raise RecipeError(
+                f"--data {unnamed[0]} names no dataset; train takes --data NAME=PATH, NAME a dataset of the recipe"
+            )
+        recipe = load_recipe(args.recipe, {d.name: str(d.path) for d in args.data})
         if args.device:
             recipe.device = args.device
         if args.precision:
@@ -134,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
         out = args.out if args.out is not None else Path("runs") / recipe.name
         fused = build_fused(recipe, device)
         trainer = TwoStepTrainer(fused, recipe, out_dir=out, progress=not args.quiet)
-        result = trainer.fit(resume=args.resume)
+        result = trainer.fit(resume=args.resume, restart=args.restart)
     except KeyboardInterrupt as exc:
         if out is None:
             raise

@@ -6,13 +6,13 @@ checkpoint must hold); :class:`TrainingLoop` does what every run needs:
 - resume exactly: a checkpoint after every epoch holds the job's tensors, the optimizer (and
   scheduler) state, every rank's random-generator state and the progress, so a resumed run ends
   with the same weights as one never stopped;
-- Ctrl-C (SIGINT) finishes the current step, writes ``checkpoints/interrupted.safetensors`` (the
-  position inside the epoch included) and stops with one line; a second Ctrl-C stops at once;
+- Ctrl-C (SIGINT, ``interrupts.py``) finishes the current step, writes ``checkpoints/interrupted.safetensors``
+  (the position inside the epoch included) and stops with one line; a second Ctrl-C stops at once;
 - a NaN/Inf loss on any rank stops the run, naming the batch and the last good checkpoint;
-- one checkpoint format: safetensors tensors plus JSON metadata, written atomically, never pickled; a
-  resume skips an unreadable (truncated) checkpoint, with a warning naming it, for the newest readable one;
-- one run per folder: ``train.lock`` (holding the pid) refuses a second run on the same folder while
-  the first runs; it is removed on exit, and a lock left by a killed run is taken over;
+- one checkpoint format (``checkpoints.py``): safetensors tensors plus JSON metadata, written atomically, never
+  pickled; a resume skips an unreadable (truncated) checkpoint, with a warning naming it, for the newest one;
+- one run per folder (``lock.py``): ``train.lock`` (holding the pid) refuses a second run on the same folder
+  while the first runs; it is removed on exit, and a lock left by a killed run is taken over;
 - ``train.log``, ``metrics.jsonl`` (one line per step and per epoch), optional TensorBoard, a tqdm bar;
 - under torchrun, gradients are averaged over the ranks and only rank 0 writes files.
 """
@@ -22,55 +22,44 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
 import re
-import signal
-import socket
+import shutil
 import sys
-import threading
 import time
 import warnings
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import safe_open
-from safetensors.torch import save as save_safetensors_bytes
 from torch import nn
 from tqdm import tqdm
 
 from ..binding import total_loss
-from ..errors import ExistingRunError, FusionAdapterError, MissingFileError, StateError
+from ..errors import ExistingRunError, FusionAdapterError, MissingFileError
 from ..fileio import atomic_write_bytes
 from . import distributed as ddp
+from .checkpoints import (
+    INTERRUPTED,
+    ResumeWarning,
+    UnreadableCheckpointError,
+    checkpoint_candidates,
+    checkpoint_path,
+    list_checkpoints,
+    load_checkpoint,
+    load_optimizer,
+    optimizer_tensors,
+    prefixed,
+    save_checkpoint,
+)
+from .interrupts import Interrupts, TrainingInterrupted
+from .lock import RunLock
 from .state import capture_rng, restore_rng
 
 logger = logging.getLogger("fusion_adapter.train")
 
-try:
-    import fcntl
-except ImportError:  # pragma: no cover (not POSIX: the lock relies on the pid alone)
-    fcntl = None
-
-CHECKPOINT_FORMAT = "fusion-adapter-train/2"
-INTERRUPTED = "interrupted.safetensors"
-LOCK_FILE = "train.lock"
-_EPOCH_FILE = re.compile(r"^epoch-(\d+)\.safetensors$")
-
-
-class UnreadableCheckpointError(FusionAdapterError):
-    """A training checkpoint that cannot be read (truncated, damaged); a resume falls back to an older one."""
-
-
-class RunLockedError(StateError):
-    """Another process is training in the same run folder."""
-
-
-class ResumeWarning(UserWarning):
-    """A resume skipped an unreadable checkpoint and continued from an older one."""
 
 
 class NonFiniteLossError(FusionAdapterError, FloatingPointError):
@@ -79,14 +68,6 @@ class NonFiniteLossError(FusionAdapterError, FloatingPointError):
     def __init__(self, message: str, batch: list[dict[str, Any]], checkpoint: Path | None) -> None:
         super().__init__(message)
         self.batch = batch
-        self.checkpoint = checkpoint
-
-
-class TrainingInterrupted(KeyboardInterrupt):
-    """Ctrl-C stopped a run after a whole step; ``checkpoint`` resumes it exactly."""
-
-    def __init__(self, message: str, checkpoint: Path | None) -> None:
-        super().__init__(message)
         self.checkpoint = checkpoint
 
 
@@ -205,204 +186,6 @@ def _describe(meta: list[dict[str, Any]]) -> str:
     return ", ".join(named) + (" ..." if len(meta) > 4 else "")
 
 
-def checkpoint_path(directory: Path, epoch: int) -> Path:
-    """Where the checkpoint taken after ``epoch`` completed epochs lives."""
-    return directory / f"epoch-{epoch:04d}.safetensors"
-
-
-def list_checkpoints(directory: Path) -> list[tuple[int, Path]]:
-    """(epoch, path) of every end-of-epoch checkpoint in ``directory``, oldest first."""
-    if not directory.is_dir():
-        return []
-    found = [(int(m.group(1)), p) for p in directory.iterdir() if (m := _EPOCH_FILE.match(p.name))]
-    return sorted(found)
-
-
-def save_checkpoint(
-    path: Path,
-    tensors: Mapping[str, torch.Tensor],
-    metadata: Mapping[str, Any],
-) -> None:
-    """Write tensors and JSON-ready metadata to one safetensors file, atomically."""
-    payload = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
-    text = {"format": CHECKPOINT_FORMAT, **{k: json.dumps(v) for k, v in metadata.items()}}
-    atomic_write_bytes(path, save_safetensors_bytes(payload, metadata=text))
-
-
-def load_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """Read a :func:`save_checkpoint` file: (tensors, metadata); an unreadable file names the fix."""
-    try:
-        with safe_open(str(path), framework="pt") as handle:
-            raw = handle.metadata() or {}
-            tensors = {k: handle.get_tensor(k) for k in handle.keys()}  # noqa: SIM118 (safe_open has no iterator)
-        if raw.get("format") == CHECKPOINT_FORMAT:
-            metadata = {k: json.loads(v) for k, v in raw.items() if k != "format"}
-    except Exception as exc:  # every unreadable file gets the same actionable message
-        raise UnreadableCheckpointError(
-            f"{path} is not a readable training checkpoint ({exc}); delete it to resume from an earlier one"
-        ) from None
-    if raw.get("format") != CHECKPOINT_FORMAT:
-        raise FusionAdapterError(
-            f"{path} is not a fusion-adapter training checkpoint (format {raw.get('format')!r}); "
-            "start a new run in another folder"
-        )
-    return tensors, metadata
-
-
-def checkpoint_candidates(directory: Path) -> list[Path]:
-    """The checkpoints a resume may continue, in the order it tries them: an interruption's, then the
-    end-of-epoch ones, newest first."""
-    interrupted = directory / INTERRUPTED
-    epochs = [path for _, path in reversed(list_checkpoints(directory))]
-    return ([interrupted] if interrupted.is_file() else []) + epochs
-
-
-class RunLock:
-    """``train.lock`` in a run folder: one training per folder at a time (see the module docstring).
-
-    The file holds the owner's pid and host; on POSIX it is also ``flock``ed, so a killed owner's lock is
-    released by the system and a new run takes it over (naming the dead pid). Without flock a lock whose pid
-    is not running on this host counts as stale.
-    """
-
-    def __init__(self, run_dir: str | Path) -> None:
-        self.path = Path(run_dir) / LOCK_FILE
-        self.stale_owner: str | None = None
-        self._fd: int | None = None
-        self._created_dir = False
-
-    def acquire(self) -> RunLock:
-        """Take the lock or raise :class:`RunLockedError` naming the process that holds it."""
-        if not self.path.parent.exists():
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._created_dir = True
-        for _ in range(10):  # another process may remove or replace the file between our open and lock
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-            owner = _read_owner(fd)
-            if not self._lock(fd, owner):
-                os.close(fd)
-                raise RunLockedError(
-                    f"{self.path.parent} is in use by another training ({owner or 'owner unknown'}); wait for it to "
-                    f"finish or train into another folder. If no training runs there, delete {self.path}"
-                )
-            try:
-                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
-            except FileNotFoundError:
-                same = False
-            if not same:
-                os.close(fd)
-                continue
-            if owner and owner.split()[0] != str(os.getpid()):
-                self.stale_owner = owner
-            os.ftruncate(fd, 0)
-            os.write(fd, f"{os.getpid()} {socket.gethostname()}\n".encode())
-            os.fsync(fd)
-            self._fd = fd
-            return self
-        raise RunLockedError(
-            f"could not take {self.path}: other processes keep replacing it; train into another folder"
-        )
-
-    @staticmethod
-    def _lock(fd: int, owner: str) -> bool:
-        if fcntl is not None:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                return False
-            return True
-        return not _owner_alive(owner)  # pragma: no cover (not POSIX)
-
-    def release(self) -> None:
-        """Remove the lock file (and the run folder, when the lock made it and nothing else was written)."""
-        if self._fd is None:
-            return
-        try:
-            self.path.unlink(missing_ok=True)
-        finally:
-            os.close(self._fd)
-            self._fd = None
-        if self._created_dir:
-            with contextlib.suppress(OSError):
-                self.path.parent.rmdir()  # only when empty
-
-    def __enter__(self) -> RunLock:
-        return self.acquire()
-
-    def __exit__(self, *exc: object) -> None:
-        self.release()
-
-
-def _read_owner(fd: int) -> str:
-    try:
-        return os.pread(fd, 256, 0).decode(errors="replace").strip()
-    except OSError:
-        return ""
-
-
-def _owner_alive(owner: str) -> bool:
-    """Whether the pid of a lock's ``"PID HOST"`` is a running process on this host (unknown hosts count as alive)."""
-    parts = owner.split()
-    if not parts or not parts[0].isdigit():
-        return False
-    if len(parts) > 1 and parts[1] != socket.gethostname():
-        return True
-    try:
-        os.kill(int(parts[0]), 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _split(tensors: Mapping[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
-    return {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
-
-
-def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
-    state = optimizer.state_dict()
-    tensors = {}
-    for index, entries in state["state"].items():
-        for name, value in entries.items():
-            if not isinstance(value, torch.Tensor):
-                value = torch.tensor(value)
-            tensors[f"{index}.{name}"] = value
-    return tensors, state["param_groups"]
-
-
-def _load_optimizer(optimizer: torch.optim.Optimizer, tensors: Mapping[str, torch.Tensor], groups: list) -> None:
-    state: dict[int, dict[str, torch.Tensor]] = {}
-    for key, value in tensors.items():
-        index, name = key.split(".", 1)
-        state.setdefault(int(index), {})[name] = value
-    optimizer.load_state_dict({"state": state, "param_groups": groups})
-
-
-class _Interrupts:
-    """SIGINT sets a flag (the loop stops after the step); a second SIGINT raises KeyboardInterrupt."""
-
-    def __init__(self) -> None:
-        self.requested = False
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        logger.warning("interrupt: finishing this step and writing a checkpoint (Ctrl-C again to stop at once)")
-
-    @contextlib.contextmanager
-    def installed(self) -> Iterator[_Interrupts]:
-        if threading.current_thread() is not threading.main_thread():
-            yield self
-            return
-        previous = signal.signal(signal.SIGINT, self._handle)
-        try:
-            yield self
-        finally:
-            signal.signal(signal.SIGINT, previous)
-
-
 class TrainingLoop:
     """Runs a :class:`Job` in ``run_dir`` (checkpoints/, train.log, metrics.jsonl); see the module docstring.
 
@@ -440,24 +223,14 @@ class TrainingLoop:
         self._notes: list[tuple[str, bool]] = []  # (warning, already shown) from before the log was open
 
     # ------------------------------------------------------------------------------ checkpoints
-    def newest_checkpoint(self) -> Path | None:
-        """The checkpoint a resume tries first: an interruption's, else the newest end-of-epoch one."""
-        candidates = checkpoint_candidates(self.checkpoint_dir)
-        return candidates[0] if candidates else None
-
-    def clear(self) -> None:
-        """Delete the run's checkpoints (to start over in the same folder)."""
-        for _, path in list_checkpoints(self.checkpoint_dir):
-            path.unlink(missing_ok=True)
-        (self.checkpoint_dir / INTERRUPTED).unlink(missing_ok=True)
-
     def _resume_state(self, resume: bool) -> tuple[dict[str, torch.Tensor], dict[str, Any], Path] | None:
         candidates = checkpoint_candidates(self.checkpoint_dir)
         if not resume:
             if candidates:
                 raise ExistingRunError(
-                    f"{self.run_dir} already holds a training run; continue it with --resume "
-                    "(resume=True) or choose another output folder"
+                    f"{self.run_dir} already holds a {self.job.name} run ({len(candidates)} checkpoint(s), the newest "
+                    f"{candidates[0].name}); continue it with --resume (resume=True), start it over with --restart "
+                    "(restart=True), or choose another output folder"
                 )
             return None
         if not candidates:
@@ -483,7 +256,7 @@ class TrainingLoop:
             warnings.warn(note, ResumeWarning, stacklevel=3)
             self._notes.append((note, True))
         self.job.check_resume(metadata["settings"], path)
-        ranks = len(_split(tensors, "rng.").keys())
+        ranks = len(prefixed(tensors, "rng.").keys())
         if ranks != ddp.world_size():
             raise FusionAdapterError(
                 f"{path} was written by {ranks} process(es); resume with the same number "
@@ -495,9 +268,9 @@ class TrainingLoop:
         rng = ddp.gather_bytes(capture_rng())
         if not self.main:
             return
-        optimizer_tensors, groups = _optimizer_tensors(optimization.optimizer)
+        optimizer_state, groups = optimizer_tensors(optimization.optimizer)
         tensors = {f"state.{k}": v for k, v in self.job.state_tensors().items()}
-        tensors.update({f"optimizer.{k}": v for k, v in optimizer_tensors.items()})
+        tensors.update({f"optimizer.{k}": v for k, v in optimizer_state.items()})
         tensors.update({f"rng.{rank}": payload for rank, payload in enumerate(rng)})
         save_checkpoint(
             path,
@@ -584,13 +357,21 @@ class TrainingLoop:
                     self._writer.add_scalar(f"{entry.get('event', 'train')}/{key}", value, entry["step"])
 
     # ------------------------------------------------------------------------------------ run
-    def run(self, resume: bool = False, stop_after: int | None = None) -> Progress:
-        """Train every remaining epoch (at most ``stop_after`` in this call); ``resume`` continues the newest
-        checkpoint exactly. Returns the progress (``epoch < job.num_epochs`` when stopped early)."""
+    def run(self, resume: bool = False, stop_after: int | None = None, restart: bool = False) -> Progress:
+        """Train every remaining epoch (at most ``stop_after`` in this call). A run folder that holds a run is
+        refused unless ``resume`` (continue its newest checkpoint exactly) or ``restart`` (remove its checkpoints,
+        log and metrics, and start over) says what to do: the one rule of every trainer and command. Returns the
+        progress (``epoch < job.num_epochs`` when stopped early)."""
         if stop_after is not None and stop_after < 1:
             raise FusionAdapterError(f"stop_after must be >= 1 (or None), got {stop_after}")
+        if resume and restart:
+            raise FusionAdapterError("give either --resume (continue the run) or --restart (start it over), not both")
         lock = RunLock(self.run_dir) if self.main else contextlib.nullcontext()
         with lock:
+            if restart and self.main:
+                shutil.rmtree(self.checkpoint_dir, ignore_errors=True)
+                for name in ("metrics.jsonl", "train.log"):
+                    (self.run_dir / name).unlink(missing_ok=True)
             return self._run(resume, stop_after, lock if isinstance(lock, RunLock) else None)
 
     def _run(self, resume: bool, stop_after: int | None, lock: RunLock | None) -> Progress:
@@ -606,7 +387,7 @@ class TrainingLoop:
                 logger.warning(note, extra={"log_file_only": shown})
             if restored is not None:
                 tensors, metadata, path = restored
-                self.job.load_state_tensors(_split(tensors, "state."))
+                self.job.load_state_tensors(prefixed(tensors, "state."))
                 self.job.load_extra_state(metadata["extra"])
                 self.last_good = path
                 logger.info(
@@ -619,7 +400,7 @@ class TrainingLoop:
                 )
             self.job.on_start()
             end = self.job.num_epochs if stop_after is None else min(self.job.num_epochs, progress.epoch + stop_after)
-            with _Interrupts().installed() as interrupts:
+            with Interrupts().installed() as interrupts:
                 self._epochs(progress, end, restored, interrupts)
             if progress.epoch == self.job.num_epochs:
                 self.job.on_finish(progress)
@@ -627,7 +408,7 @@ class TrainingLoop:
             self._close_outputs()
         return progress
 
-    def _epochs(self, progress: Progress, end: int, restored: Any, interrupts: _Interrupts) -> None:
+    def _epochs(self, progress: Progress, end: int, restored: Any, interrupts: Interrupts) -> None:
         scaler = torch.amp.GradScaler(self.device.type) if self.grad_scaler else None
         optimization: Optimization | None = None
         for epoch in range(progress.epoch, end):
@@ -637,11 +418,13 @@ class TrainingLoop:
                 if restored is not None and epoch == progress.epoch:
                     saved = restored[1]["optimization"]
                     if saved["key"] == optimization.key:
-                        _load_optimizer(
-                            optimization.optimizer, _split(restored[0], "optimizer."), saved["param_groups"]
+                        load_optimizer(
+                            optimization.optimizer, prefixed(restored[0], "optimizer."), saved["param_groups"]
                         )
                         if optimization.scheduler is not None and saved["scheduler"] is not None:
                             optimization.scheduler.load_state_dict(saved["scheduler"])
+                        elif optimization.scheduler is not None:  # written before the job had a scheduler
+                            catch_up(optimization, progress)
                         if scaler is not None and saved["scaler"]:
                             scaler.load_state_dict(saved["scaler"])
             # Random states are restored where they were captured: before an epoch begins for an end-of-epoch
@@ -656,7 +439,7 @@ class TrainingLoop:
             restored = None
 
     def _epoch(
-        self, epoch: int, progress: Progress, optimization: Optimization, scaler: Any, interrupts: _Interrupts
+        self, epoch: int, progress: Progress, optimization: Optimization, scaler: Any, interrupts: Interrupts
     ) -> None:
         job = self.job
         label = job.epoch_label(epoch)
@@ -777,6 +560,15 @@ class TrainingLoop:
                      "samples": meta})
         logger.error(message)
         raise NonFiniteLossError(message, meta, self.last_good)
+
+
+def catch_up(optimization: Optimization, progress: Progress) -> None:
+    """Step a scheduler the checkpoint holds no state of to where the run stopped (schedules are deterministic)."""
+    steps = progress.step if optimization.scheduler_interval == "step" else progress.epoch
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=re.escape("Detected call of `lr_scheduler.step()` before"))
+        for _ in range(steps):
+            optimization.scheduler.step()
 
 
 def format_losses(values: Mapping[str, float]) -> str:

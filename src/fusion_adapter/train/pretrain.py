@@ -26,7 +26,6 @@ import dataclasses
 import fnmatch
 import hashlib
 import json
-import math
 import os
 import platform
 from collections.abc import Iterable, Mapping, Sequence
@@ -49,6 +48,7 @@ from ..registry import resolve_binding
 from ..spec import resolve_submodule
 from ..state_dict import load_matching, load_state_dict_strict, read_safetensors, unique_state_dict
 from .loop import Job, Optimization, Progress, TrainingLoop
+from .run import RunResult, RunSettings, Schedule
 
 #: The synthetic training set of the bundled tiny trackers: opaque classes only, rendered under their
 #: own preset name so that no sequence coincides with the ``totb-mini`` sequences they are evaluated on.
@@ -62,19 +62,16 @@ class PretrainError(FusionAdapterError):
     """A pretraining run that cannot start or resume (bad settings, mismatched checkpoint, diverged loss)."""
 
 
-@dataclass
-class PretrainConfig:
+@dataclass(kw_only=True)
+class PretrainConfig(RunSettings):
     """Settings of one pretraining run; everything that decides its result is here and in the data.
 
-    ``tracker`` names the registered binding whose network trains (it needs an objective).
+    ``tracker`` names the registered binding whose network trains (it needs an objective). The learning rate
+    warms up linearly over ``warmup_steps`` steps, then decays on a cosine to ``final_lr_fraction`` of ``lr``.
     """
 
-    tracker: str
-    epochs: int = 10
+    tracker: str = field(kw_only=False)
     samples_per_epoch: int = 3200
-    batch_size: int = 16
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
     warmup_steps: int = 100
     final_lr_fraction: float = 0.02
     max_gap: int = 200
@@ -88,20 +85,28 @@ class PretrainConfig:
     threads: int | None = None
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "samples_per_epoch", "batch_size"):
-            if int(getattr(self, name)) < 1:
-                raise PretrainError(f"{name} must be a positive integer, got {getattr(self, name)}")
+        super().__post_init__()
+        if int(self.samples_per_epoch) < 1:
+            raise PretrainError(f"samples_per_epoch must be a positive integer, got {self.samples_per_epoch}")
         if self.samples_per_epoch < self.batch_size:
             raise PretrainError(
                 f"samples_per_epoch ({self.samples_per_epoch}) is smaller than one batch ({self.batch_size}); raise it"
             )
-        if not self.lr > 0 or self.weight_decay < 0 or self.warmup_steps < 0:
-            raise PretrainError("lr must be > 0, weight_decay and warmup_steps >= 0")
+        if self.warmup_steps < 0:
+            raise PretrainError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
         if not 0.0 <= self.final_lr_fraction <= 1.0:
             raise PretrainError(f"final_lr_fraction must be in [0, 1], got {self.final_lr_fraction}")
         if self.threads is not None and self.threads < 1:
             raise PretrainError(f"threads must be >= 1 (or None for torch's default), got {self.threads}")
         Augmentation(**self.augmentation)
+
+    def invalid(self, message: str) -> PretrainError:
+        return PretrainError(message)
+
+    @property
+    def schedule(self) -> Schedule:
+        """The run's learning-rate schedule: linear warm-up, then cosine decay per step."""
+        return Schedule("warmup-cosine", warmup_steps=self.warmup_steps, final_fraction=self.final_lr_fraction)
 
     @property
     def steps_per_epoch(self) -> int:
@@ -119,24 +124,17 @@ class PretrainConfig:
 
 
 @dataclass
-class PretrainResult:
-    """Where a finished run left its files, and what it recorded."""
+class PretrainResult(RunResult):
+    """The run's result, where it left the network's weights and their sidecar, and what the sidecar records."""
 
-    out_dir: Path
-    weights: Path
-    sidecar: Path
-    info: dict[str, Any]
-    complete: bool = True
+    weights: Path | None = None
+    sidecar: Path | None = None
+    info: dict[str, Any] = field(default_factory=dict)
 
 
 def learning_rate(step: int, config: PretrainConfig) -> float:
     """The learning rate of optimiser step ``step`` (0-based): linear warm-up, then cosine decay."""
-    if step < config.warmup_steps:
-        return config.lr * (step + 1) / config.warmup_steps
-    span = max(1, config.total_steps - config.warmup_steps)
-    progress = min(1.0, (step - config.warmup_steps) / span)
-    floor = config.final_lr_fraction
-    return config.lr * (floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress)))
+    return config.lr * config.schedule.factor(step, config.total_steps)
 
 
 def select_classes(dataset: Dataset, patterns: Sequence[str], name: str | None = None) -> Dataset:
@@ -191,7 +189,7 @@ def _configured_objective(binding: TrackerBinding, options: Mapping[str, Any], t
 class PretrainJob(Job):
     """The whole network of ``config.tracker`` trained with its objective (a :class:`Job` of the loop)."""
 
-    nan_hint = "lower --lr or raise --warmup-steps, then rerun the same command to resume"
+    nan_hint = "lower --lr or raise --warmup-steps, then continue with the same command plus --resume"
 
     def __init__(self, datasets: Sequence[Dataset], config: PretrainConfig) -> None:
         names = [d.name for d in datasets]
@@ -228,9 +226,9 @@ class PretrainJob(Job):
         for module in self.frozen:
             module.requires_grad_(False)
         parameters = [p for p in self.net.parameters() if p.requires_grad]
-        self._optimization = Optimization(
-            "adamw", torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay), parameters
-        )
+        optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
+        scheduler = config.schedule.build(optimizer, config.epochs, config.steps_per_epoch)
+        self._optimization = Optimization("adamw", optimizer, parameters, scheduler, config.schedule.interval)
 
     @property
     def num_epochs(self) -> int:
@@ -271,10 +269,6 @@ class PretrainJob(Job):
         torch.manual_seed(_epoch_seed(self.config.seed, epoch))
         self.sampler.set_epoch(epoch)
 
-    def before_step(self, step: int, optimization: Optimization) -> None:
-        for group in optimization.optimizer.param_groups:
-            group["lr"] = learning_rate(step, self.config)
-
     def num_batches(self, epoch: int) -> int:
         return self.config.steps_per_epoch
 
@@ -295,15 +289,17 @@ def pretrain(
     out_dir: str | os.PathLike[str],
     config: PretrainConfig,
     *,
-    resume: bool = True,
+    resume: bool = False,
+    restart: bool = False,
     progress: bool = True,
     stop_after: int | None = None,
 ) -> PretrainResult:
     """Train ``config.tracker``'s whole network on ``datasets`` and write its weights into ``out_dir``.
 
-    Resumes the run in ``out_dir`` when there is one (and ``resume``; ``resume=False`` starts over);
-    a complete run there is only re-exported. ``stop_after`` ends this call after that many epochs
-    (``complete`` is then False and only the checkpoint is written; call again to go on).
+    An ``out_dir`` that holds a run is refused unless ``resume`` (continue it exactly; a complete run is only
+    re-exported) or ``restart`` (start it over) says what to do.
+    ``stop_after`` ends this call after that many epochs (``complete`` is then False and only the checkpoint is
+    written; call again with ``resume`` to go on).
     """
     from .. import __version__
 
@@ -315,13 +311,15 @@ def pretrain(
     try:
         job = PretrainJob(datasets, config)
         loop = TrainingLoop(job, out, progress=progress)
-        if not resume:
-            loop.clear()
-        run: Progress = loop.run(resume=loop.newest_checkpoint() is not None, stop_after=stop_after)
+        run: Progress = loop.run(resume=resume, stop_after=stop_after, restart=restart)
         job.net.eval()
         record = {"epoch": run.epoch, "step": run.step, "elapsed_s": run.elapsed_s, "history": run.history}
+        final = run.history[-1]["losses"] if run.history else {}
         if run.epoch < config.epochs:
-            return PretrainResult(out, weights_path, sidecar_path, {**record, **job.settings()}, complete=False)
+            return PretrainResult(
+                out, run.epoch, run.step, final, run.history, complete=False, weights=weights_path,
+                sidecar=sidecar_path, info={**record, **job.settings()},
+            )  # fmt: skip
         info = {
             "tracker": config.tracker,
             "network_config": dataclasses.asdict(job.net.config) if hasattr(job.net, "config") else None,
@@ -340,6 +338,8 @@ def pretrain(
         atomic_write_bytes(weights_path, weights)
         info["weights_sha256"] = hashlib.sha256(weights).hexdigest()
         atomic_write_text(sidecar_path, json.dumps(info, indent=1) + "\n")
-        return PretrainResult(out, weights_path, sidecar_path, info)
+        return PretrainResult(
+            out, run.epoch, run.step, final, run.history, weights=weights_path, sidecar=sidecar_path, info=info
+        )
     finally:
         torch.set_num_threads(previous_threads)

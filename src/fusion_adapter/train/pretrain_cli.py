@@ -5,7 +5,8 @@
 
 Works for every registered binding with a training objective. ``--render-synthetic`` first renders
 the synthetic opaque training set (preset ``tomp-pretrain``) into the first ``--data`` folder,
-resuming what is there. Rerunning the command resumes the run exactly; ``--restart`` starts over.
+resuming what is there. An ``--out`` that holds a run is refused unless ``--resume`` (continue it exactly)
+or ``--restart`` (start over) is given, as for every command that trains.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Any
 
 import tomllib
 
-from .. import threads
+from .. import options, threads
 
 
 def _option(text: str) -> tuple[str, Any]:
@@ -37,14 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from .pretrain import PretrainConfig
 
     d = PretrainConfig(tracker="")
-    parser.add_argument(
-        "--data",
-        type=Path,
-        action="append",
-        required=True,
-        metavar="DIR",
-        help="TOTB-layout benchmark folder to train on (repeat for several)",
-    )
+    options.add_data(parser, "a TOTB-layout benchmark folder to train on (repeatable; NAME= labels it)", required=True)
     parser.add_argument(
         "--classes",
         nargs="+",
@@ -102,15 +96,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=d.seed, help="initialisation, sampling and dropout seed")
     parser.add_argument("--workers", type=int, default=d.num_workers, help="DataLoader worker processes")
     threads.add_argument(parser)
-    parser.add_argument("--restart", action="store_true", help="ignore the checkpoints in --out and start over")
+    options.add_resume(parser, "pretraining")
     parser.add_argument(
         "--stop-after",
         type=int,
         default=None,
         metavar="EPOCHS",
-        help="stop after this many epochs in this call (rerun the same command to continue)",
+        help="stop after this many epochs in this call (continue with the same command plus --resume)",
     )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    options.add_quiet(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -121,14 +115,14 @@ def run(args: argparse.Namespace) -> int:
     from .pretrain import PRETRAIN_PRESET, PretrainConfig, pretrain, select_classes
 
     if args.render_synthetic:
-        render_benchmark(args.data[0], preset=PRETRAIN_PRESET, seed=args.render_seed, progress=not args.no_progress)
+        render_benchmark(args.data[0].path, preset=PRETRAIN_PRESET, seed=args.render_seed, progress=not args.quiet)
     datasets = []
-    for root in args.data:
+    for name, root in args.data:
         if not root.is_dir():
             raise MissingFileError(
                 f"--data {root}: no such folder; render one with --render-synthetic or give a TOTB-layout root"
             )
-        datasets.append(select_classes(load_totb(root), args.classes, name=f"totb:{root}"))
+        datasets.append(select_classes(load_totb(root), args.classes, name=name or f"totb:{root}"))
     config = PretrainConfig(
         tracker=args.tracker,
         epochs=args.epochs,
@@ -151,10 +145,11 @@ def run(args: argparse.Namespace) -> int:
         print(dataset.summary().splitlines()[0])
     started = time.perf_counter()
     result = pretrain(
-        datasets, args.out, config, resume=not args.restart, progress=not args.no_progress, stop_after=args.stop_after
-    )
+        datasets, args.out, config, resume=args.resume, restart=args.restart, progress=not args.quiet,
+        stop_after=args.stop_after,
+    )  # fmt: skip
     if not result.complete:
-        print(f"stopped after epoch {result.info['epoch']} of {config.epochs}; rerun the same command to continue")
+        print(f"stopped after epoch {result.epochs} of {config.epochs}; continue with the same command plus --resume")
         return 0
     last = result.info["history"][-1] if result.info["history"] else {}
     print(

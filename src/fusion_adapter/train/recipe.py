@@ -32,6 +32,7 @@ from ..data.readers import DATASETS
 from ..errors import FusionAdapterError, MissingFileError
 from ..precision import PRECISIONS, PrecisionError, check_precision
 from ..recipes import recipe_path
+from .run import RunSettings, Schedule
 
 SCHEDULERS = ("constant", "step", "cosine")
 
@@ -67,7 +68,9 @@ class DatasetSpec:
     """One training dataset: ``kind`` names its reader, ``root`` may come from ``--data SOURCE=PATH``.
 
     ``source`` (default: ``name``) is the ``--data`` key; entries that cut different splits out of one
-    folder share it, so the folder is given once.
+    folder share it, so the folder is given once. ``distill`` marks a dataset whose samples the steps with a
+    ``distill_weight`` distil the frozen tracker's head outputs on (sequences the side branch has nothing to add
+    to, such as opaque targets).
     """
 
     name: str
@@ -77,6 +80,7 @@ class DatasetSpec:
     weight: float = 1.0
     source: str | None = None
     options: dict[str, Any] = field(default_factory=dict)
+    distill: bool = False
 
     @property
     def data_key(self) -> str:
@@ -109,12 +113,15 @@ class DataSpec:
             raise RecipeError("data.max_gap and data.num_workers must be >= 0")
 
 
-@dataclass
-class StepSpec:
+@dataclass(kw_only=True)
+class StepSpec(RunSettings):
     """One training step. ``side_only`` is step 1 (side features stand in for the main ones);
     ``finetune`` names tracker modules (dotted paths) trained end to end at ``finetune_lr``;
     ``anchor_weight`` adds that weight times the cosine distance between the adapter's output and the
-    frozen features it replaces (0, the paper's recipe: no such term)."""
+    frozen features it replaces (0, the paper's recipe: no such term); ``distill_weight`` adds that weight
+    times the distance of the fused tracker's head outputs to the frozen tracker's on the samples of the
+    datasets marked ``distill`` (0: none; the objective's ``distillation``). ``scheduler`` is a
+    :class:`~.run.Schedule` kind that steps per epoch (``lr_step`` / ``lr_gamma`` for ``step``)."""
 
     name: str
     side_only: bool = False
@@ -122,7 +129,6 @@ class StepSpec:
     samples_per_epoch: int = 4000
     batch_size: int = 18
     lr: float = 1e-4
-    weight_decay: float = 1e-4
     scheduler: str = "constant"
     lr_step: int = 10
     lr_gamma: float = 0.2
@@ -130,24 +136,35 @@ class StepSpec:
     finetune: list[str] = field(default_factory=list)
     finetune_lr: float = 1e-5
     anchor_weight: float = 0.0
+    distill_weight: float = 0.0
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         where = f"steps[{self.name!r}]"
-        for key in ("epochs", "samples_per_epoch", "batch_size", "lr_step"):
+        for key in ("samples_per_epoch", "lr_step"):
             if getattr(self, key) < 1:
                 raise RecipeError(f"{where}.{key} must be >= 1, got {getattr(self, key)}")
         if self.samples_per_epoch < self.batch_size:
             raise RecipeError(
                 f"{where}.samples_per_epoch ({self.samples_per_epoch}) is smaller than batch_size ({self.batch_size})"
             )
-        if self.lr <= 0 or self.finetune_lr <= 0 or self.weight_decay < 0:
-            raise RecipeError(f"{where}: lr and finetune_lr must be > 0 and weight_decay >= 0")
+        if self.finetune_lr <= 0:
+            raise RecipeError(f"{where}: finetune_lr must be > 0")
         if self.scheduler not in SCHEDULERS:
             raise RecipeError(f"{where}.scheduler={self.scheduler!r} is unknown; choose one of {SCHEDULERS}")
         if self.grad_clip is not None and self.grad_clip <= 0:
             raise RecipeError(f"{where}.grad_clip must be > 0 (or left out), got {self.grad_clip}")
         if not self.anchor_weight >= 0:
             raise RecipeError(f"{where}.anchor_weight must be >= 0 (0: no anchoring), got {self.anchor_weight}")
+        if not self.distill_weight >= 0:
+            raise RecipeError(f"{where}.distill_weight must be >= 0 (0: no distillation), got {self.distill_weight}")
+
+    def invalid(self, message: str) -> RecipeError:
+        return RecipeError(f"steps[{self.name!r}].{message}")
+
+    def schedule(self) -> Schedule:
+        """The step's learning-rate schedule."""
+        return Schedule(self.scheduler, step_size=self.lr_step, gamma=self.lr_gamma)
 
 
 def paper_steps() -> list[StepSpec]:
@@ -167,6 +184,8 @@ class Recipe:
     description: str = ""
     seed: int = 0
     adapter: dict[str, Any] = field(default_factory=dict)
+    #: fields of the tracker binding's objective to replace (a dataclass), e.g. ATOM's classifier_weight
+    objective: dict[str, Any] = field(default_factory=dict)
     augment: Augmentation = field(default_factory=Augmentation)
     steps: list[StepSpec] = field(default_factory=paper_steps)
     #: what the adapter and side branch train in: fp32 (default) | bf16 | fp16 | auto (bf16 where fast)

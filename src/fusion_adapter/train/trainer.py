@@ -24,8 +24,9 @@ import json
 import logging
 import math
 import os
+import re
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -43,13 +44,18 @@ from ..sensor import SensorMismatchError, check_sensor, describe_sensor, sensor_
 from ..spec import resolve_submodule
 from ..state_dict import combined_digest, frozen_part_checksums
 from . import distributed as ddp
+from .checkpoints import prefixed
 from .loop import Job, NonFiniteLossError, Optimization, Progress, TrainingLoop, format_losses
 from .recipe import Recipe, RecipeError, check_data_roots
+from .run import RunResult
 
 logger = logging.getLogger("fusion_adapter.train")
 
 #: Recipe keys a checkpoint of an older release may lack, and the value that means.
-_RESUME_DEFAULTS = {"autocast_tracker": False, "allow_sensor_mismatch": False}
+_RESUME_DEFAULTS = {
+    "autocast_tracker": False, "allow_sensor_mismatch": False, "steps[].distill_weight": 0.0,
+    "data.datasets[].distill": False,
+}  # fmt: skip
 _RESUME_IGNORED = (
     "device",
     "tensorboard",
@@ -66,15 +72,11 @@ __all__ = ["NonFiniteLossError", "TrainResult", "TwoStepTrainer", "build_dataset
 
 
 @dataclass
-class TrainResult:
-    """What a finished run produced (``adapter_dir`` is None on ranks other than 0)."""
+class TrainResult(RunResult):
+    """What a finished run produced: the run's result and where the saved adapter went (None on ranks other
+    than 0)."""
 
-    out_dir: Path
-    adapter_dir: Path | None
-    epochs: int
-    steps: int
-    final_losses: dict[str, float]
-    history: list[dict[str, Any]] = field(default_factory=list)
+    adapter_dir: Path | None = None
 
 
 def build_datasets(recipe: Recipe) -> dict[str, Dataset]:
@@ -200,7 +202,13 @@ class TwoStepTrainer(Job):
         self.recipe = recipe
         self.name = recipe.name
         self.out_dir = Path(out_dir) if out_dir is not None else Path("runs") / recipe.name
-        self.objective = fused.binding.require_objective(fused.tracker_name or recipe.tracker.name)
+        self.objective = _recipe_objective(fused.binding, recipe, fused.tracker_name or recipe.tracker.name)
+        self._distilled = {s.name for s in recipe.data.datasets if s.distill}
+        if any(step.distill_weight > 0 for step in recipe.steps) and not hasattr(self.objective, "distillation"):
+            raise RecipeError(
+                f"distill_weight needs an objective that can compare two training passes; "
+                f"{type(self.objective).__name__} has no distillation(): set distill_weight = 0"
+            )
         self.crop = fused.binding.crop
         self.normalization = fused.binding.normalization
         self.datasets = dict(datasets) if datasets is not None else build_datasets(recipe)
@@ -285,8 +293,8 @@ class TwoStepTrainer(Job):
         return state
 
     def load_state_tensors(self, tensors: Mapping[str, torch.Tensor]) -> None:
-        self.fused.adapter.load_state_dict(_prefixed(tensors, "adapter."))
-        self.fused.load_tuned_parameters(_prefixed(tensors, "finetuned."), "the checkpoint's fine-tuned weights")
+        self.fused.adapter.load_state_dict(prefixed(tensors, "adapter."))
+        self.fused.load_tuned_parameters(prefixed(tensors, "finetuned."), "the checkpoint's fine-tuned weights")
 
     def epoch_label(self, epoch: int) -> str:
         return self.recipe.steps[self.plan[epoch][0]].name
@@ -314,12 +322,8 @@ class TwoStepTrainer(Job):
         if tuned:
             groups.append({"params": tuned, "lr": step.finetune_lr, "weight_decay": step.weight_decay})
         optimizer = torch.optim.AdamW(groups)
-        if step.scheduler == "step":
-            scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=step.lr_step, gamma=step.lr_gamma)
-        elif step.scheduler == "cosine":
-            scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=step.epochs)
-        else:
-            scheduler = torch.optim.lr_scheduler.ConstantLR(optimizer, factor=1.0, total_iters=0)
+        schedule = step.schedule()
+        scheduler = schedule.build(optimizer, step.epochs, step.samples_per_epoch // step.batch_size)
         logger.info(
             "step %d/%d %r: side_only=%s, %d epoch(s) x %d samples, batch %d, lr %g%s",
             stage_index + 1,
@@ -333,7 +337,7 @@ class TwoStepTrainer(Job):
             f", finetune {step.finetune} at lr {step.finetune_lr:g}" if step.finetune else "",
         )
         self._optimization = Optimization(
-            key, optimizer, [p for g in groups for p in g["params"]], scheduler, "epoch", step.grad_clip
+            key, optimizer, [p for g in groups for p in g["params"]], scheduler, schedule.interval, step.grad_clip
         )
         return self._optimization
 
@@ -374,24 +378,31 @@ class TwoStepTrainer(Job):
 
     def losses(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
         weights = self._tracker_weights.installed() if self._tracker_weights is not None else contextlib.nullcontext()
+        distill = self._step_spec.distill_weight
         with _anchoring(self.fused.adapter, self._step_spec.anchor_weight) as anchor, weights:
-            losses = self.objective.loss(self.fused, batch)
+            if distill > 0:
+                losses = _distilled(self.objective, self.fused, batch, distill, self._distilled)
+            else:
+                losses = self.objective.loss(self.fused, batch)
         return anchor.add_to(losses) if anchor.terms else losses
 
     # ----------------------------------------------------------------------------------- run
-    def fit(self, resume: bool = False) -> TrainResult:
+    def fit(self, resume: bool = False, restart: bool = False) -> TrainResult:
         """Run every remaining epoch of every step and save the final adapter; ``resume`` continues the
-        newest checkpoint in ``out_dir`` exactly (same weights as a run that was never interrupted)."""
-        if not resume and (self.out_dir / "adapter").exists():
+        newest checkpoint in ``out_dir`` exactly (same weights as a run that was never interrupted), ``restart``
+        starts over; an ``out_dir`` that holds a run is refused without either."""
+        if not resume and not restart and (self.out_dir / "adapter").exists():
             raise ExistingRunError(
-                f"{self.out_dir} already holds a training run; continue it with --resume (fit(resume=True)) or "
-                "choose another output folder"
+                f"{self.out_dir} already holds a training run (its adapter/); continue it with --resume "
+                "(fit(resume=True)), start it over with --restart, or choose another output folder"
             )
         ddp.broadcast_parameters(self.fused.adapter.parameters())
-        progress = self.loop.run(resume=resume)
+        progress = self.loop.run(resume=resume, restart=restart)
         final = progress.history[-1]["losses"] if progress.history else {}
         adapter_dir = self.out_dir / "adapter" if ddp.rank() == 0 else None
-        return TrainResult(self.out_dir, adapter_dir, len(progress.history), progress.step, final, progress.history)
+        return TrainResult(
+            self.out_dir, len(progress.history), progress.step, final, progress.history, adapter_dir=adapter_dir
+        )
 
     def on_finish(self, progress: Progress) -> None:
         """Check that nothing frozen moved, then save the adapter (and fine-tuned tracker parts)."""
@@ -466,8 +477,26 @@ class TwoStepTrainer(Job):
         return directory
 
 
-def _prefixed(tensors: Mapping[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
-    return {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+def _recipe_objective(binding: Any, recipe: Recipe, tracker: str) -> Any:
+    """The binding's objective with the recipe's ``objective`` options in place."""
+    from .pretrain import PretrainError, _configured_objective
+
+    try:
+        return _configured_objective(binding, recipe.objective, tracker)
+    except PretrainError as exc:
+        raise RecipeError(f"[objective]: {exc}") from None
+
+
+def _distilled(objective: Any, fused: FusedModel, batch: dict[str, Any], weight: float, datasets: set[str]) -> dict:
+    """The objective's loss plus ``weight`` times the distance of the fused pass's head outputs to the frozen
+    tracker's (fusion disabled, no gradients) on the samples of ``datasets`` (``loss_distill``)."""
+    keep = torch.tensor([meta["dataset"] in datasets for meta in batch["meta"]])
+    with torch.no_grad(), fused.disabled():
+        teacher = objective.forward(fused, batch)
+    student = objective.forward(fused, batch)
+    losses = objective.loss_of(student, batch)
+    distance = objective.distillation(student, teacher, keep.to(losses["total"].device))
+    return {**losses, "total": losses["total"] + weight * distance, "loss_distill": distance.detach()}
 
 
 def _recipe_differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
@@ -494,7 +523,7 @@ def _recipe_differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
 
     a, b = flatten(old), flatten(new)
     keys = sorted(k for k in set(a) | set(b) if relevant(k))
-    a, b = ({k: d.get(k, _RESUME_DEFAULTS.get(k)) for k in keys} for d in (a, b))
+    a, b = ({k: d.get(k, _RESUME_DEFAULTS.get(re.sub(r"\[\d+\]", "[]", k))) for k in keys} for d in (a, b))
     return [f"{k}: {a[k]!r} -> {b[k]!r}" for k in keys if not _same(a[k], b[k])]
 
 

@@ -1,0 +1,113 @@
+"""The option groups the commands share, declared once so that every command says the same thing the same way.
+
+- :func:`add_data`: ``--data [NAME=]PATH`` (repeatable): a recipe's dataset NAME and its folder (``train``), or
+  the folders a run trains on (``pretrain-tracker``, ``train-side``);
+- :func:`add_weights`: ``--checkpoint PATH`` or ``--pretrained`` (the bundled weights), for the tracker network;
+- :func:`add_device`: ``--device``;
+- :func:`add_resume`: ``--resume`` / ``--restart`` for an output folder that already holds a run (refused
+  otherwise: ``TrainingLoop.run``);
+- :func:`add_quiet`: ``--quiet`` (no progress bars or console log; ``--no-progress`` is the same);
+- :func:`add_depth_form`, :func:`add_infrared_form`: ``--depth-form`` / ``--infrared-form``, how a second
+  sensor's frames are prepared;
+- precision (``--precision``, ``--autocast-tracker``): :func:`fusion_adapter.precision.add_arguments`;
+  threads (``--threads``): :func:`fusion_adapter.threads.add_argument`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+__all__ = [
+    "DataArgument",
+    "add_data",
+    "add_depth_form",
+    "add_device",
+    "add_infrared_form",
+    "add_quiet",
+    "add_resume",
+    "add_weights",
+]
+
+DEPTH_FORMS: tuple[str, ...] = ("gray", "jet")
+INFRARED_FORMS: tuple[str, ...] = ("gray", "rgb")
+
+
+class DataArgument(tuple):
+    """One ``--data [NAME=]PATH``: ``(name, path)``, the name None when only a folder is given."""
+
+    @property
+    def name(self) -> str | None:
+        return self[0]
+
+    @property
+    def path(self) -> Path:
+        return self[1]
+
+
+def _data(text: str) -> DataArgument:
+    name, sep, path = text.partition("=")
+    if not sep:
+        return DataArgument((None, Path(text)))
+    if not name or not path:
+        raise argparse.ArgumentTypeError(f"expected NAME=PATH or PATH, got {text!r}")
+    return DataArgument((name, Path(path)))
+
+
+def add_data(parser: argparse.ArgumentParser, help_text: str, required: bool = False) -> None:
+    """``--data [NAME=]PATH`` (repeatable); the values are :class:`DataArgument`\\ s in ``args.data``."""
+    parser.add_argument(
+        "--data", type=_data, action="append", default=[], required=required, metavar="[NAME=]PATH", help=help_text
+    )
+
+
+def add_weights(parser: argparse.ArgumentParser, what: str = "the tracker network") -> None:
+    """``--checkpoint PATH`` or ``--pretrained``: the weights of ``what``."""
+    weights = parser.add_mutually_exclusive_group()
+    weights.add_argument(
+        "--checkpoint", type=Path, help=f"weights of {what}: a pytracking .pth.tar or a .safetensors state dict"
+    )
+    weights.add_argument("--pretrained", action="store_true", help=f"the weights of {what} bundled with the package")
+
+
+def add_device(parser: argparse.ArgumentParser, default: str | None = "auto", default_help: str | None = None) -> None:
+    """``--device``: where the networks compute."""
+    parser.add_argument(
+        "--device", default=default,
+        help=f"torch device: auto (CUDA when available), cpu, cuda, cuda:1, ... (default {default_help or default})",
+    )  # fmt: skip
+
+
+def add_resume(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--resume`` / ``--restart``: what to do with an output folder that already holds a run of ``what``."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(
+        "--resume", action="store_true", help=f"continue the {what} run in the output folder exactly where it stopped"
+    )
+    group.add_argument(
+        "--restart", action="store_true", help=f"start the {what} run in the output folder over (its checkpoints go)"
+    )
+
+
+def add_quiet(parser: argparse.ArgumentParser) -> None:
+    """``--quiet`` (also spelt ``--no-progress``): no progress bars or console log; files are still written."""
+    parser.add_argument(
+        "--quiet", "--no-progress", dest="quiet", action="store_true",
+        help="no progress bars or console log (the files are still written)",
+    )  # fmt: skip
+
+
+def add_depth_form(parser: argparse.ArgumentParser, what: str = "depth frames") -> None:
+    """``--depth-form``: a depth frame as one grey channel or a JET colour map (3 channels)."""
+    parser.add_argument(
+        "--depth-form", choices=DEPTH_FORMS, default=None,
+        help=f"{what}: one grey channel (gray) or a JET colour map, 3 channels (jet) (default gray)",
+    )  # fmt: skip
+
+
+def add_infrared_form(parser: argparse.ArgumentParser, what: str = "infrared frames") -> None:
+    """``--infrared-form``: an infrared frame as one grey channel or three."""
+    parser.add_argument(
+        "--infrared-form", choices=INFRARED_FORMS, default=None,
+        help=f"{what}: one grey channel (gray) or three (rgb) (default gray)",
+    )  # fmt: skip
