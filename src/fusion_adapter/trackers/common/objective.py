@@ -3,7 +3,11 @@ and the checks of a batch and of a network against them.
 
 A family's objective is a dataclass deriving from :class:`FamilyObjective`: it gives its crops' default
 (``crop``), its frame counts, ``family`` (its name in messages) and ``geometry`` (the fields of its network's
-``.config`` that must agree with the objective's), and adds its own targets and loss. :meth:`check` refuses a batch of other crops or frames and a network built for another grid, naming both.
+``.config`` that must agree with the objective's), and adds its own targets, training pass (``forward(net, batch)``)
+and the loss of that pass's outputs (``loss_of(outputs, batch)``); :meth:`loss` is the two together. :meth:`check`
+refuses a batch of other crops or frames and a network built for another grid, naming both. A family that can be
+distilled (the trainer's ``distill_weight``) adds ``distillation(student, teacher, keep)``: the distance between
+two training passes' outputs over the samples ``keep`` selects (:func:`kept_mean`).
 """
 
 from __future__ import annotations
@@ -12,13 +16,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+import torch
 from torch import nn
 
 from ...binding import CropSettings, check_batch
 from ...errors import FusionAdapterError
 from .networks import inner_network
 
-__all__ = ["FamilyObjective"]
+__all__ = ["FamilyObjective", "kept_mean"]
 
 
 @dataclass
@@ -44,6 +49,10 @@ class FamilyObjective:
                 f"num_train_frames and num_test_frames must be positive, got {self.num_train_frames}, "
                 f"{self.num_test_frames}"
             )
+
+    def loss(self, net: nn.Module, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """The training pass of ``net`` on ``batch`` and its loss (``"total"`` and the logged terms)."""
+        return self.loss_of(self.forward(net, batch), batch)
 
     @property
     def crop_size(self) -> int:
@@ -77,3 +86,10 @@ class FamilyObjective:
                 f"{self.family} objective for {listed} got a network built for {found}; use that network's binding "
                 "objective"
             )
+
+
+def kept_mean(per_sample: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """The mean of per-sample values (B,) over the samples ``keep`` (B,) marks; 0 (still in the graph) when it
+    marks none."""
+    weights = keep.to(per_sample)
+    return (per_sample * weights).sum() / weights.sum().clamp(min=1.0)

@@ -2,8 +2,10 @@
 
 ``objective.loss(net, batch)`` takes the batch the library's contract describes (``fa.binding``: normalised crops
 and crop-pixel boxes) and returns ``{"total", "loss_iou", "loss_clf", "loss_clf_init", "loss_clf_iter",
-"mean_iou"}``; ``objective.forward(net, batch)`` is the training pass alone and ``objective.targets(boxes)`` the
-label and proposal generation alone. DiMP's crop geometry (:func:`dimp_crop`) is the binding's. ``mean_iou`` is
+"mean_iou"}``; ``objective.forward(net, batch)`` is the training pass alone, ``objective.loss_of(outputs, batch)``
+its loss, ``objective.targets(boxes)`` the label and proposal generation alone, and
+``objective.distillation(student, teacher, keep)`` compares two passes' final score maps and IoU predictions (the
+trainer's ``distill_weight``). DiMP's crop geometry (:func:`dimp_crop`) is the binding's. ``mean_iou`` is
 the true IoU of the proposal the IoU-Net ranks highest in each test frame, averaged (how good a box it would pick).
 
 The loss is pytracking's (released DiMP-18/50 weights): LBHinge (threshold 0.05) of the test-frame scores of the
@@ -35,7 +37,7 @@ from torch import nn
 from ...binding import CropSettings
 from ...errors import FusionAdapterError
 from ...nn.losses import lbhinge_loss
-from ..common.objective import FamilyObjective
+from ..common.objective import FamilyObjective, kept_mean
 from ..common.proposals import (
     PROPOSAL_MIN_IOU,
     PROPOSAL_SIGMA_FACTORS,
@@ -166,9 +168,8 @@ class DiMPObjective(FamilyObjective):
         )
         return {**test, "target_scores": list(target_scores), "iou_pred": iou_pred}
 
-    def loss(self, net: nn.Module, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+    def loss_of(self, out: Mapping[str, Any], batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """IoU-Net MSE (weight 1) + LBHinge of the final (100), initial (100) and intermediate (400, mean) iterates."""
-        out = self.forward(net, batch)
         scores = out["target_scores"]
         clf = [lbhinge_loss(s, out["label"], self.hinge_threshold) for s in scores]
         loss_clf, loss_clf_init = clf[-1], clf[0]
@@ -190,3 +191,10 @@ class DiMPObjective(FamilyObjective):
             "mean_iou": best_proposal_iou(iou_pred, out["proposal_iou"]),
         }
 
+    def distillation(self, student: Mapping[str, Any], teacher: Mapping[str, Any], keep: torch.Tensor) -> torch.Tensor:
+        """How far one training pass's outputs are from another's on the samples ``keep`` (B,) marks: the mean squared
+        difference of the final filter's test-frame scores plus that of the IoU predictions, per sample, averaged
+        over the kept ones."""
+        scores = (student["target_scores"][-1] - teacher["target_scores"][-1]).pow(2).mean(dim=(0, 2, 3))
+        ious = (student["iou_pred"] - teacher["iou_pred"]).pow(2).mean(dim=(0, 2))
+        return kept_mean(scores + ious, keep)

@@ -3,9 +3,10 @@
 ``objective.loss(net, batch)`` takes the batch the library's contract describes (``fa.binding``:
 normalised crops and crop-pixel boxes) and returns ``{"total", "loss_giou", "loss_clf", "mean_iou"}``;
 ``objective.forward(net, batch)`` is the training pass alone,
-``{"target_scores": (F_te, B, H, W), "bbox_preds": (1, F_te*B, 4, H, W)}``, and
-``objective.targets(boxes)`` the label generation alone (Gaussian centre labels, ltrb regression
-targets, sample-region masks). ToMP's crop geometry (:func:`tomp_crop`) is the binding's.
+``{"target_scores": (F_te, B, H, W), "bbox_preds": (1, F_te*B, 4, H, W)}``, ``objective.loss_of(outputs, batch)``
+its loss, and ``objective.targets(boxes)`` the label generation alone (Gaussian centre labels, ltrb regression
+targets, sample-region masks). ``objective.distillation(student, teacher, keep)`` compares two passes' score and
+box maps (the trainer's ``distill_weight``). ToMP's crop geometry (:func:`tomp_crop`) is the binding's.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from torch import nn
 from ...binding import CropSettings
 from ...errors import FusionAdapterError
 from ...nn.losses import lbhinge_loss
-from ..common.objective import FamilyObjective
+from ..common.objective import FamilyObjective, kept_mean
 
 SEARCH_AREA_FACTOR = 5.0
 CENTER_JITTER = {"train": 0.0, "test": 4.5}
@@ -128,9 +129,8 @@ class ToMPObjective(FamilyObjective):
         )
         return {"target_scores": target_scores, "bbox_preds": bbox_preds}
 
-    def loss(self, net: nn.Module, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+    def loss_of(self, outputs: Mapping[str, torch.Tensor], batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """GIoU on the test frame's in-box cells (weight 1) + LBHinge on its score map (weight 100)."""
-        outputs = self.forward(net, batch)
         test = self.targets(batch["test_boxes"])
         bbox_preds = outputs["bbox_preds"].reshape(test["ltrb_target"].shape)
         loss_giou, ious = giou_loss(bbox_preds, test["ltrb_target"], test["sample_region"], self.giou_smooth)
@@ -141,3 +141,14 @@ class ToMPObjective(FamilyObjective):
             "loss_clf": loss_clf.detach(),
             "mean_iou": ious.detach().mean() if ious.numel() else loss_giou.new_zeros(()),
         }
+
+    def distillation(
+        self, student: Mapping[str, torch.Tensor], teacher: Mapping[str, torch.Tensor], keep: torch.Tensor
+    ) -> torch.Tensor:
+        """How far one training pass's head outputs are from another's on the samples ``keep`` (B,) marks: the
+        mean squared difference of the test-frame score maps plus the mean absolute difference of the ltrb box
+        maps (in crop sizes), per sample, averaged over the kept ones."""
+        frames, batch = student["target_scores"].shape[:2]
+        scores = (student["target_scores"] - teacher["target_scores"]).pow(2).mean(dim=(0, 2, 3))
+        boxes = (student["bbox_preds"] - teacher["bbox_preds"]).abs().reshape(frames, batch, -1).mean(dim=(0, 2))
+        return kept_mean(scores + boxes, keep)
