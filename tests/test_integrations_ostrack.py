@@ -44,7 +44,7 @@ class OSTrack(nn.Module):
         return out
 
     def forward_head(self, cat_feature, gt_score_map=None):
-        enc_opt = cat_feature[:, -self.feat_len_s:]
+        enc_opt = cat_feature[:, -self.feat_len_s :]
         opt = (enc_opt.unsqueeze(-1)).permute((0, 3, 2, 1)).contiguous()
         bs, nq, c, hw = opt.size()
         opt_feat = opt.view(-1, c, self.feat_sz_s, self.feat_sz_s)

@@ -151,8 +151,12 @@ def test_stacked_aux_channels_of_the_named_input_go_to_the_side_branch_only():
 def test_hook_spec_errors_name_the_fix():
     torch.manual_seed(0)
     with pytest.raises(UnknownNameError, match="parameters: z, x, scale"):
-        fa.attach(OneStream(), tiny_adapter(main_dim=DIM, out_norm="none"), TinySide(),
-                  spec=fa.HookSpec("backbone", "backbone", 0, image_input="search", feature_tokens=SPEC.feature_tokens))
+        fa.attach(
+            OneStream(),
+            tiny_adapter(main_dim=DIM, out_norm="none"),
+            TinySide(),
+            spec=fa.HookSpec("backbone", "backbone", 0, image_input="search", feature_tokens=SPEC.feature_tokens),
+        )
     wrong = fa.HookSpec("backbone", "backbone", 0, image_input="x", feature_tokens=fa.TokenMap(4, 8, 8))
     fused = fa.attach(OneStream(), tiny_adapter(main_dim=DIM, out_norm="none"), TinySide(), spec=wrong)
     with pytest.raises(fa.FusionAdapterError, match="has 20 tokens, but HookSpec.feature_tokens reads 64"):

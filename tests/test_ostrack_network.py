@@ -27,7 +27,7 @@ def _fixture(name: str) -> tuple[dict[str, torch.Tensor], dict]:
 
 def _checkpoint(tensors: dict[str, torch.Tensor], path) -> str:
     """The fixture's ``net.*`` saved as OSTrack's trainer saves them: under 'net' with pickled foreign objects."""
-    state = {k[len("net."):]: v for k, v in tensors.items() if k.startswith("net.")}
+    state = {k[len("net.") :]: v for k, v in tensors.items() if k.startswith("net.")}
     save_pytracking_checkpoint(path, state, "OSTrack", ("build_ostrack", "lib.models.ostrack", {}))
     return str(path)
 
@@ -42,7 +42,7 @@ def test_small_networks_load_strictly_and_reproduce_ostracks_outputs(name, tmp_p
         with torch.no_grad():
             out = net(tensors["case.template"], tensors["case.search"], ce_template_mask=tensors.get(
                 "case.ce_template_mask"), ce_keep_rate=options["ce_keep_rate"])  # fmt: skip
-        expected = {k[len(f"out.{run}."):]: v for k, v in tensors.items() if k.startswith(f"out.{run}.")}
+        expected = {k[len(f"out.{run}.") :]: v for k, v in tensors.items() if k.startswith(f"out.{run}.")}
         removed = sorted(k for k in expected if k.startswith("removed_indexes_s."))
         for key in ("pred_boxes", "score_map", "size_map", "offset_map", "backbone_feat"):
             torch.testing.assert_close(out[key], expected[key], atol=1e-5, rtol=0, msg=f"{run} {key}")
@@ -88,8 +88,11 @@ def test_ostrack_state_dicts_have_ostracks_key_layout():
 def test_a_checkpoint_of_another_geometry_is_refused_naming_the_mismatch(tmp_path):
     tensors, _ = _fixture("ostrack_small_ce")
     path = _checkpoint(tensors, tmp_path / "small.pth.tar")
-    with pytest.raises(CheckpointError, match=r"(?s)pos_embed_x: checkpoint \(1, 256, 64\), network \(1, 576, 64\).*"
-                                              r"ostrack256 vs ostrack384"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"(?s)pos_embed_x: checkpoint \(1, 256, 64\), network \(1, 576, 64\).*"
+        r"ostrack256 vs ostrack384",
+    ):
         fa.trackers.create("ostrack384", checkpoint=path, **SMALL, ce_loc=[1, 2])
     with pytest.raises(TypeError, match="unknown OSTrack option"):
         fa.trackers.create("ostrack256", embed=64)
@@ -123,7 +126,11 @@ def test_objective_trains_on_one_template_cut_from_the_train_crop_and_one_search
     assert isinstance(objective, OSTrackObjective) and (objective.num_train_frames, objective.num_test_frames) == (1, 1)
     crop = fa.trackers.get("ostrack_tiny").crop
     assert (crop.crop_size, crop.search_area_factor, crop.center_jitter, crop.scale_jitter) == (
-        128, 4.0, {"train": 0.0, "test": 3.0}, {"train": 0.0, "test": 0.25})
+        128,
+        4.0,
+        {"train": 0.0, "test": 3.0},
+        {"train": 0.0, "test": 0.25},
+    )
     batch = objective_batch(objective, sequences=2)
     template = objective.template(batch["train_images"])
     assert torch.equal(template, batch["train_images"][0, :, :, 32:96, 32:96])  # factor 2 of a factor-4 crop

@@ -22,7 +22,7 @@ SMALL = dict(embed_dim=64, depth=4, num_heads=4, head_channels=32, ce_loc=[1, 2]
 
 def _recorded_run(tensors: dict[str, torch.Tensor]) -> tuple[list, list, list, torch.Tensor]:
     net = fa.trackers.create("ostrack256", **SMALL)
-    net.load_state_dict({k[len("net."):]: v for k, v in tensors.items() if k.startswith("net.")})
+    net.load_state_dict({k[len("net.") :]: v for k, v in tensors.items() if k.startswith("net.")})
     calls = []
     net.register_forward_hook(lambda m, args, kwargs, out: calls.append((kwargs, out)), with_kwargs=True)
     tracker = fa.trackers.get("ostrack256").tracker_factory(net)

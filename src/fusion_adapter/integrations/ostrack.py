@@ -67,4 +67,3 @@ def fused(
             "fa.load_fused(adapter, ...).online_tracker()"
         )
     return model
-

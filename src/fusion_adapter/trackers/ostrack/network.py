@@ -397,7 +397,10 @@ class OSTrack(nn.Module):
     ) -> dict[str, Any]:
         """Normalised template and search crops (B, 3, S, S) -> OSTrack's output dict."""
         tokens, aux = self.backbone(
-            z=template, x=search, ce_template_mask=ce_template_mask, ce_keep_rate=ce_keep_rate,
+            z=template,
+            x=search,
+            ce_template_mask=ce_template_mask,
+            ce_keep_rate=ce_keep_rate,
             return_last_attn=return_last_attn,
         )
         out = self.forward_head(tokens)
@@ -407,7 +410,7 @@ class OSTrack(nn.Module):
 
     def forward_head(self, cat_feature: torch.Tensor, gt_score_map: torch.Tensor | None = None) -> dict[str, Any]:
         """The centre head on the last ``feat_len_s`` tokens (the search tokens) as a (B, C, h, w) map."""
-        search = cat_feature[:, -self.feat_len_s:]
+        search = cat_feature[:, -self.feat_len_s :]
         batch, _, channels = search.shape
         feature_map = search.transpose(1, 2).reshape(batch, channels, self.feat_sz_s, self.feat_sz_s)
         score_map, bbox, size_map, offset_map = self.box_head(feature_map, gt_score_map)

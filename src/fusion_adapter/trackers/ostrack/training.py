@@ -236,4 +236,3 @@ class OSTrackObjective:
         outputs = self.forward(net, batch)
         boxes = batch["test_boxes"][0] / self.crop_size
         return ostrack_losses(outputs, boxes, self.giou_weight, self.l1_weight, self.focal_weight)
-
