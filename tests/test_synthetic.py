@@ -126,6 +126,21 @@ def test_rerun_skips_complete_sequences_and_finishes_partial_ones(tmp_path: Path
         render_benchmark(root, preset="tiny", seed=4, workers=1, progress=False)
 
 
+def test_synth_never_renders_into_a_folder_that_is_not_its_own(tmp_path: Path, capsys) -> None:
+    """Regression: `synth --out <a real DepthTrack copy>` adopted folders named like synthetic sequences and rewrote
+    the dataset's list.txt, so the user's own sequence no longer loaded."""
+    from fusion_adapter.cli import main
+
+    dataset = tmp_path / "DepthTrack"
+    (dataset / "Cup_1" / "color").mkdir(parents=True)
+    (dataset / "list.txt").write_text("Cup_1\n")
+    before = _hashes(dataset)
+    assert main(["synth", "--out", str(dataset), "--preset", "rgbd-camo-tiny"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "is no synthetic render" in err and "list.txt" in err
+    assert _hashes(dataset) == before and (dataset / "list.txt").read_text() == "Cup_1\n"
+
+
 def test_unknown_names_are_explained() -> None:
     with pytest.raises(ValueError, match="known presets: tiny, totb-mini"):
         get_preset("totb-huge")
@@ -188,9 +203,10 @@ def test_cli_renders_in_parallel_identically_and_draws_a_contact_sheet(
     image = cv2.imread(str(sheet))
     assert image is not None and image.shape[1] >= 2 * 96
     assert "2 sequences" in capsys.readouterr().out
-    bad = parser.parse_args(["--out", str(tmp_path / "c"), "--preset", "nope"])
-    assert cli.run(bad) == 2
-    assert "known presets" in capsys.readouterr().err
+    from fusion_adapter.cli import main
+
+    assert main(["synth", "--out", str(tmp_path / "c"), "--preset", "nope"]) == 1  # the one error path: error:, 1
+    assert capsys.readouterr().err.startswith("error: unknown synthetic preset 'nope'; known presets")
     with pytest.raises(FileNotFoundError, match="no sequences"):
         contact_sheet(tmp_path / "empty-dir", tmp_path / "x.png")
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .precision import PRECISIONS
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the command's options."""
@@ -20,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="largest onnxruntime-vs-PyTorch difference accepted (default 1e-4 for fp32, 2e-3 for fp16)",
     )  # fmt: skip
     parser.add_argument(
-        "--precision", default="fp32", choices=("fp32", "fp16", "auto", "bf16"),
+        "--precision", default="fp32", choices=PRECISIONS,
         help="weights and compute of the file (inputs and output stay float32); auto exports fp32; bf16 is "
         "refused (onnxruntime's CPU provider has no bfloat16 kernels)",
     )

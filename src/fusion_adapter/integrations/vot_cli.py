@@ -2,7 +2,7 @@
 
 trackers.ini of a VOT workspace::
 
-    [fused]
+    [tomp50_trans2seg_seed1]
     label = ToMP-50 + adapter
     protocol = trax
     command = fusion-adapter vot --adapter runs/tomp50-trans2seg/adapter --checkpoint ToMP50.pth.tar
@@ -17,34 +17,26 @@ import argparse
 import sys
 from pathlib import Path
 
+from .. import options, threads
 from .. import precision as precisions
-from .. import threads
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--adapter", required=True, type=Path, help="adapter directory (from fa.save_adapter / train)")
-    weights = parser.add_mutually_exclusive_group()
-    weights.add_argument("--checkpoint", type=Path, help="tracker network weights (pytracking .pth.tar or safetensors)")
-    weights.add_argument("--pretrained", action="store_true", help="use the weights bundled with the package")
+    options.add_weights(parser)
     parser.add_argument(
         "--channels",
         default="color",
         help="comma-separated TraX channels to read: color, plus depth or ir for an adapter whose side branch reads "
         "a second sensor (default color)",
     )
-    parser.add_argument(
-        "--depth-form", choices=("gray", "jet"),
-        help="with --channels color,depth: depth as one grey channel or a JET colour map (default gray)",
-    )
-    parser.add_argument(
-        "--infrared-form", choices=("gray", "rgb"),
-        help="with --channels color,ir: infrared as one grey channel or three (default gray)",
-    )
+    options.add_depth_form(parser, "with --channels color,depth, the depth frames")
+    options.add_infrared_form(parser, "with --channels color,ir, the infrared frames")
     parser.add_argument(
         "--allow-sensor-mismatch", action="store_true",
         help="serve a sensor or preparation other than the one the adapter was trained on (checked by default)",
     )
-    parser.add_argument("--device", default=None, help="torch device for the fused network, e.g. cuda (default: cpu)")
+    options.add_device(parser, default=None, default_help="cpu")
     threads.add_argument(parser)
     precisions.add_arguments(parser)
     parser.add_argument("--name", default=None, help="tracker name announced to the client (default: tracker, run folder, adapter identity prefix)")

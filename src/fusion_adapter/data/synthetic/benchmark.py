@@ -261,8 +261,9 @@ def _write_lists(preset: SynthPreset, root: Path, entries: list[dict[str, Any]])
 def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset = "totb-mini", seed: int = 0,
                      classes: Sequence[str] | None = None, workers: int | None = None,
                      progress: bool = True) -> dict[str, Any]:
-    """Render a TOTB-layout (or DepthTrack-layout) benchmark into ``out_dir`` (resuming what is there); return its
-    manifest.
+    """Render a TOTB-layout (or DepthTrack- or LasHeR-layout) benchmark into ``out_dir`` (resuming a render of the
+    same preset and seed there); return its manifest. A folder that holds anything else is refused, so a render
+    never writes over a dataset.
 
     Sequences are renamed into place when complete; ``workers`` processes (default up to 2) never change the bytes.
     """
@@ -274,8 +275,15 @@ def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset 
         raise FusionAdapterError(f"workers must be at least 1, got {workers}")
     root = Path(out_dir)
     todo = planned_sequences(preset, classes)
-    root.mkdir(parents=True, exist_ok=True)
     manifest_path = root / MANIFEST
+    foreign = sorted(p.name for p in root.iterdir() if not p.name.startswith(".")) if root.is_dir() else []
+    if foreign and not manifest_path.exists():
+        raise FusionAdapterError(
+            f"{root} is not empty and is no synthetic render (it has no {MANIFEST}; it holds {', '.join(foreign[:4])}"
+            f"{' ...' if len(foreign) > 4 else ''}): rendering there could adopt or rewrite a dataset's files (its "
+            "sequence lists); render into an empty or new folder"
+        )
+    root.mkdir(parents=True, exist_ok=True)
     previous: dict[str, dict[str, Any]] = {}
     if manifest_path.exists():
         old = json.loads(manifest_path.read_text())

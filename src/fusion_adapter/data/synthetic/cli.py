@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,12 +24,7 @@ def run(args: argparse.Namespace) -> int:
     from .contact import contact_sheet
 
     classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else None
-    try:
-        manifest = render_benchmark(args.out, preset=args.preset, seed=args.seed, classes=classes,
-                                    workers=args.workers)
-    except ValueError as exc:
-        print(f"fusion-adapter synth: {exc}", file=sys.stderr)
-        return 2
+    manifest = render_benchmark(args.out, preset=args.preset, seed=args.seed, classes=classes, workers=args.workers)
     count = len(manifest["sequences"])
     frames = sum(e["frames"] for e in manifest["sequences"])
     camouflaged = sum(bool(e.get("camouflage")) for e in manifest["sequences"])
