@@ -61,7 +61,7 @@ from torch import nn
 from . import precision as precisions
 from .adapter import FeatureFusionAdapter
 from .branch import aux_channels_of, aux_modality_of, declared_side_dims, run_sides
-from .errors import ContractError, FusionAdapterError, StateError
+from .errors import ContractError, FusionAdapterError, OptionError, StateError
 from .precision import LowPrecisionWeights, Precision
 from .registry import TrackerBinding, resolve_binding
 from .spec import (
@@ -204,7 +204,7 @@ class _LRU:
 def _as_side_list(side: nn.Module | Sequence[nn.Module]) -> list[nn.Module]:
     branches = [side] if isinstance(side, nn.Module) else list(side)
     if not branches or not all(isinstance(b, nn.Module) for b in branches):
-        raise TypeError("side must be an nn.Module or a non-empty list of nn.Modules (images -> feature map(s))")
+        raise OptionError("side must be an nn.Module or a non-empty list of nn.Modules (images -> feature map(s))")
     return branches
 
 
@@ -931,13 +931,13 @@ def attach(
     if (tracker is None) == (spec is None):
         raise FusionAdapterError("give exactly one of tracker=NAME (a registered binding) or spec=fa.HookSpec(...)")
     if not isinstance(net, nn.Module):
-        raise TypeError(f"net must be an nn.Module, got {type(net).__name__}")
+        raise OptionError(f"net must be an nn.Module, got {type(net).__name__}")
     if isinstance(net, FusedModel):
         raise StateError("net is already a FusedModel; attach to the network itself (fused.detach() returns it)")
     if hasattr(net, "_orig_mod"):
-        raise TypeError("net is a torch.compile'd module: attach the adapter first, then compile the FusedModel")
+        raise OptionError("net is a torch.compile'd module: attach the adapter first, then compile the FusedModel")
     if not isinstance(adapter, FeatureFusionAdapter):
-        raise TypeError(f"adapter must be a fa.FeatureFusionAdapter, got {type(adapter).__name__}")
+        raise OptionError(f"adapter must be a fa.FeatureFusionAdapter, got {type(adapter).__name__}")
     branches = _as_side_list(side)
     binding = resolve_binding(tracker) if tracker is not None else None
     tracker_name = tracker if isinstance(tracker, str) else None

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from ...errors import FusionAdapterError
+from ...errors import FusionAdapterError, OptionError
 
 __all__ = ["check_box", "check_frame", "check_frame_size", "frame_to_tensor"]
 
@@ -30,9 +30,9 @@ def frame_to_tensor(image: np.ndarray, device: torch.device | str, aux_channels:
 def check_frame(image: np.ndarray, aux_channels: int = 0) -> np.ndarray:
     """The checked frame as H x W x (3 + aux_channels) uint8 (grayscale replicated, RGBA without alpha)."""
     if not isinstance(image, np.ndarray):
-        raise TypeError(f"frames must be numpy arrays (HxWx3 uint8 RGB), got {type(image).__name__}")
+        raise OptionError(f"frames must be numpy arrays (HxWx3 uint8 RGB), got {type(image).__name__}")
     if image.dtype != np.uint8:
-        raise TypeError(
+        raise OptionError(
             f"frames must be uint8 (0..255 RGB), got dtype {image.dtype}; convert with (x * 255).astype(np.uint8)"
         )
     if aux_channels:
