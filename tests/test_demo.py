@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -56,3 +57,23 @@ def test_the_rgbd_demo_scores_camouflaged_and_ordinary_sequences_with_the_f_scor
     assert (out / "results" / "fused-seed0" / "CamoGlassBall_2_confidence.txt").is_file()
     printed = capsys.readouterr().out
     assert "camouflaged SUC" in printed and "F-score" in printed
+
+
+def test_the_rgbt_demo_scores_each_condition_with_lashers_metrics_beside_suc(tmp_path):
+    from fusion_adapter import demo
+    from fusion_adapter.train import recipe_path
+
+    assert demo.demo_benchmark(recipe_path("tomp_tiny-thermal")) is demo.RGBT_DEMO
+    assert demo.RGBT_DEMO.gain_splits == ("low-light", "camouflaged") and demo.RGBT_DEMO.keep_split == "ordinary"
+    # rgbt-tiny renders one sequence per class and condition: test on those (the demo tests sequences 2).
+    tiny = dataclasses.replace(demo.RGBT_DEMO, preset="rgbt-tiny",
+                               splits=tuple((n, s.replace("videos:2", "videos:1")) for n, s in demo.RGBT_DEMO.splits))
+    splits = demo.demo_splits(tmp_path / "rgbt", demo=tiny)
+    prefixes = {"low-light": "LowLight", "camouflaged": "Camo"}
+    for name, sequences in splits.items():
+        assert sequences and all(s.name.startswith(prefixes[name]) if name in prefixes
+                                 else not s.name.startswith(("LowLight", "Camo")) for s in sequences)
+    demo.track_baseline(recipe_path("tomp_tiny-thermal"), splits, tmp_path / "frozen", workers=1)
+    numbers = demo.score(splits, {"frozen": tmp_path / "frozen"}, lasher=True)["frozen"]
+    for scores in numbers.values():
+        assert set(scores) == {"suc", "pre", "npre", "pr", "npr", "sr"} and all(0 <= v <= 100 for v in scores.values())

@@ -1,16 +1,18 @@
 """``fusion-adapter demo`` (``make demo``): the whole method, end to end, on a CPU in minutes.
 
 1. render the synthetic benchmark the recipe trains on (:data:`DEMO_BENCHMARKS`: ``totb-mini`` in TOTB's
-   layout, or ``rgbd-camo-mini``, RGB-D with camouflaged targets in DepthTrack's) and, if the recipe uses
-   them, the first sequences of tomp_tiny's own training set (``tomp-pretrain-mini``, the stand-in for
-   LaSOT); both are reused when already there,
-2. track its two test splits (transparent / opaque, or camouflaged / ordinary) with the recipe's frozen
-   tracker (the bundled ``tomp_tiny`` for the default recipe),
+   layout, ``rgbd-camo-mini``, RGB-D with camouflaged targets in DepthTrack's, or ``rgbt-mini``, RGB-T with
+   low-light and camouflaged colour frames in LasHeR's) and, if the recipe uses them, the first sequences of
+   tomp_tiny's own training set (``tomp-pretrain-mini``, the stand-in for LaSOT); both are reused when already
+   there,
+2. track its test splits (transparent / opaque, camouflaged / ordinary, or low-light / camouflaged / ordinary)
+   with the recipe's frozen tracker (the bundled ``tomp_tiny`` for the default recipe),
 3. train an adapter with the two-step recipe (default: the bundled ``tomp_tiny-synthetic``) on the
    training sequences (only adapter weights move; the recipe's side branch stays frozen),
 4. track the same sequences with the fused tracker,
-5. print SUC / PRE / NPRE side by side (and the long-term F-score where targets leave the view), the
-   per-attribute table of TOTB, write the report, plots, a qualitative strip and ``results.json``.
+5. print SUC / PRE / NPRE side by side (and the long-term F-score where targets leave the view, LasHeR's
+   PR / NPR / SR on the RGB-T benchmark), the per-attribute table of TOTB, write the report, plots, a
+   qualitative strip and ``results.json``.
 
 Outputs go to ``--out`` (default ``runs/demo``, or ``runs/demo-<recipe>`` for another recipe: a folder the
 checkout ignores). Every stage resumes: a second run reuses the rendered frames, finished result files and the
@@ -42,22 +44,28 @@ Numbers = dict[str, dict[str, float]]
 @dataclass(frozen=True)
 class DemoBenchmark:
     """What the demo renders and scores for recipes whose ``synthetic`` data is of ``kind``: the preset, the
-    test splits (name, split expression; the first is where the side branch should help, the second where
-    the tracker must stay as good as it was) and whether targets leave the view (then the long-term F-score,
-    from the trackers' confidences, is scored too)."""
+    test splits (name, split expression; all but the last are where the side branch should help, the last is
+    where the tracker must stay as good as it was), whether targets leave the view (then the long-term F-score,
+    from the trackers' confidences, is scored too) and whether LasHeR's PR / NPR / SR are scored beside SUC."""
 
     kind: str
     preset: str
     splits: tuple[tuple[str, str], ...]
     longterm: bool = False
+    lasher: bool = False
+
+    @property
+    def gain_splits(self) -> tuple[str, ...]:
+        return tuple(name for name, _ in self.splits[:-1])
 
     @property
     def gain_split(self) -> str:
+        """The first split where the side branch should help (the attribute table and qualitative strip's)."""
         return self.splits[0][0]
 
     @property
     def keep_split(self) -> str:
-        return self.splits[1][0]
+        return self.splits[-1][0]
 
 
 TOTB_DEMO = DemoBenchmark("totb", "totb-mini", (("transparent", "totem-test"), ("opaque", OPAQUE_TEST_SPLIT)))
@@ -66,7 +74,14 @@ RGBD_DEMO = DemoBenchmark(
     "depthtrack", "rgbd-camo-mini", (("camouflaged", "names:Camo*&videos:2"), ("ordinary", "names:!Camo*&videos:2")),
     longterm=True,
 )
-DEMO_BENCHMARKS = {demo.kind: demo for demo in (TOTB_DEMO, RGBD_DEMO)}
+# rgbt-mini: sequences 1 of each class and condition train, sequences 2 are tested, by condition of the colour frames.
+RGBT_DEMO = DemoBenchmark(
+    "lasher", "rgbt-mini",
+    (("low-light", "names:LowLight*&videos:2"), ("camouflaged", "names:Camo*&videos:2"),
+     ("ordinary", "names:!LowLight*,!Camo*&videos:2")),
+    lasher=True,
+)  # fmt: skip
+DEMO_BENCHMARKS = {demo.kind: demo for demo in (TOTB_DEMO, RGBD_DEMO, RGBT_DEMO)}
 
 
 def demo_benchmark(recipe_path: Path) -> DemoBenchmark:
@@ -103,7 +118,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"preset of the tracker-pretraining sequences (default: {PRETRAINING_PRESET})",
     )
     parser.add_argument(
-        "--preset", help="synthetic preset to render (default: the recipe's: totb-mini, or rgbd-camo-mini for RGB-D)"
+        "--preset",
+        help="synthetic preset to render (default: the recipe's: totb-mini, rgbd-camo-mini for RGB-D, rgbt-mini for RGB-T)",
     )
     parser.add_argument("--render-seed", type=int, default=0, help="seed of the rendered benchmark (default: 0)")
     parser.add_argument("--seed", type=int, default=0, help="training seed of the adapter (default: 0)")
@@ -218,9 +234,12 @@ def track_fused(
     fa.eval.run_tracker(fused.online_tracker(), sequences, results, workers=workers, threads=threads)
 
 
-def score(splits: dict[str, list], results: dict[str, Path], longterm: bool = False) -> dict[str, Numbers]:
+def score(
+    splits: dict[str, list], results: dict[str, Path], longterm: bool = False, lasher: bool = False
+) -> dict[str, Numbers]:
     """SUC / PRE / NPRE in percent per tracker and split: ``{tracker: {split: {"suc", "pre", "npre"}}}``; with
-    ``longterm`` also the long-term F-score ``"f"`` (and its precision and recall), in percent too."""
+    ``longterm`` also the long-term F-score ``"f"`` (and its precision and recall), with ``lasher`` LasHeR's
+    ``"pr"``, ``"npr"`` and ``"sr"``, in percent too."""
     import fusion_adapter as fa
 
     numbers: dict[str, Numbers] = {name: {} for name in results}
@@ -240,6 +259,10 @@ def score(splits: dict[str, list], results: dict[str, Path], longterm: bool = Fa
                     {"f": round(100 * lt.fscore, 2), "lt_pr": round(100 * lt.precision, 2),
                      "lt_re": round(100 * lt.recall, 2)}
                 )
+        if lasher:
+            scored = fa.eval.evaluate_rgbt(sequences, results, convention="lasher")
+            for name in results:
+                numbers[name][split].update({k.lower(): round(100 * v, 2) for k, v in scored[name].as_dict().items()})
     return numbers
 
 
@@ -303,19 +326,25 @@ def run(args: argparse.Namespace) -> int:
         if demo is TOTB_DEMO and split == demo.gain_split:
             print()
             print(fa.eval.attribute_table(evaluation).to_text())
+        if demo.lasher:
+            print()
+            print(fa.eval.metric_summary_table(fa.eval.evaluate_rgbt(
+                sequences, results, convention="lasher", dataset_name=f"synthetic {split}")).to_text())  # fmt: skip
         fa.eval.write_report(evaluation, report_dir / split)
-    numbers = score(splits, results, demo.longterm)
+    numbers = score(splits, results, demo.longterm, demo.lasher)
     improved = _most_improved(splits[demo.gain_split], results)
     strip = qualitative_strip(improved, results, report_dir / "qualitative.png")
     results_file = out / "results.json"
     atomic_write_text(results_file, json.dumps(numbers, indent=2) + "\n")
     print()
     changes = []
-    for split in (demo.gain_split, demo.keep_split):
+    for split in (*demo.gain_splits, demo.keep_split):
         fused, frozen = numbers["fused"][split], numbers["baseline"][split]
         change = f"{split} SUC {fused['suc'] - frozen['suc']:+.1f}"
         if demo.longterm:
             change += f", F-score {fused['f'] - frozen['f']:+.1f}"
+        if demo.lasher:
+            change += ", " + ", ".join(f"{m.upper()} {fused[m] - frozen[m]:+.1f}" for m in ("pr", "npr", "sr"))
         changes.append(change + " points")
     print(f"with the adapter: {'; '.join(changes)}")
     print(f"report, plots: {report_dir}/  qualitative strip: {strip}  numbers: {results_file}")
