@@ -140,7 +140,7 @@ def test_objective_trains_on_one_template_cut_from_the_train_crop_and_one_search
     assert set(losses) == {"total", "loss_giou", "loss_l1", "loss_focal", "mean_iou"}
     losses["total"].backward()
     assert net.backbone.pos_embed_z.grad is not None and net.box_head.conv5_ctr.weight.grad is not None
-    wide = OSTrackObjective(fa.trackers.ostrack.ostrack_crop(64, 5.0), template_size=32)
+    wide = OSTrackObjective(fa.trackers.ostrack.ostrack_crop(64, 5.0), feature_sz=4, template_size=32)
     images = torch.arange(64.0).expand(1, 1, 3, 64, 64).clone()
     assert wide.template(images).shape == (1, 3, 32, 32)  # 25.6 px of the crop resampled to 32
 

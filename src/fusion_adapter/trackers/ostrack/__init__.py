@@ -122,7 +122,13 @@ def _binding(name: str, builder, config: OSTrackConfig, description: str) -> Tra
         tracker_factory=functools.partial(
             create_ostrack_tracker, template_factor=TEMPLATE_FACTOR, search_factor=SEARCH_FACTORS[name]
         ),
-        objective=OSTrackObjective(crop, config.template_size, TEMPLATE_FACTOR, config.stride),
+        objective=OSTrackObjective(
+            crop=crop,
+            feature_sz=config.search_feat_size,
+            stride=config.stride,
+            template_size=config.template_size,
+            template_factor=TEMPLATE_FACTOR,
+        ),
         crop=crop,
         normalization=IMAGENET,
         feature_norm="none",

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -32,7 +32,7 @@ from ...attach import check_attached
 from ...binding import IMAGENET
 from ...errors import FusionAdapterError, StateError
 from ..common.frames import check_box, check_frame, check_frame_size
-from ..common.networks import inner_network
+from ..common.tracker import FamilyTracker
 from .network import OSTrackConfig, ctr_point_mask
 
 __all__ = ["OSTrackTracker", "OSTrackTrackerParams", "clip_box", "create_ostrack_tracker", "hann2d", "sample_target"]
@@ -93,30 +93,18 @@ def clip_box(box: Sequence[float], height: int, width: int, margin: float = 0.0)
     return [x1, y1, max(margin, x2 - x1), max(margin, y2 - y1)]
 
 
-class OSTrackTracker:
+class OSTrackTracker(FamilyTracker):
     """Single-object online tracker for a (plain or fused) OSTrack network; see the module docstring."""
 
+    params_class = OSTrackTrackerParams
+    family = "OSTrack"
+    network_attributes = ("backbone", "box_head")
+    config_class = OSTrackConfig
+
     def __init__(self, net: nn.Module, params: OSTrackTrackerParams | None = None, **overrides: Any) -> None:
-        valid = [f.name for f in fields(OSTrackTrackerParams)]
-        unknown = sorted(set(overrides) - set(valid))
-        if unknown:
-            raise TypeError(f"unknown OSTrack tracker parameter(s) {unknown}; valid: {valid}")
-        self.params = replace(params if params is not None else OSTrackTrackerParams(), **overrides)
-        self.net = net
-        net.eval()  # tracking runs the network (and any attached adapter) in inference mode
-        inner = inner_network(net, "backbone", "box_head")
-        if inner is None:
-            raise TypeError(f"{type(net).__name__} is not an OSTrack network (it needs .backbone and .box_head)")
-        config = getattr(inner, "config", None)
-        if not isinstance(config, OSTrackConfig):
-            raise TypeError("the OSTrack network has no OSTrackConfig .config (build it with fa.trackers.create)")
-        self.config = config
-        self.head = inner.box_head
-        self.aux_channels = int(getattr(net, "aux_channels", 0))
-        first = next(iter(net.parameters()), None)
-        default = first.device if first is not None else torch.device("cpu")
-        self.device = torch.device(self.params.device) if self.params.device else default
-        self.window = hann2d(config.search_feat_size, self.device)
+        super().__init__(net, params, **overrides)
+        self.head = self.inner.box_head
+        self.window = hann2d(self.config.search_feat_size, self.device)
         self.state: list[float] | None = None
 
     def _preprocess(self, crop: np.ndarray) -> torch.Tensor:

@@ -16,16 +16,16 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import kornia
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ...binding import CropSettings, check_batch
+from ...binding import CropSettings
 from ...errors import FusionAdapterError
-from ..common.networks import inner_network
+from ..common.objective import FamilyObjective
 from .network import ctr_point_mask
 
 __all__ = [
@@ -150,31 +150,26 @@ def ostrack_losses(
     }
 
 
-def _config_of(net: nn.Module) -> Any:
-    """The OSTrackConfig of a network or of the network inside a wrapper (a FusedModel); None for another one."""
-    inner = inner_network(net, "backbone", "box_head", "config")
-    return inner.config if inner is not None and hasattr(inner.config, "template_feat_size") else None
-
-
 @dataclass
-class OSTrackObjective:
+class OSTrackObjective(FamilyObjective):
     """OSTrack's training objective for a network of the given geometry (see the module docstring)."""
 
     crop: CropSettings = field(default_factory=lambda: ostrack_crop(256))
+    feature_sz: int = 16
     template_size: int = 128
     template_factor: float = 2.0
-    stride: int = 16
-    num_train_frames: int = 1
-    num_test_frames: int = 1
     giou_weight: float = 2.0
     l1_weight: float = 5.0
     focal_weight: float = 1.0
 
+    family: ClassVar[str] = "OSTrack"
+    geometry: ClassVar[tuple[str, ...]] = ("search_size", "template_size", "stride")
+
     def __post_init__(self) -> None:
-        if self.crop.crop_size % self.stride or self.template_size % self.stride:
+        super().__post_init__()
+        if self.template_size % self.stride:
             raise FusionAdapterError(
-                f"crop sizes ({self.template_size}, {self.crop.crop_size}) must be multiples of the stride "
-                f"({self.stride})"
+                f"template_size ({self.template_size}) must be a multiple of the stride ({self.stride})"
             )
         if self.template_factor > self.crop.search_area_factor:
             raise FusionAdapterError(
@@ -185,17 +180,13 @@ class OSTrackObjective:
             raise FusionAdapterError("OSTrack trains on one template and one search frame per sample")
 
     @property
-    def crop_size(self) -> int:
-        """Side of the search crops in pixels."""
-        return self.crop.crop_size
-
-    @property
-    def feat_sz(self) -> int:
-        return self.crop_size // self.stride
+    def search_size(self) -> int:
+        """Side of the search crops in pixels (the crop size)."""
+        return self.crop_size
 
     def targets(self, boxes: torch.Tensor) -> dict[str, torch.Tensor]:
         """The heatmap (frames, B, F, F) of boxes (frames, B, 4) in crop pixels."""
-        return {"heatmap": generate_heatmap(boxes / self.crop_size, self.feat_sz)}
+        return {"heatmap": generate_heatmap(boxes / self.crop_size, self.feature_sz)}
 
     def template(self, train_images: torch.Tensor) -> torch.Tensor:
         """The template crops (B, 3, T, T): the central ``template_factor / search_factor`` of the train frame's
@@ -216,23 +207,16 @@ class OSTrackObjective:
 
     def forward(self, net: nn.Module, batch: Mapping[str, Any]) -> dict[str, Any]:
         """The training pass: OSTrack's network on the template and the search crop (aux channels kept for the
-        hooks), with the CTR_POINT template mask when the network eliminates candidates."""
-        check_batch(batch, self, self.crop_size, "OSTrack objective")
-        config = _config_of(net)
-        if config is not None and (config.search_size, config.template_size) != (self.crop_size, self.template_size):
-            raise FusionAdapterError(
-                f"OSTrack objective for {self.template_size} / {self.crop_size} px crops got a network built for "
-                f"{config.template_size} / {config.search_size}; use that network's binding objective"
-            )
-        template = self.template(batch["train_images"])
+        hooks), with the CTR_POINT template mask unless the network is known not to eliminate candidates."""
+        self.check(net, batch)
+        config = self.network_config(net)
         search = batch["test_images"][0]
         mask = None
         if config is None or config.candidate_elimination:
             mask = ctr_point_mask(self.template_size // self.stride, 1, search.device)
-        return net(template=template, search=search, ce_template_mask=mask)
+        return net(template=self.template(batch["train_images"]), search=search, ce_template_mask=mask)
 
-    def loss(self, net: nn.Module, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+    def loss_of(self, outputs: Mapping[str, Any], batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
         """Focal + 2 x GIoU + 5 x L1 on the search frame (see :func:`ostrack_losses`)."""
-        outputs = self.forward(net, batch)
         boxes = batch["test_boxes"][0] / self.crop_size
         return ostrack_losses(outputs, boxes, self.giou_weight, self.l1_weight, self.focal_weight)
