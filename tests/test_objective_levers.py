@@ -22,7 +22,7 @@ def _fused(tracker: str) -> fa.FusedModel:
     return fa.attach(net, adapter, side, tracker=tracker).eval()
 
 
-@pytest.mark.parametrize("tracker", ["tomp_tiny", "dimp_tiny", "atom_tiny"])
+@pytest.mark.parametrize("tracker", ["tomp_tiny", "dimp_tiny", "atom_tiny", "ostrack_tiny"])
 def test_distillation_measures_how_far_the_fused_head_is_from_the_frozen_one(tracker):
     fused = _fused(tracker)
     objective = fused.binding.objective

@@ -25,7 +25,7 @@ from torch import nn
 
 from ...binding import CropSettings
 from ...errors import FusionAdapterError
-from ..common.objective import FamilyObjective
+from ..common.objective import FamilyObjective, kept_mean
 from .network import ctr_point_mask
 
 __all__ = [
@@ -220,3 +220,13 @@ class OSTrackObjective(FamilyObjective):
         """Focal + 2 x GIoU + 5 x L1 on the search frame (see :func:`ostrack_losses`)."""
         boxes = batch["test_boxes"][0] / self.crop_size
         return ostrack_losses(outputs, boxes, self.giou_weight, self.l1_weight, self.focal_weight)
+
+    def distillation(
+        self, student: Mapping[str, torch.Tensor], teacher: Mapping[str, torch.Tensor], keep: torch.Tensor
+    ) -> torch.Tensor:
+        """How far one training pass's head outputs are from another's on the samples ``keep`` (B,) marks: the mean
+        squared difference of the score maps plus the mean absolute difference of the boxes (in search-crop
+        fractions), per sample, averaged over the kept ones (the trainer's ``distill_weight``)."""
+        scores = (student["score_map"] - teacher["score_map"]).pow(2).flatten(1).mean(1)
+        boxes = (student["pred_boxes"] - teacher["pred_boxes"]).abs().flatten(1).mean(1)
+        return kept_mean(scores + boxes, keep)
