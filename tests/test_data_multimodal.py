@@ -10,14 +10,13 @@ import numpy as np
 import pytest
 
 from fusion_adapter.data import (
-    DATASETS,
     DatasetError,
     DataWarning,
     DepthPreprocessing,
     FrameReadError,
-    StackedFrames,
     ThermalPreprocessing,
     aux_channels,
+    dataset_kinds,
     load_dataset,
     load_depthtrack,
     load_lasher,
@@ -25,6 +24,7 @@ from fusion_adapter.data import (
     load_vot_rgbd,
     prepare_depth,
 )
+from fusion_adapter.data.multimodal import StackedFrames
 from fusion_adapter.errors import FusionAdapterError
 
 H, W = 12, 16
@@ -230,8 +230,12 @@ def test_lasher_pairs_visible_and_infrared_frames_from_zero(tmp_path):
     frame = seq.frame(2)
     assert frame.shape == (H, W, 4) and abs(int(frame[..., 0].mean()) - 80) <= 3
     assert abs(int(frame[..., 3].mean()) - 160) <= 2
-    assert seq.meta["aux"] == {"modality": "thermal", "channels": 1, "preprocessing": {"form": "gray", "range": None},
-                               "bit_depth": 8}
+    assert seq.meta["aux"] == {
+        "modality": "thermal",
+        "channels": 1,
+        "preprocessing": {"form": "gray", "range": None},
+        "bit_depth": 8,
+    }
     rgb = load_lasher(tmp_path, thermal={"form": "rgb"})["2whitegirl"].frame(1)
     assert rgb.shape == (H, W, 6) and np.abs(rgb[..., 3:].astype(int) - 130).max() <= 2
     assert "gt_aux" not in seq.meta
@@ -379,14 +383,18 @@ def test_eight_bit_infrared_is_kept_as_stored_unless_a_range_is_given(tmp_path):
     seq = load_lasher(tmp_path)["bytes"]
     assert seq.meta["aux"]["bit_depth"] == 8
     np.testing.assert_array_equal(seq.frame(0)[..., 3], [[10, 20], [200, 30]])
-    np.testing.assert_array_equal(load_lasher(tmp_path, thermal={"range": (10, 30)})["bytes"].frame(0)[..., 3],
-                                  [[0, 128], [255, 255]])
+    np.testing.assert_array_equal(
+        load_lasher(tmp_path, thermal={"range": (10, 30)})["bytes"].frame(0)[..., 3], [[0, 128], [255, 255]]
+    )
 
 
 def test_infrared_of_another_bit_depth_is_refused_and_one_sequence_keeps_one_depth(tmp_path):
     folder = write_raw_rgbt(tmp_path / "floats", [RAW.astype(np.float32)], suffix=".tiff")
-    with pytest.raises(FrameReadError, match=r"infrared frame 0 of sequence floats .*holds float32 values; infrared "
-                                             r"frames are read as 8- or 16-bit images .*convert the files to 8- or 16"):
+    with pytest.raises(
+        FrameReadError,
+        match=r"infrared frame 0 of sequence floats .*holds float32 values; infrared "
+        r"frames are read as 8- or 16-bit images .*convert the files to 8- or 16",
+    ):
         load_lasher(tmp_path)
     assert load_lasher(tmp_path, on_error="skip").skipped[0].name == "floats"
     (folder / "infrared" / "i000000.tiff").unlink()
@@ -411,12 +419,16 @@ def test_a_memory_image_and_a_buffer_are_prepared_like_a_file(tmp_path):
 def test_extra_partner_frames_are_reported_not_ignored(tmp_path):
     write_rgbt(tmp_path / "seq", 3, ("v{:06d}.jpg", "i{:06d}.jpg"), 0, {"init.txt": ["1,2,5,4"] * 2})
     (tmp_path / "seq" / "visible" / "v000002.jpg").unlink()  # the infrared frame 2 has no colour frame now
-    with pytest.warns(DataWarning, match=r"sequence seq: 1 infrared frame\(s\) have no colour frame of the same "
-                                         r"number and are not used \(infrared/i000002.jpg\)"):
+    with pytest.warns(
+        DataWarning,
+        match=r"sequence seq: 1 infrared frame\(s\) have no colour frame of the same "
+        r"number and are not used \(infrared/i000002.jpg\)",
+    ):
         ds = load_lasher(tmp_path)
     assert ds["seq"].meta["unpaired_frames"] == ["infrared/i000002.jpg"] and len(ds["seq"]) == 2
     assert "not used: second-sensor frames without a colour frame in 1 sequence(s):\n  seq: infrared/i000002.jpg" in (
-        ds.summary())
+        ds.summary()
+    )
     write_rgbd(tmp_path / "rgbd" / "box", n=2)
     cv2.imwrite(str(tmp_path / "rgbd" / "box" / "depth" / "00000007.png"), depth_mm(0))
     with pytest.warns(DataWarning, match=r"sequence box: 1 depth frame\(s\) .*\(depth/00000007.png\)"):
@@ -447,7 +459,7 @@ def test_an_infrared_offset_in_the_sequence_registers_the_frames(tmp_path):
 
 
 def test_load_dataset_kinds_and_splits(tmp_path):
-    assert {"depthtrack", "vot-rgbd", "lasher", "rgbt234"} <= set(DATASETS)
+    assert {"depthtrack", "vot-rgbd", "lasher", "rgbt234"} <= set(dataset_kinds())
     write_rgbd(tmp_path / "rgbd" / "toy_1", n=2)
     write_rgbd(tmp_path / "rgbd" / "toy_2", n=2)
     write_rgbt(tmp_path / "lasher" / "s", 2, ("v{:06d}.jpg", "i{:06d}.jpg"), 0, {"init.txt": ["1,2,5,4"] * 2})
@@ -458,3 +470,43 @@ def test_load_dataset_kinds_and_splits(tmp_path):
     assert load_dataset("vot-rgbd", tmp_path / "rgbd", split="videos:2").names == ["toy_2"]
     assert load_dataset("lasher", tmp_path / "lasher")[0].frame(1).shape == (H, W, 4)
     assert "gt_aux" in load_dataset("rgbt234", tmp_path / "rgbt")[0].meta
+
+
+def test_a_registered_reader_is_listed_loaded_and_trains_side_branches(tmp_path, capsys):
+    """A user's own dataset kind joins the built-in ones: listed, opened by load_dataset, read by train-side."""
+    from fusion_adapter.cli import main
+    from fusion_adapter.data import register_dataset
+    from fusion_adapter.data.readers import DATASET_KINDS, load_totb
+
+    calls = []
+
+    @register_dataset("my-lab")
+    def load_my_lab(root, *, split=None, on_error="raise"):
+        calls.append(Path(root))
+        return load_totb(Path(root) / "sequences", split=split, on_error=on_error)
+
+    try:
+        assert "my-lab" in dataset_kinds("my-*")
+        for name in ("GlassCup_1", "Beaker_1"):
+            write_rgbd(tmp_path / "sequences" / name, n=2)
+            (tmp_path / "sequences" / name / "mask").mkdir()
+            for i in range(2):
+                cv2.imwrite(
+                    str(tmp_path / "sequences" / name / "mask" / f"{i + 1:08d}.png"), np.full((H, W), 255, np.uint8)
+                )
+        assert load_dataset("my-lab", tmp_path).names == ["Beaker_1", "GlassCup_1"] and calls == [tmp_path]
+        with pytest.raises(TypeError, match="dataset kind 'my-lab' takes no option 'depth'; its options: root, split"):
+            load_dataset("my-lab", tmp_path, depth={"form": "jet"})
+        assert register_dataset("my-lab", load_my_lab) is load_my_lab  # the same reader again is no conflict
+        with pytest.raises(FusionAdapterError, match="'my-lab' is already registered; pass override=True"):
+            register_dataset("my-lab", load_totb)
+        with pytest.raises(TypeError, match="expected a reader"):
+            register_dataset("not-a-reader", "load_totb")
+        assert main(["list", "my-*"]) == 0 and "dataset kinds: my-lab" in capsys.readouterr().out
+        run = tmp_path / "run"
+        args = ["train-side", "--data", str(tmp_path), "--kind", "my-lab", "--out", str(run), "--size", "32"]
+        assert main([*args, "--epochs", "1", "--batch-size", "2", "--json", "--no-progress"]) == 0
+        assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["train_frames"] == 2 and len(calls) == 2
+    finally:
+        DATASET_KINDS.unregister("my-lab")
+    assert "my-lab" not in dataset_kinds()

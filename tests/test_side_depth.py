@@ -16,7 +16,7 @@ from fusion_adapter.errors import ContractError, FusionAdapterError
 from fusion_adapter.nn.resnet import resnet18
 from fusion_adapter.side import AUX_SCALE, FeatureInfo, load_depth_branch, load_depth_resnet_weights, run_sides
 from fusion_adapter.side.depth import GREY_MEAN, GREY_STD, DepthResNetBranch
-from fusion_adapter.side.training import BRANCHES, find_mask_sequences
+from fusion_adapter.side.training import BRANCHES, SideTrainConfig, find_mask_sequences, load_frames
 
 
 def _tiny_torchvision_resnet(seed: int = 0) -> torch.nn.Module:
@@ -153,23 +153,47 @@ def test_bundled_weights_load_and_give_finite_features(name) -> None:
 
 def test_find_sequences_reads_depth_and_filters_by_name(tmp_path) -> None:
     _write_rgbd(tmp_path)
-    depth = find_mask_sequences(tmp_path, "depth")
+    depth = find_mask_sequences(tmp_path, SideTrainConfig(branch="depth_tiny"))
     assert [s.name for s in depth] == ["camo_1", "camo_3", "plain_0", "plain_2"]
-    assert depth[0].frames[0][0].parent.name == "depth" and depth[0].frames[0][1].name == "00000001.png"
-    rgb = find_mask_sequences(tmp_path, "rgb", include=["camo_*"])
-    assert [s.name for s in rgb] == ["camo_1", "camo_3"] and rgb[0].frames[0][0].suffix == ".jpg"
+    assert depth[0].mask_paths[0].name == "00000001.png" and depth[0].frame(0).shape == (48, 48, 4)
+    rgb = find_mask_sequences(tmp_path, SideTrainConfig(branch="camouflage_tiny", include=("camo_*",)))
+    assert [s.name for s in rgb] == ["camo_1", "camo_3"]
+    images, masks, names = load_frames(rgb, 32, 2, "rgb")
+    assert (
+        images.shape == (4, 3, 32, 32)
+        and masks.shape == (4, 1, 32, 32)
+        and [n["frames"] for n in names] == [[0], [2], [0], [2]]
+    )
+    assert load_frames(depth[:1], 32, 1, "depth")[0].shape == (1, 1, 32, 32)
     assert BRANCHES["depth_tiny"].reads == "depth" and BRANCHES["camouflage_tiny"].reads == "rgb"
-    with pytest.raises(FileNotFoundError, match=r"no sequences matching \['x\*'\].*depth/00000001.png"):
-        find_mask_sequences(tmp_path, "depth", include=["x*"])
+    with pytest.raises(FileNotFoundError, match=r"no depthtrack sequences matching \['x\*'\].*depth/00000001.png"):
+        find_mask_sequences(tmp_path, SideTrainConfig(branch="depth_tiny", include=("x*",)))
 
 
 def test_train_side_depth_tiny_on_rgbd_frames(tmp_path, capsys) -> None:
     data, run = tmp_path / "data", tmp_path / "depth-run"
     _write_rgbd(data)
-    code = main([
-        "train-side", "--data", str(data), "--out", str(run), "--branch", "depth_tiny", "--size", "32", "--epochs", "1",
-        "--batch-size", "3", "--val-fraction", "0.25", "--json", "--no-progress",
-    ])
+    code = main(
+        [
+            "train-side",
+            "--data",
+            str(data),
+            "--out",
+            str(run),
+            "--branch",
+            "depth_tiny",
+            "--size",
+            "32",
+            "--epochs",
+            "1",
+            "--batch-size",
+            "3",
+            "--val-fraction",
+            "0.25",
+            "--json",
+            "--no-progress",
+        ]
+    )
     out = run / "depth_tiny.safetensors"
     assert code == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import cv2
 import numpy as np
@@ -11,7 +12,8 @@ from safetensors import safe_open
 
 import fusion_adapter as fa
 from fusion_adapter.cli import main
-from fusion_adapter.side.training import find_mask_sequences, mean_iou, split_sequences
+from fusion_adapter.data.dataset import DatasetError
+from fusion_adapter.side.training import SideTrainConfig, find_mask_sequences, mean_iou, split_sequences
 
 
 def _write_dataset(root, sequences: int = 4, frames: int = 3, size: int = 48) -> None:
@@ -34,13 +36,17 @@ def _write_dataset(root, sequences: int = 4, frames: int = 3, size: int = 48) ->
 
 def test_finds_sequences_and_splits_by_sequence(tmp_path) -> None:
     _write_dataset(tmp_path)
-    sequences = find_mask_sequences(tmp_path)
-    assert [s.name for s in sequences] == ["Beaker/Beaker_2", "Beaker/Beaker_4", "GlassCup/GlassCup_1", "GlassCup/GlassCup_3"]
-    assert all(len(s.frames) == 3 and s.frames[0][1].name == "00001.png" for s in sequences)
+    sequences = find_mask_sequences(tmp_path, SideTrainConfig())
+    assert [s.name for s in sequences] == ["Beaker_2", "Beaker_4", "GlassCup_1", "GlassCup_3"]
+    assert all(len(s) == 3 and s.mask_paths[0].name == "00001.png" for s in sequences)
     train, val = split_sequences(sequences, 0.25, seed=0)
     assert len(train) == 3 and len(val) == 1 and not {s.name for s in train} & {s.name for s in val}
-    with pytest.raises(FileNotFoundError, match="no sequences with masks"):
-        find_mask_sequences(tmp_path / "GlassCup" / "GlassCup_1" / "img")
+    with pytest.raises(DatasetError, match="no sequences found"):
+        find_mask_sequences(tmp_path / "GlassCup" / "GlassCup_1" / "img", SideTrainConfig())
+    shutil.rmtree(tmp_path / "Beaker" / "Beaker_2" / "mask")
+    assert "Beaker_2" not in {s.name for s in find_mask_sequences(tmp_path, SideTrainConfig())}
+    with pytest.raises(FileNotFoundError, match="no totb sequences with masks.*mask/00001.png"):
+        find_mask_sequences(tmp_path / "Beaker" / "Beaker_2", SideTrainConfig())
 
 
 def test_mean_iou_from_confusion() -> None:
@@ -53,10 +59,24 @@ def test_mean_iou_from_confusion() -> None:
 def test_train_side_cli_saves_a_loadable_branch(tmp_path, capsys) -> None:
     data, out = tmp_path / "data", tmp_path / "run"
     _write_dataset(data)
-    code = main([
-        "train-side", "--data", str(data), "--out", str(out), "--size", "48", "--epochs", "2", "--batch-size", "4",
-        "--val-fraction", "0.25", "--json",
-    ])
+    code = main(
+        [
+            "train-side",
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--size",
+            "48",
+            "--epochs",
+            "2",
+            "--batch-size",
+            "4",
+            "--val-fraction",
+            "0.25",
+            "--json",
+        ]
+    )
     assert code == 0
     lines = capsys.readouterr().out.strip().splitlines()
     result = json.loads(lines[-1])
@@ -80,7 +100,10 @@ def test_train_side_checks_its_output_before_training(tmp_path, capsys) -> None:
     data = tmp_path / "data"
     _write_dataset(data)
     (tmp_path / "a-file").write_text("")
-    for out, message in ((tmp_path / "side.safetensors", "writes into a run folder"), (tmp_path / "a-file", "is a file")):
+    for out, message in (
+        (tmp_path / "side.safetensors", "writes into a run folder"),
+        (tmp_path / "a-file", "is a file"),
+    ):
         assert main(["train-side", "--data", str(data), "--out", str(out), "--epochs", "1"]) == 1
         assert message in capsys.readouterr().err
     assert not (tmp_path / "side.safetensors").exists()  # nothing trained

@@ -53,7 +53,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "fusion_adapter.data.synthetic.cli",
         "render a synthetic benchmark of transparent and opaque objects (TOTB layout; RGB-D in DepthTrack's)",
     ),
-    "list": ("fusion_adapter.list_cli", "list registered trackers, side branches and bundled recipes (wildcards allowed)"),
+    "list": ("fusion_adapter.list_cli", "list registered trackers, side branches, dataset kinds and bundled recipes (wildcards allowed)"),
     "vot": (
         "fusion_adapter.integrations.vot_cli",
         "serve a fused tracker to the VOT toolkit as a TraX tracker (rectangles and a confidence per frame)",

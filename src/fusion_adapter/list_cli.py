@@ -1,4 +1,5 @@
-"""``fusion-adapter list``: the registered tracker bindings and side branches, and the bundled recipes."""
+"""``fusion-adapter list``: the registered tracker bindings, side branches and dataset kinds, and the bundled
+recipes."""
 
 from __future__ import annotations
 
@@ -11,11 +12,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import fusion_adapter as fa
+    from fusion_adapter.data import dataset_kinds
     from fusion_adapter.recipes import bundled_recipes
 
     for title, names in (
         ("trackers", fa.trackers.list(args.pattern)),
         ("side branches", fa.side_branches.list(args.pattern)),
+        ("dataset kinds", dataset_kinds(args.pattern)),
         ("recipes", bundled_recipes(args.pattern)),
     ):
         print(f"{title}: {', '.join(names) if names else '(none)'}")

@@ -23,15 +23,13 @@ from fusion_adapter.data import (
     DatasetError,
     DataWarning,
     FrameReadError,
-    ImageFrames,
     TrackingSequence,
     get_split,
-    jpeg_is_complete,
     load_image_folder,
     load_totb,
     load_video,
-    read_image,
 )
+from fusion_adapter.data.sequence import ImageFrames, jpeg_is_complete, read_image
 from fusion_adapter.errors import FusionAdapterError, UnknownNameError
 from fusion_adapter.eval import (
     ResultsMismatchError,

@@ -11,7 +11,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fusion_adapter.data import DataWarning, FrameReadError, load_image_folder, parse_boxes, parse_flags, read_image
+from fusion_adapter.data import DataWarning, FrameReadError, load_image_folder, parse_boxes
+from fusion_adapter.data.readers import parse_flags
+from fusion_adapter.data.sequence import read_image
 from fusion_adapter.errors import FusionAdapterError
 from fusion_adapter.eval import CONVENTIONS, iou_continuous, iou_pixel_inclusive, ope, read_results
 from tests.helpers import write_sequence

@@ -1,12 +1,16 @@
 """Sequence datasets: TOTB, LaSOT, GOT-10k, image folders and video files, with named splits; RGB-D and
 RGB-T benchmarks (DepthTrack, VOT-RGBD, LasHeR, RGBT234) as stacked H x W x (3 + C) frames.
 
-ds = fa.data.load_totb("TOTB", split="totem-test", on_error="skip")
-print(ds.summary())
-seq = ds["Beaker_1"]; image = seq.frame(0); box = seq.init_box
+    ds = fa.data.load_dataset("totb", "TOTB", split="totem-test", on_error="skip")   # or fa.data.load_totb(...)
+    print(ds.summary())
+    seq = ds["Beaker_1"]; image = seq.frame(0); box = seq.init_box
 
-Training data: ``TripletSampler`` draws 2 train + 1 test frames per sample, ``TripletDataset`` /
-``make_loader`` cut the jittered crops and augment them in batches (kornia).
+Dataset kinds are a registry, like trackers and side branches: :func:`dataset_kinds` lists them,
+:func:`register_dataset` (or the entry-point group ``fusion_adapter.datasets``) adds a reader, built on the
+folder helpers of :mod:`fusion_adapter.data.folders`. Training crops and sampling live in
+:mod:`~fusion_adapter.data.sampling` and :mod:`~fusion_adapter.data.processing`, frame sources and the
+sequence record in :mod:`~fusion_adapter.data.sequence`, the synthetic renderer in
+:mod:`~fusion_adapter.data.synthetic`.
 """
 
 from .dataset import (
@@ -18,14 +22,11 @@ from .dataset import (
     DatasetError,
     DataWarning,
     SkippedSequence,
-    Split,
     apply_split,
     get_split,
-    video_index,
 )
 from .multimodal import (
     DepthPreprocessing,
-    StackedFrames,
     ThermalPreprocessing,
     aux_channels,
     load_depthtrack,
@@ -34,106 +35,49 @@ from .multimodal import (
     load_vot_rgbd,
     prepare_depth,
 )
-from .processing import (
-    Augmentation,
-    CropSettings,
-    TripletCollate,
-    TripletDataset,
-    cut_region,
-    jittered_crop_box,
-    make_loader,
-)
 from .readers import (
-    DATASETS,
-    build_sequence,
-    check_init_box,
-    find_frames,
+    dataset_kinds,
     load_dataset,
     load_got10k,
     load_image_folder,
     load_lasot,
     load_totb,
     load_video,
-    parse_attribute_line,
     parse_boxes,
-    parse_flags,
-    read_attribute_table,
-    warn_unannotated_frames,
+    register_dataset,
 )
-from .sampling import EpochBatchIndices, SamplingError, Triplet, TripletSampler, sample_rng, usable_frames
-from .sequence import (
-    ATTRIBUTE_NAMES,
-    ATTRIBUTES,
-    FrameReadError,
-    FrameSource,
-    ImageFrames,
-    TrackingSequence,
-    VideoFrames,
-    count_video_frames,
-    decode_image_file,
-    jpeg_is_complete,
-    read_image,
-)
+from .sequence import ATTRIBUTE_NAMES, ATTRIBUTES, FrameReadError, TrackingSequence
 
 __all__ = [
-    "Augmentation",
-    "CropSettings",
-    "EpochBatchIndices",
-    "SamplingError",
-    "Triplet",
-    "TripletCollate",
-    "TripletDataset",
-    "TripletSampler",
-    "cut_region",
-    "jittered_crop_box",
-    "make_loader",
-    "sample_rng",
-    "usable_frames",
     "ATTRIBUTES",
     "ATTRIBUTE_NAMES",
-    "DATASETS",
     "SPLITS",
     "TOTB_CLASSES",
     "TOTEM_TEST_CLASSES",
     "TOTEM_TRAIN_CLASSES",
     "DataWarning",
     "Dataset",
-    "DepthPreprocessing",
-    "StackedFrames",
-    "ThermalPreprocessing",
-    "aux_channels",
-    "load_depthtrack",
-    "load_lasher",
-    "load_rgbt234",
-    "load_vot_rgbd",
-    "prepare_depth",
     "DatasetError",
+    "DepthPreprocessing",
     "FrameReadError",
-    "FrameSource",
-    "ImageFrames",
-    "TrackingSequence",
     "SkippedSequence",
-    "Split",
-    "VideoFrames",
+    "ThermalPreprocessing",
+    "TrackingSequence",
     "apply_split",
-    "build_sequence",
-    "check_init_box",
-    "count_video_frames",
-    "decode_image_file",
-    "find_frames",
+    "aux_channels",
+    "dataset_kinds",
     "get_split",
-    "jpeg_is_complete",
     "load_dataset",
+    "load_depthtrack",
     "load_got10k",
     "load_image_folder",
+    "load_lasher",
     "load_lasot",
+    "load_rgbt234",
     "load_totb",
     "load_video",
-    "parse_attribute_line",
+    "load_vot_rgbd",
     "parse_boxes",
-    "parse_flags",
-    "read_attribute_table",
-    "read_image",
-    "video_index",
-    "warn_unannotated_frames",
+    "prepare_depth",
+    "register_dataset",
 ]

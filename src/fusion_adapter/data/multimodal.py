@@ -33,22 +33,10 @@ import numpy as np
 
 from ..errors import FusionAdapterError
 from .dataset import Dataset, DatasetError, apply_split, warn_data
-from .readers import (
-    IMAGE_SUFFIXES,
-    _check_on_error,
-    _collect,
-    _find_masks,
-    _natural_key,
-    _read_text,
-    _warned,
-    check_init_box,
-    parse_boxes,
-)
+from .folders import check_on_error, collect, find_masks, natural_key, numbered_images, read_text
+from .readers import check_init_box, parse_boxes, register_dataset, warned
 from .sequence import FrameReadError, TrackingSequence, decode_image_file
 
-# A frame's number ends its file name, optionally followed by one sensor letter: 00000001.jpg, v000001.jpg,
-# 00001v.jpg (RGBT234 marks the sensor after the number, LasHeR before it).
-_FRAME_NUMBER = re.compile(r"(\d+)[A-Za-z]?$")
 _SKIP_HINT = "(on_error='skip' leaves the sequence out)"
 
 
@@ -333,20 +321,11 @@ def _read_boxes(path: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _numbered(folder: Path, what: str, name: str) -> dict[int, Path]:
-    """The image files of a sensor's folder by frame number (the digits ending the name, before one optional letter)."""
+    """The image files of a sensor's folder by frame number (:func:`.folders.frame_number`), refusing a missing
+    folder or one without numbered frames."""
     if not folder.is_dir():
         raise DatasetError(f"sequence {name}: no {what} folder {folder.name}/ {_SKIP_HINT}", folder.parent)
-    numbered: dict[int, Path] = {}
-    for path in sorted(folder.iterdir(), key=_natural_key):
-        match = _FRAME_NUMBER.search(path.stem)
-        if path.suffix.lower() not in IMAGE_SUFFIXES or match is None or not path.is_file():
-            continue
-        number = int(match.group(1))
-        if number in numbered:
-            raise DatasetError(
-                f"two {what} files carry frame number {number}: {numbered[number].name} and {path.name}", folder
-            )
-        numbered[number] = path
+    numbered = numbered_images(folder, what)
     if not numbered:
         raise DatasetError(f"sequence {name}: no numbered {what} frames {_SKIP_HINT}", folder)
     return numbered
@@ -435,7 +414,7 @@ def _stacked_sequence(
         frames=stacked,
         gt_boxes=boxes,
         absent=absent,
-        mask_paths=_find_masks(sequence_dir, color_paths) if masks else None,
+        mask_paths=find_masks(sequence_dir, color_paths) if masks else None,
         dataset=dataset,
         path=sequence_dir,
         meta=meta,
@@ -449,14 +428,14 @@ def _sequence_folders(root: Path, markers: tuple[str, ...], what: str) -> list[P
         raise DatasetError("dataset root is not a folder; pass the folder that holds the sequences", root)
     list_file = root / "list.txt"
     if list_file.is_file():
-        names = [line.strip() for line in _read_text(list_file, "sequence list").splitlines() if line.strip()]
+        names = [line.strip() for line in read_text(list_file, "sequence list").splitlines() if line.strip()]
         if not names:
             raise DatasetError("the sequence list is empty; it names one sequence folder per line", list_file)
         return [root / name for name in names]
     if any((root / m).exists() for m in markers):
         return [root]
     found = [
-        p for p in sorted(root.iterdir(), key=_natural_key) if p.is_dir() and any((p / m).exists() for m in markers)
+        p for p in sorted(root.iterdir(), key=natural_key) if p.is_dir() and any((p / m).exists() for m in markers)
     ]
     if not found:
         raise DatasetError(f"no {what} sequences found (a sequence folder holds {' or '.join(markers)})", root)
@@ -496,7 +475,7 @@ def _collect_sequences(
         return build(folder)
 
     candidates = [(folder.name, lambda folder=folder: checked(folder)) for folder in folders]
-    loaded = _warned(apply_split(_collect(dataset, root, candidates, on_error), split))
+    loaded = warned(apply_split(collect(dataset, root, candidates, on_error), split))
     for sequence in loaded:
         unpaired = sequence.meta.get("unpaired_frames")
         if unpaired:
@@ -515,7 +494,7 @@ def _vot_channels(sequence_dir: Path) -> dict[str, str]:
     if not path.is_file():
         return {}
     channels = {}
-    for number, line in enumerate(_read_text(path, "VOT sequence file").splitlines(), start=1):
+    for number, line in enumerate(read_text(path, "VOT sequence file").splitlines(), start=1):
         key, sep, value = line.partition("=")
         if not sep or not key.strip().startswith("channels."):
             continue
@@ -555,7 +534,7 @@ def _rgbd_frames(sequence_dir: Path) -> PairedFrames:
 def _load_rgbd(
     root: str | Path, dataset: str, depth: Any, split: str | None, on_error: str, check_frames: bool
 ) -> Dataset:
-    _check_on_error(on_error)
+    check_on_error(on_error)
     prepare = _options(depth, DepthPreprocessing, "depth")
     root = Path(root)
     if (root / "sequences").is_dir() and not (root / "list.txt").is_file():
@@ -612,7 +591,7 @@ def read_infrared_offset(sequence_dir: Path) -> tuple[int, int] | None:
     path = sequence_dir / INFRARED_OFFSET
     if not path.is_file():
         return None
-    lines = [line for line in _read_text(path, "infrared offset").splitlines() if line.strip()]
+    lines = [line for line in read_text(path, "infrared offset").splitlines() if line.strip()]
     values = re.split(r"[,\s]+", lines[0].strip()) if len(lines) == 1 else []
     try:
         dx, dy = (float(v) for v in values)
@@ -638,7 +617,7 @@ def _load_rgbt(
     groundtruth: str,
     extra_meta: Callable[[Path, int], dict[str, Any]] | None = None,
 ) -> Dataset:
-    _check_on_error(on_error)
+    check_on_error(on_error)
     prepare = _options(thermal, ThermalPreprocessing, "thermal")
     root = Path(root)
 
@@ -710,3 +689,9 @@ def load_rgbt234(
     (``gt_boxes``), ``infrared.txt`` (the infrared frames' own boxes) is kept in ``meta["gt_aux"]`` (N x 4).
     Infrared depth, registration and ``infrared_offset.txt`` are treated as by :func:`load_lasher`."""
     return _load_rgbt(root, "rgbt234", thermal, split, on_error, check_frames, "visible.txt", _rgbt234_infrared_boxes)
+
+
+register_dataset("depthtrack", load_depthtrack)
+register_dataset("vot-rgbd", load_vot_rgbd)
+register_dataset("lasher", load_lasher)
+register_dataset("rgbt234", load_rgbt234)

@@ -22,10 +22,18 @@ from typing import Any
 import numpy as np
 
 from ..errors import FusionAdapterError
-from .dataset import ON_ERROR, Dataset, DatasetError, SkippedSequence, apply_split, warn_data
+from ..registry import Registry
+from .dataset import Dataset, DatasetError, apply_split, warn_data
+from .folders import (
+    check_on_error,
+    collect,
+    find_masks,
+    natural_key,
+    numbered_images,
+    read_text,
+)
 from .sequence import (
     ATTRIBUTES,
-    FrameReadError,
     ImageFrames,
     TrackingSequence,
     VideoFrames,
@@ -33,21 +41,9 @@ from .sequence import (
     read_image,
 )
 
-IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"})
 FRAME_FOLDERS = ("img", "color")
 GROUNDTRUTH_FILES = ("groundtruth.txt", "groundtruth_rect.txt")
-DATASETS = ("totb", "lasot", "got10k", "folder", "video", "depthtrack", "vot-rgbd", "lasher", "rgbt234")
 _SEPARATOR = re.compile(r"[,\s;]+")
-
-
-def _read_text(path: Path, what: str) -> str:
-    """A text file's contents as UTF-8 (a byte-order mark is dropped); DatasetError names the file otherwise."""
-    try:
-        return path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise DatasetError(f"cannot read the {what}: not UTF-8 text ({exc.reason} at byte {exc.start})", path) from None
-    except OSError as exc:
-        raise DatasetError(f"cannot read the {what} ({exc.strerror or exc})", path) from None
 
 
 def parse_boxes(path: str | Path, *, allow_absent: bool = False) -> np.ndarray:
@@ -57,7 +53,7 @@ def parse_boxes(path: str | Path, *, allow_absent: bool = False) -> np.ndarray:
     mark it) is kept as NaN, and a row NaN in part is still refused.
     """
     path = Path(path)
-    lines = _read_text(path, "ground-truth file").splitlines()
+    lines = read_text(path, "ground-truth file").splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
     if not lines:
@@ -89,7 +85,7 @@ def parse_flags(path: str | Path, count: int, allowed: Iterable[int] = (0, 1)) -
     path = Path(path)
     allowed = set(allowed)
     values: list[int] = []
-    text = _read_text(path, "label file")
+    text = read_text(path, "label file")
     for number, line in enumerate(text.splitlines(), start=1):
         for field in (f for f in _SEPARATOR.split(line.strip()) if f):
             try:
@@ -120,7 +116,7 @@ def read_attribute_table(path: str | Path) -> dict[str, frozenset[str]]:
     """Read a benchmark-level ``attributes.csv`` (header ``sequence,IV,POC,...``) into name -> attributes."""
     path = Path(path)
     try:
-        rows = list(csv.reader(io.StringIO(_read_text(path, "attribute table"), newline="")))
+        rows = list(csv.reader(io.StringIO(read_text(path, "attribute table"), newline="")))
     except csv.Error as exc:
         raise DatasetError(f"cannot parse the attribute table as CSV ({exc})", path) from None
     if not rows or not rows[0] or rows[0][0].strip().lower() != "sequence":
@@ -139,32 +135,11 @@ def read_attribute_table(path: str | Path) -> dict[str, frozenset[str]]:
     return table
 
 
-def _natural_key(path: Path) -> list[Any]:
-    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
-
-
-def _numbered_images(folder: Path) -> dict[int, Path]:
-    numbered: dict[int, Path] = {}
-    for path in folder.iterdir():
-        if path.suffix.lower() not in IMAGE_SUFFIXES or not path.is_file():
-            continue
-        match = re.search(r"(\d+)$", path.stem)
-        if match is None:
-            continue
-        number = int(match.group(1))
-        if number in numbered:
-            raise DatasetError(
-                f"two files carry frame number {number}: {numbered[number].name} and {path.name}", folder
-            )
-        numbered[number] = path
-    return numbered
-
-
 def find_frames(sequence_dir: Path) -> tuple[Path, ...]:
     """The numbered frames of a sequence (in img/, color/ or the folder itself), checked for gaps."""
     for folder in [sequence_dir / name for name in FRAME_FOLDERS] + [sequence_dir]:
         if folder.is_dir():
-            numbered = _numbered_images(folder)
+            numbered = numbered_images(folder)
             if numbered:
                 break
     else:
@@ -184,24 +159,10 @@ def find_frames(sequence_dir: Path) -> tuple[Path, ...]:
     return tuple(numbered[n] for n in expected)
 
 
-def _find_masks(sequence_dir: Path, frames: tuple[Path, ...]) -> tuple[Path, ...] | None:
-    mask_dir = sequence_dir / "mask"
-    if not mask_dir.is_dir():
-        return None
-    masks = _numbered_images(mask_dir)
-    paths = []
-    for frame in frames:
-        number = int(re.search(r"(\d+)$", frame.stem).group(1))  # type: ignore[union-attr]
-        if number not in masks:
-            raise DatasetError(f"no mask for frame {frame.name} (mask numbering must follow the frames)", mask_dir)
-        paths.append(masks[number])
-    return tuple(paths)
-
-
 def _read_meta_info(path: Path) -> dict[str, str]:
     parser = configparser.ConfigParser(interpolation=None)
     try:
-        parser.read_string(_read_text(path, "meta_info.ini"))
+        parser.read_string(read_text(path, "meta_info.ini"))
     except configparser.Error as exc:
         raise DatasetError(f"cannot parse ({exc.__class__.__name__})", path) from None
     return {key: value for section in parser.sections() for key, value in parser.items(section)}
@@ -252,9 +213,9 @@ def build_sequence(
         meta["meta_info"] = _read_meta_info(sequence_dir / "meta_info.ini")
         class_name = class_name or meta["meta_info"].get("object_class")
     if (sequence_dir / "nlp.txt").is_file():
-        meta["nlp"] = _read_text(sequence_dir / "nlp.txt", "language description").strip()
+        meta["nlp"] = read_text(sequence_dir / "nlp.txt", "language description").strip()
     if (sequence_dir / "attributes.txt").is_file():
-        text = _read_text(sequence_dir / "attributes.txt", "attributes")
+        text = read_text(sequence_dir / "attributes.txt", "attributes")
         lines = [(n, line) for n, line in enumerate(text.splitlines(), 1)]
         lines = [(n, line) for n, line in lines if line.strip()]
         if len(lines) != 1:
@@ -269,7 +230,7 @@ def build_sequence(
         absent=absent,
         class_name=class_name,
         attributes=attributes or frozenset(),
-        mask_paths=_find_masks(sequence_dir, frames),
+        mask_paths=find_masks(sequence_dir, frames),
         dataset=dataset,
         path=sequence_dir,
         meta=meta,
@@ -303,26 +264,7 @@ def warn_unannotated_frames(sequences: Iterable[TrackingSequence]) -> None:
             )
 
 
-def _check_on_error(on_error: str) -> None:
-    if on_error not in ON_ERROR:
-        raise FusionAdapterError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
-
-
-def _collect(
-    dataset: str, root: Path | None, candidates: Iterable[tuple[str, Callable[[], TrackingSequence]]], on_error: str
-) -> Dataset:
-    sequences, skipped = [], []
-    for name, build in candidates:
-        try:
-            sequences.append(build())
-        except (DatasetError, FrameReadError) as exc:
-            if on_error == "raise":
-                raise
-            skipped.append(SkippedSequence(name, str(exc)))
-    return Dataset(dataset, sequences, skipped, root)
-
-
-def _warned(dataset: Dataset) -> Dataset:
+def warned(dataset: Dataset) -> Dataset:
     """Warn about the unannotated frames of the sequences a loader returns (after its split)."""
     warn_unannotated_frames(dataset)
     return dataset
@@ -339,11 +281,11 @@ def _class_layout(root: Path, separator: str) -> list[tuple[Path, str]]:
     if _looks_like_sequence(root):
         return [(root, root.name.rsplit(separator, 1)[0])]
     found = []
-    for child in sorted((p for p in root.iterdir() if p.is_dir()), key=_natural_key):
+    for child in sorted((p for p in root.iterdir() if p.is_dir()), key=natural_key):
         if _looks_like_sequence(child):
             found.append((child, child.name.rsplit(separator, 1)[0]))
             continue
-        for grandchild in sorted((p for p in child.iterdir() if p.is_dir()), key=_natural_key):
+        for grandchild in sorted((p for p in child.iterdir() if p.is_dir()), key=natural_key):
             if _looks_like_sequence(grandchild):
                 found.append((grandchild, child.name))
     if not found:
@@ -355,7 +297,7 @@ def load_totb(
     root: str | Path, *, split: str | None = None, on_error: str = "raise", check_frames: bool = False
 ) -> Dataset:
     """TOTB (or a TOTB-layout benchmark such as the synthetic one), optionally restricted to a split."""
-    _check_on_error(on_error)
+    check_on_error(on_error)
     root = Path(root)
     table = read_attribute_table(root / "attributes.csv") if (root / "attributes.csv").is_file() else {}
     candidates = [
@@ -372,14 +314,14 @@ def load_totb(
         )
         for folder, cls in _class_layout(root, "_")
     ]
-    return _warned(apply_split(_collect("totb", root, candidates, on_error), split))
+    return warned(apply_split(collect("totb", root, candidates, on_error), split))
 
 
 def load_lasot(
     root: str | Path, *, split: str | None = None, on_error: str = "raise", check_frames: bool = False
 ) -> Dataset:
     """LaSOT (``class/class-N/img/00000001.jpg`` with groundtruth.txt and visibility flags)."""
-    _check_on_error(on_error)
+    check_on_error(on_error)
     root = Path(root)
     candidates = [
         (
@@ -390,7 +332,7 @@ def load_lasot(
         )
         for folder, cls in _class_layout(root, "-")
     ]
-    return _warned(apply_split(_collect("lasot", root, candidates, on_error), split))
+    return warned(apply_split(collect("lasot", root, candidates, on_error), split))
 
 
 def load_got10k(
@@ -402,16 +344,16 @@ def load_got10k(
     check_frames: bool = False,
 ) -> Dataset:
     """GOT-10k: ``root`` is the dataset folder (give ``subset`` train/val/test) or one subset folder."""
-    _check_on_error(on_error)
+    check_on_error(on_error)
     root = Path(root)
     folder = root / subset if subset else root
     if not folder.is_dir():
         raise DatasetError(f"no GOT-10k subset folder {subset!r} here; pass subset='train', 'val' or 'test'", root)
     list_file = folder / "list.txt"
     if list_file.is_file():
-        names = [line.strip() for line in _read_text(list_file, "sequence list").splitlines() if line.strip()]
+        names = [line.strip() for line in read_text(list_file, "sequence list").splitlines() if line.strip()]
     else:
-        names = [p.name for p in sorted(folder.iterdir(), key=_natural_key) if p.is_dir()]
+        names = [p.name for p in sorted(folder.iterdir(), key=natural_key) if p.is_dir()]
     if not names:
         raise DatasetError("no GOT-10k sequences found (folders with groundtruth.txt and frames)", folder)
     candidates = [
@@ -423,8 +365,8 @@ def load_got10k(
         )
         for name in names
     ]
-    collected = _collect(f"got10k-{subset}" if subset else "got10k", folder, candidates, on_error)
-    return _warned(apply_split(collected, split))
+    collected = collect(f"got10k-{subset}" if subset else "got10k", folder, candidates, on_error)
+    return warned(apply_split(collected, split))
 
 
 def load_image_folder(
@@ -436,7 +378,7 @@ def load_image_folder(
     check_frames: bool = False,
 ) -> Dataset:
     """One sequence from a folder of numbered images and a ground-truth file (default: in the folder)."""
-    _check_on_error(on_error)
+    check_on_error(on_error)
     folder = Path(folder)
     gt = None if groundtruth is None else Path(groundtruth)
     seq_name = name or folder.name
@@ -446,14 +388,14 @@ def load_image_folder(
             folder, name=seq_name, dataset="folder", groundtruth=gt, check_frames=check_frames, warn_unannotated=False
         )
 
-    return _warned(_collect("folder", folder, [(seq_name, build)], on_error))
+    return warned(collect("folder", folder, [(seq_name, build)], on_error))
 
 
 def load_video(
     path: str | Path, *, groundtruth: str | Path | None = None, name: str | None = None, on_error: str = "raise"
 ) -> Dataset:
     """One sequence from a video file read with cv2.VideoCapture; ground truth defaults to ``<video>.txt``."""
-    _check_on_error(on_error)
+    check_on_error(on_error)
     path = Path(path)
     gt = path.with_suffix(".txt") if groundtruth is None else Path(groundtruth)
     seq_name = name or path.stem
@@ -474,25 +416,45 @@ def load_video(
             seq_name, VideoFrames(path, used), boxes, np.zeros(len(boxes), bool), dataset="video", path=path, meta=meta
         )
 
-    return _warned(_collect("video", path.parent, [(seq_name, build)], on_error))
+    return warned(collect("video", path.parent, [(seq_name, build)], on_error))
+
+
+def _validate_reader(name: str, entry: Any) -> None:
+    if not callable(entry):
+        raise TypeError(f"dataset kind {name!r}: expected a reader, a callable (root, **options) -> fa.data.Dataset")
+
+
+def _open(name: str, reader: Callable[..., Dataset], kwargs: dict[str, Any]) -> Dataset:
+    return reader(**kwargs)
+
+
+#: Dataset kinds by name: the built-in readers (this module's and the second-sensor ones of ``multimodal``) and
+#: the entry-point group ``fusion_adapter.datasets``; ``register_dataset`` adds one.
+DATASET_KINDS: Registry[Callable[..., Dataset]] = Registry(
+    "dataset kind", "fusion_adapter.datasets", "fusion_adapter.data.builtin", _validate_reader, _open
+)
+
+
+def register_dataset(name: str, reader: Callable[..., Dataset] | None = None, *, override: bool = False):
+    """Register a dataset reader (``reader(root, *, split=None, on_error="raise", **options) -> Dataset``) under
+    ``name``; as a decorator (``@register_dataset(name)``) it registers the decorated reader and returns it."""
+    return DATASET_KINDS.register(name, reader, override=override)
+
+
+def dataset_kinds(pattern: str = "*") -> list[str]:
+    """Registered dataset kinds matching a wildcard: totb, lasot, got10k, folder, video, depthtrack, ..."""
+    return DATASET_KINDS.list(pattern)
 
 
 def load_dataset(kind: str, root: str | Path, **options: Any) -> Dataset:
-    """Open a dataset by kind (one of ``DATASETS``: totb, lasot, got10k, folder, video and the second-sensor
-    benchmarks depthtrack, vot-rgbd, lasher, rgbt234); options go to its reader."""
-    from .multimodal import load_depthtrack, load_lasher, load_rgbt234, load_vot_rgbd  # it imports this module
+    """Open a dataset by kind (:func:`dataset_kinds`: totb, lasot, got10k, folder, video and the second-sensor
+    benchmarks depthtrack, vot-rgbd, lasher, rgbt234); options go to its reader (an option it does not take is
+    an error naming its options)."""
+    return DATASET_KINDS.create(kind, root=root, **options)
 
-    readers: dict[str, Callable[..., Dataset]] = {
-        "totb": load_totb,
-        "lasot": load_lasot,
-        "got10k": load_got10k,
-        "folder": load_image_folder,
-        "video": load_video,
-        "depthtrack": load_depthtrack,
-        "vot-rgbd": load_vot_rgbd,
-        "lasher": load_lasher,
-        "rgbt234": load_rgbt234,
-    }
-    if kind not in readers:
-        raise FusionAdapterError(f"unknown dataset kind {kind!r}; choose one of {', '.join(DATASETS)}")
-    return readers[kind](root, **options)
+
+register_dataset("totb", load_totb)
+register_dataset("lasot", load_lasot)
+register_dataset("got10k", load_got10k)
+register_dataset("folder", load_image_folder)
+register_dataset("video", load_video)

@@ -33,10 +33,10 @@ def _result_set(text: str) -> tuple[str, Path]:
 
 def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
     """The options that name a benchmark: shared by ``eval`` and ``track``."""
-    from ..data.readers import DATASETS
+    from ..data.readers import dataset_kinds
 
     parser.add_argument("--dataset-root", required=True, type=Path, help="benchmark folder (or video/image folder)")
-    parser.add_argument("--dataset", default="totb", choices=DATASETS, help="dataset layout (default: totb)")
+    parser.add_argument("--dataset", default="totb", choices=dataset_kinds(), help="dataset layout (default: totb)")
     parser.add_argument("--split", help="named split: totem-train, totem-test, videos:1-10, ... (default: all)")
     parser.add_argument("--subset", help="GOT-10k subset folder: train, val or test")
     parser.add_argument(

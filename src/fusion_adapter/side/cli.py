@@ -21,6 +21,7 @@ from .. import options, threads
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the command's options."""
+    from ..data import dataset_kinds
     from .training import BRANCHES, SideTrainConfig
 
     defaults = SideTrainConfig()
@@ -33,8 +34,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="run folder (the weights go to OUT/<branch>.safetensors)")
     parser.add_argument("--branch", choices=sorted(BRANCHES), default=defaults.branch)
     parser.add_argument(
+        "--kind", choices=dataset_kinds(),
+        help="dataset kind of --data (default: the branch's: totb for Trans2Seg, depthtrack for camouflage and depth, "
+        "lasher for thermal)",
+    )  # fmt: skip
+    parser.add_argument(
         "--include", action="append", default=[], metavar="PATTERN",
-        help="train only on sequences whose name (path under ROOT) matches this shell pattern (repeatable)",
+        help="train only on sequences whose name matches this shell pattern (repeatable; a names: split)",
     )
     options.add_depth_form(parser, "depth branches' frames (clipped as the readers do)")
     parser.add_argument("--size", type=int, default=defaults.size, help="square training resolution (multiple of 16)")
@@ -77,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         frames_per_sequence=args.frames_per_sequence or None,
         seed=args.seed,
         device=args.device,
+        kind=args.kind,
         include=tuple(args.include),
         depth_form=args.depth_form or "gray",
     )

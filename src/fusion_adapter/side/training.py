@@ -1,15 +1,16 @@
 """Train a side branch to segment the target (transparent, camouflaged, or seen in depth) on per-frame masks.
 
-The data are sequence folders with masks, as the synthetic benchmarks write them: TOTB-style
-``<root>/<Class>/<Class>_<N>/img/00001.jpg`` with ``mask/00001.png`` (uint8, 0 background, 255 object;
-the class level may be absent), DepthTrack-style ``<root>/<seq>/color/00000001.jpg`` with
+The data are the sequences of a dataset kind's reader (``fa.data.load_dataset``) that have masks, as the
+synthetic benchmarks write them: TOTB-style ``<root>/<Class>/<Class>_<N>/img/00001.jpg`` with ``mask/00001.png``
+(uint8, 0 background, 255 object), DepthTrack-style ``<root>/<seq>/color/00000001.jpg`` with
 ``depth/00000001.png`` (16-bit millimetres) and ``mask/00000001.png``, or LasHeR-style
-``<root>/<seq>/visible/v000000.jpg`` with ``infrared/i000000.png`` and ``mask/000000.png`` (masks pair with
-frames by the number that ends their names). :data:`BRANCHES` says what each trainable branch is built from
-and reads: RGB branches get the frames in the tracker's normalisation, depth and thermal branches the depth or
-infrared frames prepared as the readers prepare them (:class:`~fusion_adapter.data.multimodal.
-DepthPreprocessing`, :class:`~fusion_adapter.data.multimodal.ThermalPreprocessing`; infrared registered by the
-sequence's ``infrared_offset.txt``), as uint8 x ``AUX_SCALE``, and learn the object mask from that sensor alone.
+``<root>/<seq>/visible/v000000.jpg`` with ``infrared/i000000.png`` and ``mask/000000.png``; ``include`` patterns
+are a ``names:`` split of the same readers. :data:`BRANCHES` says what each trainable branch is built from, what
+it reads and which kind its data are by default: RGB branches get the frames in the tracker's normalisation,
+depth and thermal branches the stacked frames' aux channels, prepared by the readers themselves
+(:class:`~fusion_adapter.data.multimodal.DepthPreprocessing`, :class:`~fusion_adapter.data.multimodal.
+ThermalPreprocessing`; infrared registered by the sequence's ``infrared_offset.txt``), as uint8 x ``AUX_SCALE``,
+so a branch trains on exactly what it will track with, and learns the object mask from that sensor alone.
 Sequences, not frames, are split into training and held-out sets, so the reported mIoU (mean over
 background and object of the IoU accumulated over the held-out frames) measures frames of unseen
 sequences. A small segmentation head on the branch's features exists only for training; it is saved
@@ -18,18 +19,15 @@ under ``seg_head.*`` and ignored when the branch loads.
 
 from __future__ import annotations
 
-import fnmatch
 import logging
 import random
-import re
 import shlex
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import cv2
 import kornia
 import kornia.augmentation as K
 import numpy as np
@@ -38,7 +36,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..binding import IMAGENET
-from ..data.multimodal import DepthPreprocessing, ThermalPreprocessing, read_infrared_offset
+from ..data import TrackingSequence, apply_split, load_dataset
+from ..data.multimodal import DepthPreprocessing, ThermalPreprocessing
 from ..errors import FusionAdapterError, MissingFileError
 from ..train.loop import Job, Optimization, TrainingLoop
 from ..train.run import RunResult, RunSettings, Schedule
@@ -50,25 +49,21 @@ from .trans2seg import MEDIUM, TINY, Trans2SegBranch
 
 logger = logging.getLogger("fusion_adapter.train")
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 Reads = Literal["rgb", "depth", "thermal"]
-#: The frame folders each kind of input is read from, and the suffixes of its files.
-_INPUTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "rgb": (("img", "color", "visible"), IMAGE_SUFFIXES),
-    "depth": (("depth",), (".png",)),
-    "thermal": (("infrared",), IMAGE_SUFFIXES + (".tif", ".tiff")),
-}
-_FRAME_NUMBER = re.compile(r"(\d+)$")
+#: The reader options that say how each kind of input's frames are prepared.
+_SENSOR_OPTION = {"depth": "depth", "thermal": "thermal"}
 
 
 @dataclass(frozen=True)
 class TrainableBranch:
     """A branch train-side trains: its factory (given the run's options, returns it unfrozen), what it reads
-    (``"rgb"``, ``"depth"`` or ``"thermal"`` frames) and what its masks show (for the log)."""
+    (``"rgb"``, ``"depth"`` or ``"thermal"`` frames), what its masks show (for the log) and the dataset kind its
+    data are by default (``--kind`` chooses another)."""
 
     build: Callable[[SideTrainConfig], SideBranch]
     reads: Reads
     target: str
+    kind: str
 
 
 def _depth_tiny(config: SideTrainConfig) -> SideBranch:
@@ -81,52 +76,30 @@ def _thermal_tiny(config: SideTrainConfig) -> SideBranch:
 
 #: The branches `fusion-adapter train-side --branch NAME` trains.
 BRANCHES: dict[str, TrainableBranch] = {
-    "trans2seg_tiny": TrainableBranch(lambda c: Trans2SegBranch(TINY, frozen=False), "rgb", "transparent object"),
-    "trans2seg": TrainableBranch(lambda c: Trans2SegBranch(MEDIUM, frozen=False), "rgb", "transparent object"),
-    "camouflage_tiny": TrainableBranch(lambda c: Trans2SegBranch(TINY, frozen=False), "rgb", "camouflaged target"),
-    "depth_tiny": TrainableBranch(_depth_tiny, "depth", "target from depth"),
-    "thermal_tiny": TrainableBranch(_thermal_tiny, "thermal", "target from infrared"),
+    "trans2seg_tiny": TrainableBranch(
+        lambda c: Trans2SegBranch(TINY, frozen=False), "rgb", "transparent object", "totb"
+    ),
+    "trans2seg": TrainableBranch(lambda c: Trans2SegBranch(MEDIUM, frozen=False), "rgb", "transparent object", "totb"),
+    "camouflage_tiny": TrainableBranch(
+        lambda c: Trans2SegBranch(TINY, frozen=False), "rgb", "camouflaged target", "depthtrack"
+    ),
+    "depth_tiny": TrainableBranch(_depth_tiny, "depth", "target from depth", "depthtrack"),
+    "thermal_tiny": TrainableBranch(_thermal_tiny, "thermal", "target from infrared", "lasher"),
 }
 
 
-@dataclass(frozen=True)
-class MaskedSequence:
-    """One sequence folder's frames that have a mask, as (input path, mask path) pairs in frame order; the
-    input is the RGB image, or the depth or infrared frame for a depth or thermal branch."""
-
-    name: str
-    frames: tuple[tuple[Path, Path], ...]
-
-
-def find_mask_sequences(
-    root: str | Path, reads: Reads = "rgb", include: Sequence[str] = ()
-) -> list[MaskedSequence]:
-    """Every folder under ``root`` with ``img/`` (or ``color/``, ``visible/``) and ``mask/`` subfolders, sorted by
-    path; for ``reads="depth"`` the folders with ``depth/`` and ``mask/``, for ``"thermal"`` those with
-    ``infrared/`` and ``mask/``. Masks pair with frames by the number that ends their names. ``include``: shell
-    patterns (fnmatch) of the sequence names (paths relative to ``root``) to keep; empty keeps all."""
+def find_mask_sequences(root: str | Path, config: SideTrainConfig) -> list[TrackingSequence]:
+    """The sequences of ``root`` that have masks, read by the reader of ``config.kind`` with the branch's sensor
+    preparation, restricted to ``config.include`` (a ``names:`` split of its shell patterns; empty keeps all)."""
     root = Path(root)
     if not root.is_dir():
         raise MissingFileError(f"dataset root {str(root)!r} is not a directory")
-    if reads not in _INPUTS:
-        raise FusionAdapterError(f"reads must be one of {', '.join(map(repr, _INPUTS))}, got {reads!r}")
-    inputs, suffixes = _INPUTS[reads]
-    sequences = []
-    for mask_dir in sorted(root.rglob("mask")):
-        if not mask_dir.is_dir():
-            continue
-        input_dir = next((mask_dir.parent / n for n in inputs if (mask_dir.parent / n).is_dir()), None)
-        name = str(mask_dir.parent.relative_to(root))
-        if input_dir is None or (include and not any(fnmatch.fnmatchcase(name, p) for p in include)):
-            continue
-        masks = {_number(p): p for p in mask_dir.iterdir() if p.suffix.lower() == ".png"}
-        frames = tuple(
-            (path, masks[_number(path)])
-            for path in sorted(input_dir.iterdir())
-            if path.suffix.lower() in suffixes and _number(path) in masks
-        )
-        if frames:
-            sequences.append(MaskedSequence(name, frames))
+    aux = config.aux_preprocessing
+    options = {_SENSOR_OPTION[config.reads]: aux} if aux is not None else {}
+    dataset = load_dataset(config.dataset_kind, root, **options)
+    if config.include:
+        dataset = apply_split(dataset, "names:" + ",".join(config.include))
+    sequences = [sequence for sequence in dataset if sequence.mask_paths is not None]
     if not sequences:
         layout = {
             "rgb": "<Sequence>/img/00001.jpg with <Sequence>/mask/00001.png (render some with `fusion-adapter synth`)",
@@ -134,21 +107,17 @@ def find_mask_sequences(
             "some with `fusion-adapter synth --preset rgbd-camo-mini`)",
             "thermal": "<Sequence>/infrared/i000000.png with <Sequence>/mask/000000.png (render some with "
             "`fusion-adapter synth --preset rgbt-mini`)",
-        }[reads]
-        selected = f" matching {list(include)}" if include else ""
-        raise MissingFileError(f"no sequences{selected} with masks under {str(root)!r}: expected {layout}")
+        }[config.reads]
+        selected = f" matching {list(config.include)}" if config.include else ""
+        raise MissingFileError(
+            f"no {config.dataset_kind} sequences{selected} with masks under {str(root)!r}: expected {layout}"
+        )
     return sequences
 
 
-def _number(path: Path) -> int | None:
-    """The frame number that ends a file's name (``00001``, ``v000000``, ``i000000``), None without one."""
-    match = _FRAME_NUMBER.search(path.stem)
-    return int(match.group(1)) if match else None
-
-
 def split_sequences(
-    sequences: list[MaskedSequence], val_fraction: float, seed: int
-) -> tuple[list[MaskedSequence], list[MaskedSequence]]:
+    sequences: list[TrackingSequence], val_fraction: float, seed: int
+) -> tuple[list[TrackingSequence], list[TrackingSequence]]:
     """A seeded split by sequence; at least one sequence on each side."""
     if len(sequences) < 2:
         raise FusionAdapterError("training needs at least two sequences with masks (one is held out for mIoU)")
@@ -160,42 +129,26 @@ def split_sequences(
     return order[count:], order[:count]
 
 
-def _pick(frames: tuple[tuple[Path, Path], ...], limit: int | None) -> list[tuple[Path, Path]]:
-    if limit is None or len(frames) <= limit:
-        return list(frames)
-    positions = np.linspace(0, len(frames) - 1, limit).round().astype(int)
-    return [frames[i] for i in positions]
-
-
-def _read_input(path: Path, aux: DepthPreprocessing | ThermalPreprocessing | None) -> torch.Tensor | None:
-    """(1,C,H,W) float 0..255: the RGB image, or the depth (16-bit mm) or infrared frame prepared as the readers
-    prepare it (infrared registered by its sequence's ``infrared_offset.txt``)."""
-    if aux is not None:
-        offset = read_infrared_offset(path.parent.parent) if isinstance(aux, ThermalPreprocessing) else None
-        return kornia.image.image_to_tensor(aux.read_file(path, f"frame {path.stem}", offset), keepdim=False).float()
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        return None
-    return kornia.color.bgr_to_rgb(kornia.image.image_to_tensor(bgr, keepdim=False).float())
+def _pick(count: int, limit: int | None) -> list[int]:
+    """Frame indices of a sequence of ``count`` frames: all, or ``limit`` of them evenly spread."""
+    if limit is None or count <= limit:
+        return list(range(count))
+    return [int(i) for i in np.linspace(0, count - 1, limit).round().astype(int)]
 
 
 def load_frames(
-    sequences: list[MaskedSequence],
-    size: int,
-    frames_per_sequence: int | None,
-    aux: DepthPreprocessing | ThermalPreprocessing | None = None,
+    sequences: list[TrackingSequence], size: int, frames_per_sequence: int | None, reads: Reads = "rgb"
 ) -> tuple[torch.Tensor, torch.Tensor, list[dict[str, Any]]]:
     """uint8 inputs (N,C,S,S) and masks (N,1,S,S) in {0,1}, resized to ``size`` (kornia), and which sequence
-    and frame each one is. Inputs are RGB, or with ``aux`` the sequences' depth or infrared frames so prepared."""
+    and frame each one is. Inputs are the frames' RGB, or for depth and thermal branches their aux channels."""
     images, masks, names = [], [], []
     for sequence in sequences:
-        for image_path, mask_path in _pick(sequence.frames, frames_per_sequence):
-            names.append({"sequence": sequence.name, "frames": [image_path.stem]})
-            image = _read_input(image_path, aux)
-            mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
-            if image is None or mask is None:
-                raise OSError(f"cannot decode {image_path if image is None else mask_path}")
-            target = torch.from_numpy((mask > 127).astype(np.float32))[None, None]
+        for index in _pick(len(sequence), frames_per_sequence):
+            names.append({"sequence": sequence.name, "frames": [index]})
+            frame = sequence.frame(index)
+            channels = frame[:, :, :3] if reads == "rgb" else frame[:, :, 3:]
+            image = kornia.image.image_to_tensor(np.ascontiguousarray(channels), keepdim=False).float()
+            target = torch.from_numpy((sequence.mask(index) > 127).astype(np.float32))[None, None]
             resized = kornia.geometry.transform.resize(image, (size, size), antialias=True)
             images.append(resized.round().clamp(0, 255).byte())
             masks.append(kornia.geometry.transform.resize(target, (size, size), interpolation="nearest").byte())
@@ -266,7 +219,8 @@ def evaluate(
 class SideTrainConfig(RunSettings):
     """Options of `fusion-adapter train-side` (defaults train trans2seg_tiny in minutes on a CPU).
 
-    ``include``: shell patterns of sequence names to train and hold out on (empty: all); ``depth_form``:
+    ``kind``: the dataset kind the sequences are read as (None: the branch's, :data:`BRANCHES`); ``include``:
+    shell patterns of sequence names to train and hold out on (a ``names:`` split; empty: all); ``depth_form``:
     how depth branches get the depth frames ('gray': one channel, 'jet': three), clipped per frame at
     min(3 x median, 10 m) as the readers do by default.
     """
@@ -278,6 +232,7 @@ class SideTrainConfig(RunSettings):
     frames_per_sequence: int | None = 16
     seed: int = 0
     device: str = "auto"
+    kind: str | None = None
     include: tuple[str, ...] = ()
     depth_form: Literal["gray", "jet"] = "gray"
 
@@ -301,6 +256,11 @@ class SideTrainConfig(RunSettings):
         return BRANCHES[self.branch].reads
 
     @property
+    def dataset_kind(self) -> str:
+        """The dataset kind the sequences are read as: ``kind``, else the branch's."""
+        return self.kind or BRANCHES[self.branch].kind
+
+    @property
     def depth_preprocessing(self) -> DepthPreprocessing:
         """How depth frames become the branch's aux channels (the readers' default clip, ``depth_form``)."""
         return DepthPreprocessing(form=self.depth_form)
@@ -320,6 +280,8 @@ class SideTrainConfig(RunSettings):
             ("frames-per-sequence", self.frames_per_sequence or 0), ("seed", self.seed),
         ):
             words += [f"--{option}", str(value)]
+        if self.kind is not None:
+            words += ["--kind", self.kind]
         for pattern in self.include:
             words += ["--include", pattern]
         if self.reads == "depth":
@@ -470,11 +432,11 @@ def train_side(
     started = time.perf_counter()
     auto = "cuda" if torch.cuda.is_available() else "cpu"
     device = torch.device(auto if config.device == "auto" else config.device)
-    sequences_found = find_mask_sequences(root, config.reads, config.include)
+    sequences_found = find_mask_sequences(root, config)
     train_seqs, val_seqs = split_sequences(sequences_found, config.val_fraction, config.seed)
     aux = config.aux_preprocessing
-    train_frames = load_frames(train_seqs, config.size, config.frames_per_sequence, aux)
-    val_images, val_masks, _ = load_frames(val_seqs, config.size, config.frames_per_sequence, aux)
+    train_frames = load_frames(train_seqs, config.size, config.frames_per_sequence, config.reads)
+    val_images, val_masks, _ = load_frames(val_seqs, config.size, config.frames_per_sequence, config.reads)
     logger.info(
         "train-side: %d frames of %d sequences; held out %d of %d",
         len(train_frames[0]),

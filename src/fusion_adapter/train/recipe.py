@@ -28,7 +28,7 @@ import tomllib
 from ..adapter import AdapterConfig
 from ..binding import TrackerBinding
 from ..data.processing import Augmentation
-from ..data.readers import DATASETS
+from ..data.readers import dataset_kinds
 from ..errors import FusionAdapterError, MissingFileError
 from ..precision import PRECISIONS, PrecisionError, check_precision
 from ..recipes import recipe_path
@@ -88,9 +88,9 @@ class DatasetSpec:
         return self.source or self.name
 
     def __post_init__(self) -> None:
-        if self.kind not in DATASETS:
+        if self.kind not in dataset_kinds():
             raise RecipeError(
-                f"data.datasets[{self.name!r}].kind={self.kind!r} is unknown; choose one of {DATASETS}"
+                f"data.datasets[{self.name!r}].kind={self.kind!r} is unknown; choose one of {', '.join(dataset_kinds())}"
             )
         if self.weight < 0:
             raise RecipeError(f"data.datasets[{self.name!r}].weight must be >= 0, got {self.weight}")
