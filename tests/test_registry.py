@@ -140,3 +140,16 @@ def test_side_branch_registration_through_the_public_function():
         assert isinstance(fa.side_branches.create("tiny_side_public"), TinySide)
     finally:
         fa.side_branches.unregister("tiny_side_public")
+
+
+def test_every_built_in_builder_takes_checkpoint_pretrained_and_overrides():
+    """The builder contract of docs/trackers.md: ``(checkpoint=None, pretrained=False, **overrides)``, so a recipe or
+    script can build any registered tracker the same way; ``pretrained`` without bundled weights says so."""
+    import inspect
+
+    for name in fa.trackers.list():
+        parameters = inspect.signature(fa.trackers.get(name).build_network).parameters
+        assert parameters["checkpoint"].default is None and parameters["pretrained"].default is False, name
+        assert any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()), name
+    with pytest.raises(FileNotFoundError, match="no bundled weights for 'dimp50'.*pass checkpoint=PATH"):
+        fa.trackers.create("dimp50", pretrained=True)
