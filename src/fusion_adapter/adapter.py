@@ -35,7 +35,7 @@ from torch import nn
 from .binding import TrackerBinding
 from .errors import FusionAdapterError
 from .nn.linear import linear
-from .nn.normalization import InstanceL2Norm
+from .nn.normalization import InstanceL2Norm, head_feature_scale
 from .precision import compute_dtype
 
 #: The newest config version this release reads. A config is written with the oldest version that describes it:
@@ -142,6 +142,12 @@ class AdapterConfig:
                 f'residual={self.residual!r} starts from a zero-initialised last layer of phi, so it needs '
                 'projection="mlp"; keep phi or use residual="none"'
             )
+
+    @property
+    def l2_norm_scale(self) -> float:
+        """The InstanceL2Norm scale of an ``out_norm='l2'`` output: ``out_norm_scale``, else pytracking's
+        sqrt(1 / main_dim) for a 1 x 1 filter."""
+        return self.out_norm_scale if self.out_norm_scale is not None else head_feature_scale(self.main_dim)
 
     @property
     def num_tokens(self) -> int:
@@ -373,8 +379,7 @@ class FeatureFusionAdapter(nn.Module):
             else None
         )
         if cfg.out_norm == "l2":
-            scale = cfg.out_norm_scale if cfg.out_norm_scale is not None else math.sqrt(1.0 / cfg.main_dim)
-            self.out_norm = InstanceL2Norm(scale=scale)
+            self.out_norm = InstanceL2Norm(scale=cfg.l2_norm_scale)
         elif cfg.out_norm == "instance":
             self.out_norm = nn.InstanceNorm2d(cfg.main_dim)
         else:

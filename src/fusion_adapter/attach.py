@@ -949,8 +949,7 @@ def attach(
                 f"the adapter has main_dim={config.main_dim} but {tracker_name or 'the binding'} fuses "
                 f"{binding.feature_dim}-channel features; build it with main_dim={binding.feature_dim}"
             )
-        wanted = binding.output_norm_scale
-        scale = config.out_norm_scale if config.out_norm_scale is not None else (1.0 / config.main_dim) ** 0.5
+        wanted, scale = binding.output_norm_scale, config.l2_norm_scale
         if config.out_norm == "l2" and wanted is None:
             raise FusionAdapterError(
                 f"the adapter ends in an InstanceL2Norm but {tracker_name or 'the binding'} fuses raw features "

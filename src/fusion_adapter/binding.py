@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from .errors import FusionAdapterError, UnknownNameError
+from .nn.normalization import head_feature_scale
 from .spec import HookSpec
 
 IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
@@ -214,7 +215,7 @@ class TrackerBinding:
         (None for raw features)."""
         if self.feature_norm == "none":
             return None
-        return self.feature_norm_scale if self.feature_norm_scale is not None else (1.0 / self.feature_dim) ** 0.5
+        return self.feature_norm_scale if self.feature_norm_scale is not None else head_feature_scale(self.feature_dim)
 
     def adapter_defaults(self) -> dict[str, Any]:
         """The adapter options this binding fixes: ``main_dim`` and the output normalisation."""

@@ -48,6 +48,10 @@ class LocalizationParams:
         return cls(**{f.name: getattr(settings, f.name) for f in fields(cls)})
 
 
+#: pytracking's thresholds, which the flat parameter classes of DiMP, ATOM and ToMP take as their defaults.
+DEFAULT_LOCALIZATION = LocalizationParams()
+
+
 @dataclass(frozen=True)
 class Localization:
     """Outcome of :func:`localize`: the ``flag``, the chosen cell ``peak`` (row, col), the map's maximum

@@ -14,13 +14,13 @@ from dataclasses import dataclass
 from ...errors import FusionAdapterError
 from .augmentation import DIMP_AUGMENTATION, AugmentationParams
 from .iou_refine import BoxRefinementParams
-from .localization import LocalizationParams
+from .localization import DEFAULT_LOCALIZATION, LocalizationParams
 from .patches import BORDER_MODES
 
 __all__ = ["OnlineTrackerParams"]
 
 # The flat fields below are pytracking's parameter-file names; their defaults are these settings' own.
-_LOCALIZE, _REFINE = LocalizationParams(), BoxRefinementParams()
+_REFINE = BoxRefinementParams()
 
 
 @dataclass
@@ -46,11 +46,11 @@ class OnlineTrackerParams:
     init_samples_minimum_weight: float | None = 0.25
     # Localisation.
     advanced_localization: bool = True
-    target_not_found_threshold: float = _LOCALIZE.target_not_found_threshold
-    distractor_threshold: float = _LOCALIZE.distractor_threshold
-    hard_negative_threshold: float = _LOCALIZE.hard_negative_threshold
-    target_neighborhood_scale: float = _LOCALIZE.target_neighborhood_scale
-    displacement_scale: float = _LOCALIZE.displacement_scale
+    target_not_found_threshold: float = DEFAULT_LOCALIZATION.target_not_found_threshold
+    distractor_threshold: float = DEFAULT_LOCALIZATION.distractor_threshold
+    hard_negative_threshold: float = DEFAULT_LOCALIZATION.hard_negative_threshold
+    target_neighborhood_scale: float = DEFAULT_LOCALIZATION.target_neighborhood_scale
+    displacement_scale: float = DEFAULT_LOCALIZATION.displacement_scale
     hard_negative_learning_rate: float = 0.02
     update_scale_when_uncertain: bool = True
     target_inside_ratio: float = 0.2

@@ -34,12 +34,10 @@ from ...attach import check_attached
 from ...binding import IMAGENET, label_sigma
 from ...errors import FusionAdapterError, StateError
 from ..common.frames import check_box, check_frame_size, frame_to_tensor
-from ..common.localization import LocalizationParams, localize
+from ..common.localization import DEFAULT_LOCALIZATION, LocalizationParams, localize
 from ..common.patches import sample_patch
 from ..common.tracker import FamilyTracker
 from .training import SEARCH_AREA_FACTOR, gaussian_labels, ltrb_targets
-
-_LOCALIZE = LocalizationParams()  # the localisation defaults, which ToMP's parameter file shares
 
 
 @dataclass
@@ -49,11 +47,11 @@ class ToMPTrackerParams:
     search_area_scale: float = SEARCH_AREA_FACTOR
     sample_memory_size: int = 2
     conf_ths: float = 0.9
-    target_not_found_threshold: float = _LOCALIZE.target_not_found_threshold
-    distractor_threshold: float = _LOCALIZE.distractor_threshold
-    hard_negative_threshold: float = _LOCALIZE.hard_negative_threshold
-    target_neighborhood_scale: float = _LOCALIZE.target_neighborhood_scale
-    displacement_scale: float = _LOCALIZE.displacement_scale
+    target_not_found_threshold: float = DEFAULT_LOCALIZATION.target_not_found_threshold
+    distractor_threshold: float = DEFAULT_LOCALIZATION.distractor_threshold
+    hard_negative_threshold: float = DEFAULT_LOCALIZATION.hard_negative_threshold
+    target_neighborhood_scale: float = DEFAULT_LOCALIZATION.target_neighborhood_scale
+    displacement_scale: float = DEFAULT_LOCALIZATION.displacement_scale
     search_area_rescaling_at_occlusion: bool = True
     border_mode: str = "inside_major"
     patch_max_scale_change: float = 1.5
