@@ -58,3 +58,21 @@ def test_the_atom_classifier_signal_is_learnt_on_the_train_frames_and_reaches_th
     assert features.grad.abs().sum() > 0   # differentiable: the adapter gets the classifier's signal
     with pytest.raises(fa.FusionAdapterError, match="classifier_weight must be >= 0"):
         dataclasses.replace(objective, classifier_weight=-1.0)
+
+
+def test_dimps_filter_learner_sees_fused_features_of_the_train_and_the_test_frames_in_training():
+    fused = _fused("dimp_tiny")
+    objective = fused.binding.objective
+    batch = objective_batch(objective, sequences=2)
+    seen: list[int] = []
+    handle = fused.adapter.register_forward_hook(lambda module, args, out: seen.append(out.shape[0]))
+    try:
+        with torch.no_grad():
+            fused_scores = objective.forward(fused, batch)["target_scores"]
+    finally:
+        handle.remove()
+    # One call on the 3 x 2 train crops (the few-shot learner's samples), one on the 3 x 2 test crops.
+    assert seen == [objective.num_train_frames * 2, objective.num_test_frames * 2]
+    with torch.no_grad(), fused.disabled():
+        frozen_scores = objective.forward(fused, batch)["target_scores"]
+    assert not torch.allclose(fused_scores[0], frozen_scores[0])   # even the initial filter is learnt on them
