@@ -47,7 +47,9 @@ def test_round_trip_gives_the_same_function_and_description(saved):
     torch.testing.assert_close(loaded.eval()(main, side), adapter(main, side), rtol=0, atol=0)
     assert info.config == adapter.config and info.library_version == fa.__version__
     assert info.hook_spec == TINY_SPEC and info.feature_dim == 8
-    assert info.side == "tiny_side" and info.side_config == {"channels": 6} and info.training == {"epochs": 3}
+    assert info.side_name == "tiny_side" and info.side_config == {"channels": 6} and info.training == {"epochs": 3}
+    with pytest.warns(DeprecationWarning, match="AdapterInfo.side is deprecated; use AdapterInfo.side_name"):
+        assert info.side == "tiny_side"
 
 
 def test_directory_holds_only_the_adapter(saved):
@@ -170,7 +172,7 @@ def test_a_hand_saved_adapter_rebuilds_its_trained_side_branch(tmp_path):
     adapter = fa.FeatureFusionAdapter(64, (128,), d_model=32, num_layers=1, nhead=4, dim_feedforward=64)
     fa.save_adapter(tmp_path / "a", adapter, tracker="tomp_tiny", side=side)
     info = fa.load_adapter(tmp_path / "a")[1]
-    assert info.side == "trans2seg_tiny" and info.side_config == {"pretrained": True}
+    assert info.side_name == "trans2seg_tiny" and info.side_config == {"pretrained": True}
     rebuilt = fa.load_fused(tmp_path / "a", pretrained=True)
     for (name, a), (_, b) in zip(side.state_dict().items(), rebuilt.side[0].state_dict().items(), strict=True):
         assert torch.equal(a, b), name

@@ -227,7 +227,7 @@ def test_a_new_family_goes_through_attach_training_resume_runner_checkpoints_and
     # branch from its registry record; the runner drives its online tracker
     loaded = fa.load_fused(straight.adapter_dir)
     info = loaded.adapter.checkpoint_info
-    assert info.tracker == "toy" and info.side == "toy_side" and info.side_config == {}
+    assert info.tracker == "toy" and info.side_name == "toy_side" and info.side_config == {}
     torch.testing.assert_close(loaded.adapter.state_dict()["query"], fused.adapter.state_dict()["query"])
     sequences = list(fa.data.load_totb(synthetic_tiny, split="classes:GlassBall"))
     summary = fa.eval.run_tracker(loaded.online_tracker(), sequences, tmp_path / "results", progress=False)

@@ -22,7 +22,7 @@ from fusion_adapter.train import (
     TwoStepTrainer,
     build_fused,
 )
-from fusion_adapter.train.checkpoints import list_checkpoints, load_checkpoint
+from fusion_adapter.train.checkpoints import list_checkpoints, read_run_checkpoint
 from fusion_adapter.train.interrupts import TrainingInterrupted
 from tests.helpers import TINY_RECIPE, tiny_recipe
 
@@ -105,13 +105,13 @@ def test_interrupted_and_resumed_run_matches_an_uninterrupted_one(root, tmp_path
     assert steps_logged(tmp_path / "resumed") == [1, 2, 3, 4, 5, 6]
 
     adapter, info = fa.load_adapter(tmp_path / "resumed" / "adapter")
-    assert info.tracker == "tomp_tiny" and info.side == "trans2seg_tiny"
+    assert info.tracker == "tomp_tiny" and info.side_name == "trans2seg_tiny"
     assert info.extra["recipe"] == recipe.to_dict()
     assert set(info.extra["final_losses"]) >= {"loss", "loss_giou", "loss_clf"}
     assert adapter.side_only is False
     log = (tmp_path / "resumed" / "train.log").read_text()
     assert "frozen tensors before training" in log and "(unchanged)" in log
-    tensors, state = load_checkpoint(list_checkpoints(tmp_path / "resumed" / "checkpoints")[-1][1])
+    tensors, state = read_run_checkpoint(list_checkpoints(tmp_path / "resumed" / "checkpoints")[-1][1])
     assert (state["progress"]["epoch"], state["progress"]["step"]) == (3, 6) and "rng.0" in tensors
     assert state["optimization"]["scheduler"] is not None and state["settings"]["recipe"] == recipe.to_dict()
     optimized = {k.split(".")[1] for k in tensors if k.startswith("optimizer.")}
@@ -134,7 +134,7 @@ def test_ctrl_c_stops_after_the_step_and_resumes_exactly_inside_the_epoch(root, 
     assert caught.value.checkpoint == tmp_path / "run" / "checkpoints" / "interrupted.safetensors"
     assert caught.value.checkpoint.is_file()
     assert [e for e, _ in list_checkpoints(tmp_path / "run" / "checkpoints")] == [1]
-    _, state = load_checkpoint(caught.value.checkpoint)
+    _, state = read_run_checkpoint(caught.value.checkpoint)
     assert (state["progress"]["epoch"], state["progress"]["batch"], state["progress"]["step"]) == (1, 2, 4)
     assert signal.getsignal(signal.SIGINT) is handler  # the trainer's handler is removed again
     resumed = train(recipe, tmp_path / "run", resume=True)

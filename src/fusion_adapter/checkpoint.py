@@ -107,9 +107,15 @@ class AdapterInfo:
     path: Path | None = None
 
     @property
-    def side(self) -> str | None:
+    def side_name(self) -> str | None:
         """The registry name of the side branch (one branch; None when it was not made by the registry)."""
         return self.sides[0].get("name") if len(self.sides) == 1 else None
+
+    @property
+    def side(self) -> str | None:
+        """Deprecated name of :attr:`side_name` (``side`` is a branch module everywhere else)."""
+        warnings.warn("AdapterInfo.side is deprecated; use AdapterInfo.side_name", DeprecationWarning, stacklevel=2)
+        return self.side_name
 
     @property
     def side_config(self) -> dict[str, Any] | None:

@@ -29,7 +29,7 @@ from fusion_adapter import fileio
 from fusion_adapter.checkpoint import CONFIG_FILE, WEIGHTS_FILE
 from fusion_adapter.cli import main
 from fusion_adapter.eval.runner import read_results, write_results
-from fusion_adapter.train.checkpoints import load_checkpoint, save_checkpoint
+from fusion_adapter.train.checkpoints import read_run_checkpoint, write_run_checkpoint
 from fusion_adapter.train.lock import LOCK_FILE, RunLock, RunLockedError
 from tests.helpers import TINY_RECIPE, tiny_recipe
 from tests.test_tomp_tracker import synthetic_sequence
@@ -148,7 +148,7 @@ def test_interrupted_and_killed_runs_resume_to_the_weights_of_an_uninterrupted_r
     code, err = _finish(_start(command[1:], fault="sigkill", at=2))
     assert code == -signal.SIGKILL, err[-2000:]
     assert "left by a run that is no longer running" in (out / "train.log").read_text()
-    _, state = load_checkpoint(out / "checkpoints" / "epoch-0002.safetensors")
+    _, state = read_run_checkpoint(out / "checkpoints" / "epoch-0002.safetensors")
     assert state["progress"]["step"] == 4
 
     # 4. resumed to the end in this process; the same adapter as a run never stopped
@@ -199,11 +199,11 @@ def _no_temporaries(folder: Path) -> bool:
 
 def test_a_full_disk_during_a_checkpoint_write_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
     path = tmp_path / "checkpoints" / "epoch-0001.safetensors"
-    save_checkpoint(path, {"w": torch.ones(64)}, {"progress": {"step": 1}})
+    write_run_checkpoint(path, {"w": torch.ones(64)}, {"progress": {"step": 1}})
     _full_disk(monkeypatch)
     with pytest.raises(OSError, match="No space left"):
-        save_checkpoint(path, {"w": torch.zeros(64)}, {"progress": {"step": 2}})
-    tensors, meta = load_checkpoint(path)
+        write_run_checkpoint(path, {"w": torch.zeros(64)}, {"progress": {"step": 2}})
+    tensors, meta = read_run_checkpoint(path)
     assert torch.equal(tensors["w"], torch.ones(64)) and meta["progress"]["step"] == 1
     assert _no_temporaries(tmp_path)
 

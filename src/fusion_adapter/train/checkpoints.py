@@ -29,8 +29,8 @@ __all__ = [
     "checkpoint_candidates",
     "checkpoint_path",
     "list_checkpoints",
-    "load_checkpoint",
-    "save_checkpoint",
+    "read_run_checkpoint",
+    "write_run_checkpoint",
 ]
 
 CHECKPOINT_FORMAT = "fusion-adapter-train/2"
@@ -59,7 +59,7 @@ def list_checkpoints(directory: Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
-def save_checkpoint(
+def write_run_checkpoint(
     path: Path,
     tensors: Mapping[str, torch.Tensor],
     metadata: Mapping[str, Any],
@@ -70,8 +70,8 @@ def save_checkpoint(
     atomic_write_bytes(path, save_safetensors_bytes(payload, metadata=text))
 
 
-def load_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """Read a :func:`save_checkpoint` file: (tensors, metadata); an unreadable file names the fix."""
+def read_run_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Read a :func:`write_run_checkpoint` file: (tensors, metadata); an unreadable file names the fix."""
     try:
         with safe_open(str(path), framework="pt") as handle:
             raw = handle.metadata() or {}

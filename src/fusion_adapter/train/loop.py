@@ -48,11 +48,11 @@ from .checkpoints import (
     checkpoint_candidates,
     checkpoint_path,
     list_checkpoints,
-    load_checkpoint,
     load_optimizer,
     optimizer_tensors,
     prefixed,
-    save_checkpoint,
+    read_run_checkpoint,
+    write_run_checkpoint,
 )
 from .interrupts import Interrupts, TrainingInterrupted
 from .lock import RunLock
@@ -241,7 +241,7 @@ class TrainingLoop:
         skipped: list[str] = []
         for path in candidates:
             try:
-                tensors, metadata = load_checkpoint(path)
+                tensors, metadata = read_run_checkpoint(path)
             except UnreadableCheckpointError as exc:
                 skipped.append(str(exc))
                 continue
@@ -272,7 +272,7 @@ class TrainingLoop:
         tensors = {f"state.{k}": v for k, v in self.job.state_tensors().items()}
         tensors.update({f"optimizer.{k}": v for k, v in optimizer_state.items()})
         tensors.update({f"rng.{rank}": payload for rank, payload in enumerate(rng)})
-        save_checkpoint(
+        write_run_checkpoint(
             path,
             tensors,
             {
