@@ -41,7 +41,7 @@ def run_once(
     tracker: str, config: str, benchmark: Path, split: str, out: Path, timeout: float
 ) -> tuple[float, float]:
     """(tracker FPS, throughput in frames per wall-clock second) of one ``track`` command; (nan, nan) when it ran
-    past ``timeout`` seconds."""
+    past ``timeout`` seconds, (inf, inf) when the command refused the configuration (exit status 1)."""
     options = []
     if config != "default":
         workers, threads = config.split("x")
@@ -56,6 +56,9 @@ def run_once(
         )
     except subprocess.TimeoutExpired:
         return math.nan, math.nan
+    except subprocess.CalledProcessError as failed:
+        print(f"{tracker} {config}: {failed.stderr.strip().splitlines()[-1]}", flush=True)
+        return math.inf, math.inf
     wall = time.perf_counter() - start
     match = FPS_LINE.search(done.stdout)
     if match is None:
@@ -95,7 +98,10 @@ def main() -> None:
         for config in args.configs:
             runs = results[(tracker, config)]
             fps, wall = (statistics.median(r[i] for r in runs) for i in (0, 1))
-            cells.append(f"> {args.timeout:.0f} s" if math.isnan(fps) else f"{fps:.1f} / {wall:.1f}")
+            if math.isinf(fps):
+                cells.append("refused")
+            else:
+                cells.append(f"> {args.timeout:.0f} s" if math.isnan(fps) else f"{fps:.1f} / {wall:.1f}")
         print(f"| {tracker} | " + " | ".join(cells) + " |")
 
 
