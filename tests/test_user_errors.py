@@ -34,3 +34,14 @@ def test_a_compiled_network_is_a_named_error_and_still_a_type_error():
             fa.attach(compiled, adapter, side, tracker="tomp_tiny")
     with pytest.raises(OptionError, match="adapter must be a fa.FeatureFusionAdapter"):
         fa.attach(net, object(), side, tracker="tomp_tiny")
+
+
+def test_create_tracker_builds_the_network_and_its_tracker_with_their_own_options():
+    """One call for a frozen tracker: network options as keywords, the tracker's parameters in params=."""
+    tracker = fa.trackers.create_tracker("tomp_tiny", pretrained=True, params={"sample_memory_size": 3})
+    assert tracker.params.sample_memory_size == 3 and tracker.provenance["tracker"] == "tomp_tiny"
+    assert tracker.provenance["adapter"] is None
+    with pytest.raises(OptionError, match=r"sample_memory_size.*parameters go in params=\{\.\.\.\}"):
+        fa.trackers.create_tracker("tomp_tiny", pretrained=True, sample_memory_size=3)
+    with pytest.raises(OptionError, match="unknown ToMP tracker parameter.*'sample_memory'"):
+        fa.trackers.create_tracker("tomp_tiny", pretrained=True, params={"sample_memory": 3})

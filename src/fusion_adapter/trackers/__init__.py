@@ -1,17 +1,19 @@
-"""Tracker bindings: ``fa.trackers.list() / get(name) / create(name, **kwargs)``.
+"""Tracker bindings: ``fa.trackers.list() / get(name) / create(name, **kwargs) / create_tracker(name)``.
 
-Each family lives in its own folder (tomp/, ...) and registers its bindings when imported here;
-the contract a family implements is ``fusion_adapter.binding`` (``TrackerBinding``, ``Objective``).
+Each family lives in its own folder (tomp/, dimp/, atom/, ostrack/) and registers its bindings; the registry
+imports them on first use (``builtin.py``), so importing this name space loads no family. The contract a family
+implements is ``fusion_adapter.binding`` (``TrackerBinding``, ``Objective``).
 """
 
 from __future__ import annotations
 
 import builtins
+from collections.abc import Mapping
 from typing import Any
 
 from torch import nn
 
-from ..errors import FusionAdapterError
+from ..errors import FusionAdapterError, OptionError
 from ..registry import TRACKERS, TrackerBinding
 
 
@@ -30,18 +32,25 @@ def create(name: str, **kwargs: Any) -> nn.Module:
     return TRACKERS.create(name, **kwargs)
 
 
-def create_tracker(name: str, **network_kwargs: Any) -> Any:
-    """The online tracker (``initialize`` / ``track``) of binding ``name``, its network built with network_kwargs.
+def create_tracker(name: str, *, params: Mapping[str, Any] | None = None, **network_kwargs: Any) -> Any:
+    """The online tracker (``initialize`` / ``track``) of binding ``name``: its network built with
+    ``network_kwargs`` (``checkpoint=PATH`` or ``pretrained=True``), its tracker with ``params`` (the family's
+    tracker-parameter fields, e.g. ToMPTrackerParams').
 
-    It carries ``provenance`` (the binding's name, no adapter, float32), which results records keep, so that
-    results of a plain tracker and of a fused one never mix in a folder.
+    This is how to get a frozen tracker; a fused one is ``fused.online_tracker(**params)``, and toolkits take
+    either through ``fa.integrations.online_tracker``. The tracker carries ``provenance`` (the binding's name,
+    no adapter, float32), which results records keep, so results of a plain and a fused tracker never mix.
     """
     from .. import precision as precisions
 
     binding = TRACKERS.get(name)
     if binding.tracker_factory is None:
         raise FusionAdapterError(f"tracker {name!r} has no online tracker to run; register one with tracker_factory=")
-    tracker = binding.tracker_factory(TRACKERS.create(name, **network_kwargs))
+    try:
+        net = TRACKERS.create(name, **network_kwargs)
+    except OptionError as exc:
+        raise OptionError(f"{exc} (the online tracker's parameters go in params={{...}})") from None
+    tracker = binding.tracker_factory(net, **dict(params or {}))
     tracker.provenance = {"tracker": name, "adapter": None, "adapter_sha256": None, **precisions.record(precisions.FP32)}
     return tracker
 

@@ -1,7 +1,7 @@
 """ATOM tracker family: atom (pytracking-compatible, ResNet-18) and atom_tiny (small, CPU-fast).
 
     net = fa.trackers.create("atom", checkpoint="atom_default.pth")    # pytracking checkpoint, strict
-    tracker = fa.trackers.get("atom").tracker_factory(net)             # initialize(image, box) / track(image)
+    tracker = fa.trackers.create_tracker("atom", checkpoint="atom_default.pth")  # initialize / track
     losses = fa.trackers.get("atom").objective.loss(net, batch)        # IoU-Net training objective (fa.Objective)
 
 Images enter ``feature_extractor`` (the ResNet); the adapter replaces the ``layer3`` entry (256 channels for ATOM,

@@ -1,7 +1,7 @@
 """DiMP tracker family: dimp50 and dimp18 (pytracking-compatible) and dimp_tiny (small, CPU-fast).
 
     net = fa.trackers.create("dimp50", checkpoint="dimp50.pth")        # pytracking checkpoint, strict
-    tracker = fa.trackers.get("dimp50").tracker_factory(net)           # initialize(image, box) / track(image)
+    tracker = fa.trackers.create_tracker("dimp50", checkpoint="dimp50.pth")  # initialize / track
     losses = fa.trackers.get("dimp50").objective.loss(net, batch)      # training objective (fa.Objective)
 
 Images enter ``feature_extractor`` (the ResNet); the adapter replaces the output of

@@ -2,7 +2,7 @@
 
     net = fa.trackers.create("ostrack256", checkpoint="OSTrack_ep0300.pth.tar")   # OSTrack's checkpoint, strict
     net = fa.trackers.create("ostrack256", ce_loc=())                            # vitb_256_mae_32x4_ep300 (no CE)
-    tracker = fa.trackers.get("ostrack256").tracker_factory(net)                  # initialize(image, box) / track()
+    tracker = fa.trackers.create_tracker("ostrack256", checkpoint="OSTrack_ep0300.pth.tar")  # initialize / track
     losses = fa.trackers.get("ostrack256").objective.loss(net, batch)             # OSTrack's loss (fa.Objective)
 
 Template and search images enter one ViT together (``backbone(z=template, x=search)``); the side branches see the

@@ -1,7 +1,7 @@
 """ToMP tracker family: tomp50 and tomp101 (pytracking-compatible) and tomp_tiny (small, CPU-fast).
 
     net = fa.trackers.create("tomp50", checkpoint="tomp50.pth.tar")   # pytracking checkpoint, strict
-    tracker = fa.trackers.get("tomp50").tracker_factory(net)           # initialize(image, box) / track(image)
+    tracker = fa.trackers.create_tracker("tomp50", checkpoint="tomp50.pth.tar")  # initialize / track
     losses = fa.trackers.get("tomp50").objective.loss(net, batch)       # training objective (fa.Objective)
 
 Images enter ``feature_extractor`` (the ResNet); the adapter replaces the output of
