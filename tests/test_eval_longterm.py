@@ -15,12 +15,11 @@ from fusion_adapter.eval import (
     confidence_path,
     evaluate_longterm,
     longterm,
-    longterm_thresholds,
     read_confidences,
     run_tracker,
-    vot_overlaps,
     write_results,
 )
+from fusion_adapter.eval.longterm import longterm_thresholds, vot_overlaps
 from tests.helpers import make_totb
 
 NAN = [math.nan] * 4

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fusion_adapter.eval import aggregate_ope, iou_continuous, iou_pixel_inclusive, ope
+from fusion_adapter.eval import aggregate_ope, ope
+from fusion_adapter.eval.metrics import iou_continuous, iou_pixel_inclusive
 
 GT = np.array([[10, 10, 20, 20]] * 4, dtype=float)
 ALL_T = 21  # success thresholds 0, 0.05, ..., 1

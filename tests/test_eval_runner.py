@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from fusion_adapter.data import load_totb
-from fusion_adapter.eval import Tracker, is_finished, read_results, run_tracker, times_path
+from fusion_adapter.eval import Tracker, read_results, run_tracker
+from fusion_adapter.eval.runner import is_finished, times_path
 from tests.helpers import make_totb
 
 

@@ -35,11 +35,11 @@ from fusion_adapter.eval import (
     ResultsMismatchError,
     evaluate,
     read_record,
-    record_path,
     results_path,
     run_tracker,
     write_results,
 )
+from fusion_adapter.eval.runner import record_path
 from tests.helpers import SIZE, frame_image, make_totb, write_sequence
 
 

@@ -15,7 +15,8 @@ from fusion_adapter.data import DataWarning, FrameReadError, load_image_folder, 
 from fusion_adapter.data.readers import parse_flags
 from fusion_adapter.data.sequence import read_image
 from fusion_adapter.errors import FusionAdapterError
-from fusion_adapter.eval import CONVENTIONS, iou_continuous, iou_pixel_inclusive, ope, read_results
+from fusion_adapter.eval import CONVENTIONS, ope, read_results
+from fusion_adapter.eval.metrics import iou_continuous, iou_pixel_inclusive
 from tests.helpers import write_sequence
 
 SETTINGS = settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -7,24 +7,22 @@
     lt = fa.eval.longterm([boxes], [scores], [gt_with_nan_rows], image_sizes=[(w, h)])   # VOT Pr / Re / F
     rgbt = fa.eval.rgbt([boxes], [gt], convention="lasher")                            # PR / NPR / SR
 
+These are the names a user calls; the building blocks (IoU conventions, per-frame errors, the runner's record
+and path helpers) stay in their modules: ``fa.eval.metrics``, ``runner``, ``results``, ``longterm``, ``rgbt``.
 Light to import: numpy and tqdm only; matplotlib loads when a plot is drawn.
 """
 
-from .longterm import FIRST_FRAME_RULES, LongTermResult, longterm, longterm_thresholds, vot_overlaps
+from .longterm import LongTermResult, longterm
 from .metrics import (
     CONVENTIONS,
     NORM_PRECISION_THRESHOLDS,
     PRECISION_THRESHOLDS,
     SUCCESS_THRESHOLDS,
-    FrameErrors,
     OPEResult,
     aggregate_ope,
-    center_errors,
-    iou_continuous,
-    iou_pixel_inclusive,
     ope,
 )
-from .protocol import Box, Tracker
+from .protocol import Tracker
 from .report import (
     Table,
     attribute_table,
@@ -47,37 +45,25 @@ from .results import (
     evaluate_longterm,
     evaluate_rgbt,
     read_confidences,
-    record_mismatch,
 )
-from .rgbt import RGBT_CONVENTIONS, RGBTResult, rgbt
+from .rgbt import RGBTResult, rgbt
 from .runner import (
     RunSummary,
-    check_first_box,
     confidence_path,
-    distributed_shard,
-    is_finished,
     read_record,
     read_results,
-    record_path,
     results_path,
-    run_provenance,
     run_tracker,
-    sequence_record,
-    times_path,
     track_sequence,
     write_results,
 )
 
 __all__ = [
     "CONVENTIONS",
-    "FIRST_FRAME_RULES",
     "NORM_PRECISION_THRESHOLDS",
     "PRECISION_THRESHOLDS",
-    "RGBT_CONVENTIONS",
     "SUCCESS_THRESHOLDS",
-    "Box",
     "Evaluation",
-    "FrameErrors",
     "LongTermResult",
     "MetricEvaluation",
     "OPEResult",
@@ -89,18 +75,11 @@ __all__ = [
     "TrackerEvaluation",
     "aggregate_ope",
     "attribute_table",
-    "center_errors",
-    "check_first_box",
     "confidence_path",
-    "distributed_shard",
     "evaluate",
     "evaluate_longterm",
     "evaluate_rgbt",
-    "iou_continuous",
-    "iou_pixel_inclusive",
-    "is_finished",
     "longterm",
-    "longterm_thresholds",
     "metric_sequence_table",
     "metric_summary_table",
     "ope",
@@ -110,18 +89,12 @@ __all__ = [
     "read_confidences",
     "read_record",
     "read_results",
-    "record_mismatch",
-    "record_path",
     "results_path",
     "rgbt",
-    "run_provenance",
     "run_tracker",
-    "sequence_record",
     "sequence_table",
     "summary_table",
-    "times_path",
     "track_sequence",
-    "vot_overlaps",
     "write_metric_report",
     "write_report",
     "write_results",

@@ -413,10 +413,10 @@ def _score(output: Any, sequence: str, frame: int) -> float:
 
 
 def track_sequence(
-    tracker: Tracker, sequence: TrackingSequence, on_frames: Callable[[int], None] | None = None
+    online_tracker: Tracker, sequence: TrackingSequence, on_frames: Callable[[int], None] | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Run one sequence: initialise on frame 0 with its ground truth, track the rest; boxes and seconds."""
-    boxes, times, _ = _track_scored(tracker, sequence, on_frames)
+    boxes, times, _ = _track_scored(online_tracker, sequence, on_frames)
     return boxes, times
 
 
@@ -539,7 +539,7 @@ def distributed_shard() -> tuple[int, int]:
 
 
 def run_tracker(
-    tracker: TrackerOrFactory,
+    online_tracker: TrackerOrFactory,
     dataset: Sequence[TrackingSequence],
     results_dir: str | Path,
     *,
@@ -553,7 +553,7 @@ def run_tracker(
 ) -> RunSummary:
     """Track every unfinished sequence of ``dataset`` and write its results (and record) into ``results_dir``.
 
-    ``tracker`` is a protocol object (re-initialised on every sequence) or a zero-argument factory
+    ``online_tracker`` is a protocol object (re-initialised on every sequence) or a zero-argument factory
     called once per sequence. ``workers`` > 1 starts that many processes, each with ``threads`` intra-op
     threads (default: this process's torch threads shared out over the workers, at least 1; with one
     worker the run uses them all); one-thread workers are forked, others spawned (the tracker must then
@@ -575,7 +575,7 @@ def run_tracker(
     world_size = env_world if world_size is None else world_size
     if not 0 <= rank < world_size:
         raise FusionAdapterError(f"rank {rank} is not in range for world_size {world_size}")
-    run = run_provenance(tracker, provenance)
+    run = run_provenance(online_tracker, provenance)
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
     summary = RunSummary(results_dir)
@@ -610,7 +610,7 @@ def run_tracker(
     summary.threads = threads_per_worker(summary.workers, threads)
     start_method = "fork"
     if summary.workers > 1 and summary.threads > 1:
-        start_method, summary.threads = _start_method(tracker, summary.threads, explicit=threads is not None)
+        start_method, summary.threads = _start_method(online_tracker, summary.threads, explicit=threads is not None)
     for sequence in todo:
         records[sequence.name] = {**records[sequence.name], "threads": summary.threads}
     bar = tqdm(total=sum(len(s) for s in todo), unit="frame", disable=not progress, desc=f"tracking ({len(todo)} seq)")
@@ -629,10 +629,10 @@ def run_tracker(
     try:
         if summary.workers == 1:
             with using_threads(summary.threads):
-                _run_shard(tracker, todo, results_dir, on_error, handle, records)
+                _run_shard(online_tracker, todo, results_dir, on_error, handle, records)
         else:
             _run_parallel(
-                tracker, todo, results_dir, on_error, (summary.workers, summary.threads, start_method), handle, records
+                online_tracker, todo, results_dir, on_error, (summary.workers, summary.threads, start_method), handle, records
             )
     finally:
         bar.close()
