@@ -83,6 +83,9 @@ def test_another_preparation_of_the_same_sensor_and_a_split_that_does_not_take_t
         fa.eval.evaluate(depthtrack, {"gray": gray})
     _edit_record(gray, "walker", split="names:walk*&names:!Cup*")  # a split the sequence is in: it fits
     assert fa.eval.evaluate(depthtrack, {"gray": gray}).adjusted == {}
+    _edit_record(gray, "walker", aux="depth")  # a damaged record: an error, never a traceback
+    with pytest.raises(ResultsMismatchError, match="its record's aux 'depth' is not a sensor description"):
+        fa.eval.evaluate(depthtrack, {"gray": gray})
 
 
 def test_records_of_older_releases_are_kept_and_scored_with_a_note_saying_what_was_not_checked(

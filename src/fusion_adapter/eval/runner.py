@@ -332,7 +332,9 @@ def made_on_mismatch(record: Mapping[str, Any], sequence: TrackingSequence) -> M
                 found.differences.append(
                     f"it was tracked in split {split!r}, which does not take sequence {sequence.name}"
                 )
-    if "aux" in record:
+    if "aux" in record and record["aux"] is not None and not isinstance(record["aux"], Mapping):
+        found.differences.append(f"its record's aux {record['aux']!r} is not a sensor description")
+    elif "aux" in record:
         recorded = _as_json(sensor_record(record["aux"]))
         current = _as_json(sensor_record(sequence.meta.get("aux")))
         modalities = [None if r is None else r.get("modality", "?") for r in (recorded, current)]
@@ -631,9 +633,8 @@ def run_tracker(
             with using_threads(summary.threads):
                 _run_shard(online_tracker, todo, results_dir, on_error, handle, records)
         else:
-            _run_parallel(
-                online_tracker, todo, results_dir, on_error, (summary.workers, summary.threads, start_method), handle, records
-            )
+            how = (summary.workers, summary.threads, start_method)
+            _run_parallel(online_tracker, todo, results_dir, on_error, how, handle, records)
     finally:
         bar.close()
     order = {s.name: i for i, s in enumerate(todo)}
