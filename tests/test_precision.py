@@ -318,7 +318,7 @@ def test_track_records_the_precision_and_refuses_to_mix_precisions(synthetic_tin
     assert (record["precision"], record["precision_requested"], record["tracker_precision"]) == (
         "bfloat16", "bf16", "float32"
     )  # fmt: skip
-    assert main(args) == 1  # an fp32 run never keeps bf16 results
+    assert main([*args, "--resume"]) == 1  # an fp32 run never keeps bf16 results
     assert "made with precision 'bfloat16' (this run: 'float32')" in capsys.readouterr().err
     whole = tmp_path / "whole"
     assert main(["track", "--tracker", "tomp_tiny", "--pretrained", "--dataset-root", str(synthetic_tiny),

@@ -19,7 +19,7 @@ def test_track_writes_results_and_resumes(synthetic_tiny, tmp_path, capsys):
     assert len(first.splitlines()) == len(fa.data.load_totb(synthetic_tiny)["Beaker_1"].gt_boxes)
     assert "tracked 3 sequence(s)" in capsys.readouterr().out
     stamps = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
-    assert main(args) == 0
+    assert main([*args, "--resume"]) == 0
     rerun = capsys.readouterr().out
     assert "tracked 0 sequence(s)" in rerun and "3 already finished" in rerun
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == stamps  # nothing was tracked or written again
@@ -64,3 +64,32 @@ def test_the_demos_write_under_runs_by_default():
 
     assert default_out(recipe_path("tomp_tiny-synthetic")) == Path("runs/demo")
     assert default_out(recipe_path("tomp_tiny-depth-camouflage")) == Path("runs/demo-tomp_tiny-depth-camouflage")
+
+
+def test_a_used_results_folder_needs_resume_or_restart(synthetic_tiny, tmp_path, capsys):
+    """The one resume rule of every command that writes a run: a folder with results is refused, naming what it
+    holds, unless --resume (finished sequences kept) or --restart (their files deleted, all tracked again)."""
+    import pytest
+
+    out = tmp_path / "results"
+    args = ["track", "--tracker", "tomp_tiny", "--pretrained", "--dataset-root", str(synthetic_tiny), "--out", str(out),
+            "--split", "classes:Beaker,GlassBall", "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    quiet = capsys.readouterr().out
+    assert "precision:" not in quiet and "tracked 2 sequence(s)" in quiet
+    (out / "notes.md").write_text("mine")  # not a result: left alone by --restart
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert "already holds the results of 2 sequence(s) (Beaker_1, GlassBall_1); pass --resume" in err
+    assert "--restart to track every sequence again" in err
+    stamp = (out / "Beaker_1.txt").stat().st_mtime_ns
+    assert main([*args, "--resume"]) == 0 and "2 already finished" in capsys.readouterr().out
+    assert (out / "Beaker_1.txt").stat().st_mtime_ns == stamp
+    (out / "Beaker_1.txt").write_text("0\t0\t1\t1\n")  # a damaged file: --restart tracks it again
+    assert main([*args, "--restart"]) == 0
+    restarted = capsys.readouterr().out
+    assert "deleted the results of 2 sequence(s)" in restarted and "tracked 2 sequence(s)" in restarted
+    assert len((out / "Beaker_1.txt").read_text().splitlines()) > 1 and (out / "notes.md").read_text() == "mine"
+    with pytest.raises(SystemExit):
+        main([*args, "--resume", "--restart"])
+    assert "not allowed with argument" in capsys.readouterr().err

@@ -246,7 +246,7 @@ def test_eval_command_refuses_forces_and_pads(benchmark, tmp_path, capsys):
     assert main([*args, "--pad-results"]) == 0
 
 
-def test_track_command_records_tracker_and_adapter_checksum(synthetic_tiny, tmp_path):
+def test_track_command_records_tracker_and_adapter_checksum(synthetic_tiny, tmp_path, capsys):
     torch.manual_seed(0)
     adapter = fa.FeatureFusionAdapter(
         main_dim=64, side_dims=(128,), d_model=32, num_layers=1, nhead=4, dim_feedforward=64
@@ -260,7 +260,8 @@ def test_track_command_records_tracker_and_adapter_checksum(synthetic_tiny, tmp_
     assert record["tracker"] == "tomp_tiny" and record["adapter_sha256"] == identity  # weights and settings
     assert record["adapter"] == str((tmp_path / "adapter").resolve()) and record["pretrained"] is True
     assert record["split"] == "classes:Beaker&videos:1" and record["precision"] == "float32"
-    assert main(["track", "--tracker", "tomp_tiny", *common, "--out", str(tmp_path / "fused")]) == 1  # would mix
+    assert main(["track", "--tracker", "tomp_tiny", *common, "--out", str(tmp_path / "fused"), "--resume"]) == 1
+    assert "is already there but was made with" in capsys.readouterr().err  # the frozen tracker would mix in
 
 
 # --- item 3: frames after the last ground-truth box are reported --------------------------------------------------

@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .. import options
 from ..cli import usage_error
 
 if TYPE_CHECKING:
@@ -39,14 +40,8 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", default="totb", choices=dataset_kinds(), help="dataset layout (default: totb)")
     parser.add_argument("--split", help="named split: totem-train, totem-test, videos:1-10, ... (default: all)")
     parser.add_argument("--subset", help="GOT-10k subset folder: train, val or test")
-    parser.add_argument(
-        "--depth-form", choices=("gray", "jet"),
-        help="depthtrack / vot-rgbd: depth as one grey channel or a JET colour map (default gray)",
-    )
-    parser.add_argument(
-        "--infrared-form", choices=("gray", "rgb"),
-        help="lasher / rgbt234: infrared as one grey channel or three (default gray)",
-    )
+    options.add_depth_form(parser, "depthtrack / vot-rgbd depth frames")
+    options.add_infrared_form(parser, "lasher / rgbt234 infrared frames")
     parser.add_argument("--on-error", default="raise", choices=("raise", "skip"), help="bad sequences: stop or skip")
 
 
@@ -62,9 +57,9 @@ def load_dataset_from_args(args: argparse.Namespace):  # -> Dataset
     """The dataset the options of :func:`add_dataset_arguments` name; SystemExit(2) with a message on misuse."""
     from ..data.readers import load_dataset
 
-    options: dict[str, object] = {"on_error": args.on_error}
+    reader_options: dict[str, object] = {"on_error": args.on_error}
     if args.dataset not in _UNSPLIT:
-        options["split"] = args.split
+        reader_options["split"] = args.split
     elif args.split:
         usage_error(f"--split applies to benchmarks of several sequences, not {args.dataset}")
     for option, (reader_option, kinds) in _SENSOR_OPTIONS.items():
@@ -73,13 +68,14 @@ def load_dataset_from_args(args: argparse.Namespace):  # -> Dataset
             continue
         if args.dataset not in kinds:
             usage_error(f"--{option.replace('_', '-')} is for {' and '.join(kinds)}, not {args.dataset}")
-        options[reader_option] = {"form": form}
+        reader_options[reader_option] = {"form": form}
     if args.subset:
         if args.dataset != "got10k":
             usage_error("--subset is for GOT-10k (train, val or test)")
-        options["subset"] = args.subset
-    dataset = load_dataset(args.dataset, args.dataset_root, **options)
-    print(dataset.summary())
+        reader_options["subset"] = args.subset
+    dataset = load_dataset(args.dataset, args.dataset_root, **reader_options)
+    if not getattr(args, "quiet", False):
+        print(dataset.summary())
     return dataset
 
 

@@ -6,9 +6,13 @@ import argparse
 import shlex
 from pathlib import Path
 
+from .. import options, threads
 from .. import precision as precisions
-from .. import threads
+from ..errors import FusionAdapterError
 from .cli import add_dataset_arguments, load_dataset_from_args
+
+#: What each tracked sequence leaves in the results folder (``runner``'s names): boxes, times, scores, record.
+_RESULT_SUFFIXES = (".txt", "_time.txt", "_confidence.txt", "_record.json")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -16,13 +20,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--tracker", help="registered tracker binding to run as it is (see fusion-adapter list)")
     which.add_argument("--adapter", type=Path, help="adapter directory: runs its recorded tracker fused with it")
-    weights = parser.add_mutually_exclusive_group()
-    weights.add_argument("--checkpoint", type=Path, help="tracker network weights (pytracking .pth.tar or safetensors)")
-    weights.add_argument("--pretrained", action="store_true", help="use the weights bundled with the package")
+    options.add_weights(parser)
     parser.add_argument("--out", required=True, type=Path, help="results folder (<sequence>.txt, <sequence>_time.txt)")
+    options.add_resume(parser, "track")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (sequences are sharded)")
     threads.add_argument(parser, "the cores shared out over the workers, at least 1", per_worker=True)
     precisions.add_arguments(parser)
+    options.add_quiet(parser)
     parser.add_argument(
         "--allow-sensor-mismatch", action="store_true",
         help="track an adapter's second sensor on frames of another sensor or preparation (checked by default)",
@@ -41,6 +45,39 @@ def eval_command(args: argparse.Namespace) -> str:
     return shlex.join([*parts, "--results", str(args.out)])
 
 
+def tracked_sequences(out: Path) -> list[str]:
+    """The sequences a results folder holds results of (their boxes or records), sorted."""
+    if not out.is_dir():
+        return []
+    names = set()
+    for path in out.iterdir():
+        if path.name.endswith("_record.json"):
+            names.add(path.name[: -len("_record.json")])
+        elif path.suffix == ".txt" and not path.name.endswith(("_time.txt", "_confidence.txt")):
+            names.add(path.stem)
+    return sorted(names)
+
+
+def check_out_folder(out: Path, resume: bool, restart: bool) -> None:
+    """The one rule for a used output folder: refused unless ``--resume`` (finished sequences are kept when their
+    records match this run) or ``--restart`` (their result files are deleted and every sequence tracked again)."""
+    found = tracked_sequences(out)
+    if not found or resume:
+        return
+    if restart:
+        for name in found:
+            for suffix in _RESULT_SUFFIXES:
+                (out / f"{name}{suffix}").unlink(missing_ok=True)
+        print(f"--restart: deleted the results of {len(found)} sequence(s) in {out}")
+        return
+    shown = ", ".join(found[:3]) + (f" and {len(found) - 3} more" if len(found) > 3 else "")
+    raise FusionAdapterError(
+        f"{out} already holds the results of {len(found)} sequence(s) ({shown}); pass --resume to keep the finished "
+        "ones and track the rest (their records must match this run), --restart to track every sequence again "
+        "(their files are deleted), or choose another --out"
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     import fusion_adapter as fa
 
@@ -53,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
         network_kwargs["pretrained"] = True
     if args.tracker is not None:
         fa.trackers.get(args.tracker)  # an unknown name fails before any data is read
+    check_out_folder(args.out, args.resume, args.restart)
     dataset = load_dataset_from_args(args)
     provenance: dict[str, object] = {
         "checkpoint": None if args.checkpoint is None else str(args.checkpoint.resolve()),
@@ -80,10 +118,11 @@ def run(args: argparse.Namespace) -> int:
                   "nothing without --autocast-tracker; tracking in fp32")
             precision = precisions.Precision("fp32", precision.device_type, args.precision, "no adapter to run in it")
         provenance.update(precisions.record(precision, args.autocast_tracker))
-    print(f"precision: {precision.describe()} for {scope}")
+    if not args.quiet:
+        print(f"precision: {precision.describe()} for {scope}")
     summary = run_tracker(
-        tracker, dataset, args.out, workers=args.workers, on_error=args.on_error, provenance=provenance,
-        threads=args.threads,
+        tracker, dataset, args.out, workers=args.workers, on_error=args.on_error, progress=not args.quiet,
+        provenance=provenance, threads=args.threads,
     )  # fmt: skip
     print(f"{name}: {summary}")
     print(f"results in {args.out}; score them with: {eval_command(args)}")
