@@ -9,6 +9,8 @@ from types import ModuleType
 
 import pytest
 
+import fusion_adapter as fa
+
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 DEMO_TINY_RECIPE = Path(__file__).parent / "data" / "demo-tiny.toml"   # sized for the "tiny" preset
 
@@ -72,10 +74,13 @@ def test_examples_write_under_runs_by_default_and_answer_help(capsys) -> None:
     for name in ("attach_pytracking_tomp", "train_and_evaluate", "export_onnx", "track_rgbd"):
         out = load_example(name).parse_args([]).out
         assert out.parts[0] == "runs" and len(out.parts) == 2, (name, out)
-    for name in ("attach_pytracking_tomp", "train_and_evaluate", "export_onnx", "track_rgbd", "custom_side_branch"):
-        with pytest.raises(SystemExit) as stopped:
-            load_example(name).parse_args(["--help"])
-        assert stopped.value.code == 0 and "usage:" in capsys.readouterr().out
+    try:
+        for name in ("attach_pytracking_tomp", "train_and_evaluate", "export_onnx", "track_rgbd", "custom_side_branch"):
+            with pytest.raises(SystemExit) as stopped:
+                load_example(name).parse_args(["--help"])
+            assert stopped.value.code == 0 and "usage:" in capsys.readouterr().out
+    finally:  # importing custom_side_branch registers edge_cue; tests/test_side_example.py registers its own
+        fa.side_branches.unregister("edge_cue")
 
 
 def test_export_example_builds_the_adapter_the_tiny_recipe_trains() -> None:

@@ -28,8 +28,9 @@ ALLOWED = {*CORE, "nn", "trackers"}
 TRACKERS_PACKAGE_ALLOWED = {*CORE, "nn"}
 
 
-def _package_imports(path: Path, package: str) -> set[str]:
-    """The first component under ``fusion_adapter`` of every import in a module (relative imports resolved)."""
+def _imported_modules(path: Path, package: str) -> set[tuple[str, ...]]:
+    """The package-relative path of every ``fusion_adapter`` module a module imports (relative imports resolved),
+    at the top or inside a function."""
     tree = ast.parse(path.read_text())
     found = set()
     for node in ast.walk(tree):
@@ -40,15 +41,74 @@ def _package_imports(path: Path, package: str) -> set[str]:
                 targets = [parts] if node.module else [[*parts, alias.name] for alias in node.names]
             else:
                 targets = [node.module.split(".")] if node.module else []
-            for parts in targets:
-                if parts[0] == "fusion_adapter" and len(parts) > 1:
-                    found.add(parts[1])
         elif isinstance(node, ast.Import):
-            for alias in node.names:
-                parts = alias.name.split(".")
-                if parts[0] == "fusion_adapter" and len(parts) > 1:
-                    found.add(parts[1])
+            targets = [alias.name.split(".") for alias in node.names]
+        else:
+            continue
+        found.update(tuple(parts[1:]) for parts in targets if parts[0] == "fusion_adapter" and len(parts) > 1)
     return found
+
+
+def _package_imports(path: Path, package: str) -> set[str]:
+    """The first component under ``fusion_adapter`` of every import in a module."""
+    return {parts[0] for parts in _imported_modules(path, package)}
+
+
+#: Which parts each part of the package may import (besides itself). A family is ``trackers/<name>``; families
+#: share through ``trackers/common`` and ``nn``, never through each other. docs/design.md draws the same.
+COMMANDS = {"cli", "demo", "export_cli", "list_cli"}  # the command line: may import anything
+LAYERS: dict[str, set[str]] = {
+    "core": {"core", "nn", "trackers"},
+    "nn": {"core"},
+    "weights": {"core"},
+    "recipes": {"core"},
+    "options": set(),
+    "threads": {"core"},
+    "trackers": {"core", "nn", "weights", "trackers/common", "trackers/*"},
+    "trackers/common": {"core", "nn"},
+    "trackers/*": {"core", "nn", "weights", "trackers", "trackers/common"},
+    "data": {"core", "nn"},
+    "side": {"core", "nn", "weights", "data", "train", "options", "threads"},
+    "train": {"core", "nn", "data", "side", "recipes", "cli", "options", "threads"},
+    "eval": {"core", "data", "cli", "options", "threads"},
+    "integrations": {"core", "trackers", "data", "cli", "options", "threads"},
+}
+
+
+def _part_of(parts: tuple[str, ...]) -> str:
+    """The layer a package-relative module path belongs to (``trackers/tomp`` for a family's modules)."""
+    head = parts[0]
+    if head in CORE or head == "__version__":
+        return "core"
+    if head == "trackers" and len(parts) > 1 and (PACKAGE / "trackers" / parts[1]).is_dir():
+        return "trackers/common" if parts[1] == "common" else "trackers/*"
+    return head
+
+
+def _family_of(parts: tuple[str, ...]) -> str | None:
+    """The tracker family folder a module path is in (``common`` included), None outside the families."""
+    inside = parts[0] == "trackers" and len(parts) > 1 and (PACKAGE / "trackers" / parts[1]).is_dir()
+    return parts[1] if inside else None
+
+
+def test_every_part_imports_only_the_layers_below_it_and_families_never_each_other():
+    """The whole package, module by module: what docs/design.md draws is what the imports do."""
+    wrong = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        relative = path.relative_to(PACKAGE).with_suffix("").parts
+        package = ".".join(("fusion_adapter", *relative[:-1]))
+        part = _part_of(relative[:-1] if relative[-1] == "__init__" and len(relative) > 1 else relative)
+        if part in COMMANDS:
+            continue
+        allowed = LAYERS[part] | {part}
+        for target in _imported_modules(path, package):
+            target_part = _part_of(target)
+            if target_part not in allowed:
+                wrong.append(f"{'/'.join(relative)} ({part}) imports {'.'.join(target)} ({target_part})")
+            family, other = _family_of(relative), _family_of(target)
+            if part == "trackers/*" and other not in (None, "common", family):
+                wrong.append(f"family {family}: {'/'.join(relative)} imports family {other}")
+    assert not wrong, "\n".join(wrong)
 
 
 @pytest.mark.parametrize("module", CORE)
