@@ -114,3 +114,72 @@ def test_any_unknown_or_mistyped_recipe_key_is_a_recipe_error(tmp_path_factory, 
             build_fused(recipe).detach()
         except fa.FusionAdapterError:
             return
+
+
+# --- results and confidence files -------------------------------------------------------------------------------
+
+
+class _ShiftTracker:
+    """Moves the first box one pixel right per frame; scores fall off frame by frame."""
+
+    def initialize(self, image, box):
+        self.box, self.frame = list(box), 0
+
+    def track(self, image):
+        self.frame += 1
+        return [self.box[0] + self.frame, *self.box[1:]], 1.0 / (1 + self.frame)
+
+
+@pytest.fixture(scope="module")
+def tracked(tmp_path_factory):
+    """A two-sequence TOTB root and the results (boxes, times, confidences, records) of a run on it."""
+    from tests.helpers import make_totb
+
+    root = make_totb(tmp_path_factory.mktemp("totb"), classes=("Beaker",), per_class=2, n=5)
+    results = tmp_path_factory.mktemp("results") / "shift"
+    fa.eval.run_tracker(_ShiftTracker(), fa.data.load_totb(root), results, progress=False)
+    return root, results
+
+
+def _damage(text: bytes, how: str, at: float, junk: bytes) -> bytes:
+    cut = int(at * len(text))
+    return {
+        "truncate": text[:cut],
+        "overwrite": text[:cut] + junk + text[cut + len(junk) :],
+        "insert": text[:cut] + junk + text[cut:],
+        "drop line": b"\n".join(line for i, line in enumerate(text.split(b"\n")) if i != int(at * 5)),
+    }[how]
+
+
+@SETTINGS
+@given(
+    which=st.sampled_from(["Beaker_1.txt", "Beaker_1_confidence.txt"]),
+    how=st.sampled_from(["truncate", "overwrite", "insert", "drop line"]),
+    at=st.floats(0.0, 1.0, exclude_max=True),
+    junk=st.binary(min_size=1, max_size=6) | st.sampled_from([b"nan", b"x", b"\t\t", b"1e999", b"\xff\xfe", b"\n\n"]),
+    with_record=st.booleans(),
+)
+def test_a_damaged_results_or_confidence_file_is_a_clear_error_or_still_scores(
+    tracked, tmp_path_factory, which, how, at, junk, with_record
+):
+    """Whatever happens to a box or confidence file, ``evaluate`` and ``evaluate_longterm`` give scores or a
+    FusionAdapterError naming the file; a recorded run's checksums cover both files, so a scorer that reads a
+    changed one refuses it (OPE reads the boxes only, the long-term scores both)."""
+    root, results = tracked
+    folder = tmp_path_factory.mktemp("damaged") / "shift"
+    shutil.copytree(results, folder)
+    path = folder / which
+    original = path.read_bytes()
+    path.write_bytes(_damage(original, how, at, junk))
+    changed = path.read_bytes() != original
+    if not with_record:
+        for record in folder.glob("*_record.json"):
+            record.unlink()
+    dataset = fa.data.load_totb(root)
+    for score, reads in ((fa.eval.evaluate, ("Beaker_1.txt",)), (fa.eval.evaluate_longterm, (which,))):
+        try:
+            score(dataset, {"shift": folder})
+        except fa.FusionAdapterError as exc:
+            assert folder.name in str(exc) or which in str(exc) or "Beaker_1" in str(exc), str(exc)
+        else:
+            assert not (with_record and changed and which in reads), f"{score.__name__} scored a changed {which}"
