@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .precision import PRECISIONS
+from . import precision as precisions
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,11 +21,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--atol", type=float, default=None,
         help="largest onnxruntime-vs-PyTorch difference accepted (default 1e-4 for fp32, 2e-3 for fp16)",
     )  # fmt: skip
-    parser.add_argument(
-        "--precision", default="fp32", choices=PRECISIONS,
-        help="weights and compute of the file (inputs and output stay float32); auto exports fp32; bf16 is "
-        "refused (onnxruntime's CPU provider has no bfloat16 kernels)",
-    )
+    precisions.add_arguments(
+        parser, "the file's weights (inputs and output stay float32)", "fp32", default="fp32",
+        auto_help="fp32; bf16 is refused, onnxruntime's CPU provider has no bfloat16 kernels", autocast_tracker=False,
+    )  # fmt: skip
     parser.add_argument("--no-check", action="store_true", help="skip the onnxruntime parity check")
 
 

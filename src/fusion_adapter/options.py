@@ -1,5 +1,7 @@
 """The option groups the commands share, declared once so that every command says the same thing the same way.
 
+- :func:`add_run_settings`: ``--epochs``, ``--batch-size``, ``--lr``, ``--weight-decay``, ``--seed`` of a training
+  run, with the job's own defaults (``train/run.py``'s ``RunSettings``);
 - :func:`add_data`: ``--data [NAME=]PATH`` (repeatable): a recipe's dataset NAME and its folder (``train``), or
   the folders a run trains on (``pretrain-tracker``, ``train-side``);
 - :func:`add_weights`: ``--checkpoint PATH`` or ``--pretrained`` (the bundled weights), for the tracker network;
@@ -8,7 +10,7 @@
   otherwise: ``TrainingLoop.run``);
 - :func:`add_quiet`: ``--quiet`` (no progress bars or console log; ``--no-progress`` is the same);
 - :func:`add_depth_form`, :func:`add_infrared_form`: ``--depth-form`` / ``--infrared-form``, how a second
-  sensor's frames are prepared;
+  sensor's frames are prepared; :func:`add_allow_sensor_mismatch`: ``--allow-sensor-mismatch``;
 - precision (``--precision``, ``--autocast-tracker``): :func:`fusion_adapter.precision.add_arguments`;
   threads (``--threads``): :func:`fusion_adapter.threads.add_argument`.
 """
@@ -17,15 +19,18 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 __all__ = [
     "DataArgument",
+    "add_allow_sensor_mismatch",
     "add_data",
     "add_depth_form",
     "add_device",
     "add_infrared_form",
     "add_quiet",
     "add_resume",
+    "add_run_settings",
     "add_weights",
 ]
 
@@ -59,6 +64,24 @@ def add_data(parser: argparse.ArgumentParser, help_text: str, required: bool = F
     parser.add_argument(
         "--data", type=_data, action="append", default=[], required=required, metavar="[NAME=]PATH", help=help_text
     )
+
+
+def add_run_settings(parser: argparse.ArgumentParser, defaults: Any, lr_help: str = "AdamW learning rate") -> None:
+    """``--epochs``, ``--batch-size``, ``--lr``, ``--weight-decay`` and ``--seed``, defaulting to a job's settings
+    (any object with those fields: ``PretrainConfig``, ``SideTrainConfig``)."""
+    parser.add_argument("--epochs", type=int, default=defaults.epochs, help=f"epochs (default {defaults.epochs})")
+    parser.add_argument(
+        "--batch-size", type=int, default=defaults.batch_size, help=f"samples per step (default {defaults.batch_size})"
+    )
+    parser.add_argument("--lr", type=float, default=defaults.lr, help=f"{lr_help} (default {defaults.lr:g})")
+    parser.add_argument(
+        "--weight-decay", type=float, default=defaults.weight_decay,
+        help=f"AdamW weight decay (default {defaults.weight_decay:g})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--seed", type=int, default=defaults.seed,
+        help=f"seed of initialisation, sampling and augmentation; a seed gives the same run (default {defaults.seed})",
+    )  # fmt: skip
 
 
 def add_weights(parser: argparse.ArgumentParser, what: str = "the tracker network") -> None:
@@ -110,4 +133,12 @@ def add_infrared_form(parser: argparse.ArgumentParser, what: str = "infrared fra
     parser.add_argument(
         "--infrared-form", choices=INFRARED_FORMS, default=None,
         help=f"{what}: one grey channel (gray) or three (rgb) (default gray)",
+    )  # fmt: skip
+
+
+def add_allow_sensor_mismatch(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--allow-sensor-mismatch``: ``what`` (track, serve) another sensor or preparation than the adapter's."""
+    parser.add_argument(
+        "--allow-sensor-mismatch", action="store_true",
+        help=f"{what} frames of another sensor or preparation than the adapter was trained on (checked by default)",
     )  # fmt: skip

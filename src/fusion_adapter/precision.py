@@ -347,16 +347,22 @@ def add_arguments(
     parser: argparse.ArgumentParser,
     what: str = "the adapter and side branches",
     default_help: str = "what the adapter was trained in, fp32 without one",
+    *,
+    default: str | None = None,
+    auto_help: str = "bf16 where this machine runs it fast, else fp32",
+    autocast_tracker: bool = True,
 ) -> None:
-    """``--precision`` and ``--autocast-tracker``: the options of every command that runs or trains a fused tracker."""
+    """``--precision`` (and, for commands that run a tracker, ``--autocast-tracker``): declared once for every
+    command that runs, trains or exports a fused tracker."""
     parser.add_argument(
-        "--precision", default=None, choices=PRECISIONS,
-        help=f"what {what} compute in (default: {default_help}; auto: bf16 where this machine runs it fast, else fp32)",
+        "--precision", default=default, choices=PRECISIONS,
+        help=f"what {what} compute in (default: {default_help}; auto: {auto_help})",
     )  # fmt: skip
-    parser.add_argument(
-        "--autocast-tracker", action="store_true",
-        help="run the whole tracker (backbone and head too) under autocast in --precision, not only the adapter",
-    )  # fmt: skip
+    if autocast_tracker:
+        parser.add_argument(
+            "--autocast-tracker", action="store_true",
+            help="run the whole tracker (backbone and head too) under autocast in --precision, not only the adapter",
+        )  # fmt: skip
 
 
 __all__ = [

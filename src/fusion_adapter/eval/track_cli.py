@@ -27,10 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     threads.add_argument(parser, "the cores shared out over the workers, at least 1", per_worker=True)
     precisions.add_arguments(parser)
     options.add_quiet(parser)
-    parser.add_argument(
-        "--allow-sensor-mismatch", action="store_true",
-        help="track an adapter's second sensor on frames of another sensor or preparation (checked by default)",
-    )  # fmt: skip
+    options.add_allow_sensor_mismatch(parser, "track")
 
 
 def eval_command(args: argparse.Namespace) -> str:

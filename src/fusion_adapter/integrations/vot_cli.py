@@ -32,10 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     options.add_depth_form(parser, "with --channels color,depth, the depth frames")
     options.add_infrared_form(parser, "with --channels color,ir, the infrared frames")
-    parser.add_argument(
-        "--allow-sensor-mismatch", action="store_true",
-        help="serve a sensor or preparation other than the one the adapter was trained on (checked by default)",
-    )
+    options.add_allow_sensor_mismatch(parser, "serve")
     options.add_device(parser, default=None, default_help="cpu")
     threads.add_argument(parser)
     precisions.add_arguments(parser)

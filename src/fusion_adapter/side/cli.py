@@ -44,16 +44,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     options.add_depth_form(parser, "depth branches' frames (clipped as the readers do)")
     parser.add_argument("--size", type=int, default=defaults.size, help="square training resolution (multiple of 16)")
-    parser.add_argument("--epochs", type=int, default=defaults.epochs)
-    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
-    parser.add_argument("--lr", type=float, default=defaults.lr)
-    parser.add_argument("--weight-decay", type=float, default=defaults.weight_decay)
+    options.add_run_settings(parser, defaults)
     parser.add_argument("--val-fraction", type=float, default=defaults.val_fraction, help="share of sequences held out")
     parser.add_argument(
         "--frames-per-sequence", type=int, default=defaults.frames_per_sequence,
         help="frames taken evenly from each sequence (0: all)",
     )
-    parser.add_argument("--seed", type=int, default=defaults.seed)
     options.add_device(parser, default=defaults.device)
     options.add_resume(parser, "side-branch training")
     threads.add_argument(parser)

@@ -56,11 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--tracker", required=True, help="tracker binding whose network trains, e.g. tomp_tiny (fusion-adapter list)"
     )
-    parser.add_argument("--epochs", type=int, default=d.epochs)
+    options.add_run_settings(parser, d, "peak AdamW learning rate, after the warm-up")
     parser.add_argument("--samples-per-epoch", type=int, default=d.samples_per_epoch)
-    parser.add_argument("--batch-size", type=int, default=d.batch_size)
-    parser.add_argument("--lr", type=float, default=d.lr, help=f"peak AdamW learning rate (default {d.lr})")
-    parser.add_argument("--weight-decay", type=float, default=d.weight_decay)
     parser.add_argument("--warmup-steps", type=int, default=d.warmup_steps)
     parser.add_argument(
         "--final-lr-fraction",
@@ -93,7 +90,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--freeze", action="append", default=[], metavar="MODULE",
         help="keep this module (dotted path, e.g. feature_extractor) as it is: no gradients, eval mode (repeatable)",
     )  # fmt: skip
-    parser.add_argument("--seed", type=int, default=d.seed, help="initialisation, sampling and dropout seed")
     parser.add_argument("--workers", type=int, default=d.num_workers, help="DataLoader worker processes")
     threads.add_argument(parser)
     options.add_resume(parser, "pretraining")
