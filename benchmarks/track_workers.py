@@ -37,9 +37,7 @@ def render(benchmark: Path, preset: str) -> None:
     render_benchmark(benchmark, preset=preset, seed=0)
 
 
-def run_once(
-    tracker: str, config: str, benchmark: Path, split: str, out: Path, timeout: float
-) -> tuple[float, float]:
+def run_once(tracker: str, config: str, benchmark: Path, split: str, out: Path, timeout: float) -> tuple[float, float]:
     """(tracker FPS, throughput in frames per wall-clock second) of one ``track`` command; (nan, nan) when it ran
     past ``timeout`` seconds, (inf, inf) when the command refused the configuration (exit status 1)."""
     options = []
@@ -97,11 +95,17 @@ def main() -> None:
         cells = []
         for config in args.configs:
             runs = results[(tracker, config)]
-            fps, wall = (statistics.median(r[i] for r in runs) for i in (0, 1))
-            if math.isinf(fps):
+            finished = [r for r in runs if math.isfinite(r[0])]
+            if any(math.isinf(r[0]) for r in runs):
                 cells.append("refused")
+            elif not finished:
+                cells.append(f"> {args.timeout:.0f} s")
             else:
-                cells.append(f"> {args.timeout:.0f} s" if math.isnan(fps) else f"{fps:.1f} / {wall:.1f}")
+                fps, wall = (statistics.median(r[i] for r in finished) for i in (0, 1))
+                late = f" ({len(runs) - len(finished)} of {len(runs)} runs > {args.timeout:.0f} s)" * (
+                    len(finished) < len(runs)
+                )
+                cells.append(f"{fps:.1f} / {wall:.1f}{late}")
         print(f"| {tracker} | " + " | ".join(cells) + " |")
 
 
