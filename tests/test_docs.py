@@ -476,10 +476,9 @@ def _listing() -> str:
             }
             detail = block.why
             if block.kind in ("needs", "test with"):
-                subs = [f"{o!r} -> {n!r}" for o, n in block.replacements] + [
-                    f"{p}=@{f}" for p, f in block.fixtures.items()
-                ]
-                detail = f"{block.why}; test with: {', '.join(subs)}{' (continues)' * block.continues}".lstrip("; ")
+                subs = [f"{o!r} -> {n!r}" for o, n in block.replacements]
+                subs += [f"{p}=@{f}" for p, f in block.fixtures.items()] + ["continues"] * block.continues
+                detail = f"{block.why}; with {', '.join(subs)}" if block.why else f"with {', '.join(subs)}"
             rows.append(f"{block.where} [{block.lang}] {how[block.kind]}{': ' + detail if detail else ''}")
     return "\n".join(rows)
 
