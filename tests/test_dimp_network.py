@@ -78,7 +78,8 @@ def test_pytracking_checkpoint_loads_into_dimp_tiny_and_a_mismatch_names_the_key
 
 
 def test_bindings_registered():
-    assert fa.trackers.list("dimp*") == ["dimp18", "dimp50", "dimp_tiny"]
+    assert fa.trackers.list("dimp*") == [
+        "dimp18", "dimp18-layer3", "dimp50", "dimp50-layer3", "dimp_tiny", "dimp_tiny-layer3"]  # fmt: skip
     for name, dim, crop in (("dimp50", 512, 288), ("dimp18", 256, 288), ("dimp_tiny", 32, 160)):
         binding = fa.trackers.get(name)
         assert binding.hook_spec == fa.HookSpec("feature_extractor", "classifier.feature_extractor")
@@ -87,6 +88,29 @@ def test_bindings_registered():
         assert callable(binding.tracker_factory) and binding.objective.crop is binding.crop
     with pytest.raises(TypeError, match="unknown DiMP option"):
         fa.trackers.create("dimp_tiny", filter_sz=3)
+
+
+def test_layer3_bindings_fuse_the_backbone_layer3_that_both_heads_read():
+    for name, dim in (("dimp50-layer3", 1024), ("dimp18-layer3", 256), ("dimp_tiny-layer3", 64)):
+        binding = fa.trackers.get(name)
+        assert binding.hook_spec == fa.HookSpec("feature_extractor", "feature_extractor", "layer3")
+        assert (binding.feature_dim, binding.feature_norm) == (dim, "none")
+        assert binding.build_network is fa.trackers.get(name.removesuffix("-layer3")).build_network
+    torch.manual_seed(0)
+    net = fa.trackers.create("dimp_tiny-layer3", pretrained=True)
+    side = fa.side_branches.create("trans2seg_tiny")
+    adapter = fa.FeatureFusionAdapter.for_tracker("dimp_tiny-layer3", side)
+    images = torch.rand(1, 3, 160, 160)
+    with torch.no_grad():
+        raw = net.extract_backbone_features(images)
+        fused = fa.attach(net, adapter, side, tracker="dimp_tiny-layer3")
+        feat = net.extract_backbone_features(images)  # the images enter the hooked backbone: layer3 comes back fused
+        clf, iou = net.extract_classification_feat(feat), net.get_backbone_bbreg_feat(feat)
+        assert fused.hooks.fused_computed == 1
+    assert torch.equal(feat["layer2"], raw["layer2"]) and not torch.allclose(feat["layer3"], raw["layer3"])
+    assert not torch.allclose(clf, net.extract_classification_feat(raw))
+    assert torch.equal(iou[0], net.get_backbone_bbreg_feat(raw)[0])
+    assert not torch.allclose(iou[1], net.get_backbone_bbreg_feat(raw)[1])
 
 
 def test_dimp_tiny_geometry_and_training_forward():

@@ -7,6 +7,11 @@
 Images enter ``feature_extractor`` (the ResNet); the adapter replaces the output of
 ``classifier.feature_extractor`` (512 channels for DiMP-50, 256 for DiMP-18, InstanceL2Norm, stride 16). The
 IoU-Net (``bb_regressor``) keeps reading the raw backbone features.
+
+``dimp50-layer3``, ``dimp18-layer3`` and ``dimp_tiny-layer3`` are the same networks bound one point earlier: the
+adapter replaces the backbone's ``layer3`` entry of the dict ``feature_extractor`` returns (raw ReLU features, as
+ATOM's binding fuses them), so both heads read fused features, the classifier through its own feature block and
+the IoU-Net next to the raw ``layer2``.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ __all__ = [
     "DIMP18_CONFIG",
     "DIMP50_CONFIG",
     "HOOK_SPEC",
+    "LAYER3_HOOK_SPEC",
     "TINY_CONFIG",
     "DiMPConfig",
     "DiMPObjective",
@@ -53,6 +59,8 @@ TINY_CONFIG = DiMPConfig(
 )
 
 HOOK_SPEC = HookSpec(image_module="feature_extractor", feature_module="classifier.feature_extractor")
+#: Fusing the backbone's layer3, which the classifier and the IoU-Net both read.
+LAYER3_HOOK_SPEC = HookSpec(image_module="feature_extractor", feature_module="feature_extractor", feature_key="layer3")
 
 
 def load_checkpoint(net: DiMPnet, checkpoint: str | os.PathLike[str]) -> DiMPnet:
@@ -96,11 +104,18 @@ def _create_tracker(net: DiMPnet, **params: Any) -> Any:
     return create_dimp_tracker(net, **params)
 
 
-def _binding(builder: Any, config: DiMPConfig, description: str) -> TrackerBinding:
+def _binding(builder: Any, config: DiMPConfig, description: str, layer3: bool = False) -> TrackerBinding:
+    """The binding of a DiMP network: fusing the classification features, or with ``layer3`` the backbone's layer3
+    (raw features, which both heads read)."""
     crop = dimp_crop(config.crop_size)
+    if layer3:
+        backbone_width = config.backbone_base_width * (4 if config.backbone == "resnet18" else 16)
+        fused = {"hook_spec": LAYER3_HOOK_SPEC, "feature_dim": backbone_width, "feature_norm": "none"}
+    else:
+        fused = {"hook_spec": HOOK_SPEC, "feature_dim": config.out_feature_dim,
+                 "feature_norm_scale": config.feature_norm_scale}  # fmt: skip
     return TrackerBinding(
-        hook_spec=HOOK_SPEC,
-        feature_dim=config.out_feature_dim,
+        **fused,
         feature_stride=config.stride,
         build_network=builder,
         tracker_factory=_create_tracker,
@@ -109,7 +124,6 @@ def _binding(builder: Any, config: DiMPConfig, description: str) -> TrackerBindi
         ),
         crop=crop,
         normalization=IMAGENET,
-        feature_norm_scale=config.feature_norm_scale,
         description=description,
     )
 
@@ -117,3 +131,6 @@ def _binding(builder: Any, config: DiMPConfig, description: str) -> TrackerBindi
 register_tracker("dimp50", _binding(dimp50, DIMP50_CONFIG, "DiMP-50 (pytracking-compatible; ResNet-50, 288 px)"))
 register_tracker("dimp18", _binding(dimp18, DIMP18_CONFIG, "DiMP-18 (pytracking-compatible; ResNet-18, 288 px)"))
 register_tracker("dimp_tiny", _binding(dimp_tiny, TINY_CONFIG, "small DiMP for tests and demos (ResNet-18/16, 160 px)"))
+for _name, _builder, _config in (("dimp50", dimp50, DIMP50_CONFIG), ("dimp18", dimp18, DIMP18_CONFIG),
+                                 ("dimp_tiny", dimp_tiny, TINY_CONFIG)):  # fmt: skip
+    register_tracker(f"{_name}-layer3", _binding(_builder, _config, f"{_name}, fusing backbone layer3 (both heads)", True))
