@@ -101,14 +101,20 @@ def add_device(parser: argparse.ArgumentParser, default: str | None = "auto", de
     )  # fmt: skip
 
 
-def add_resume(parser: argparse.ArgumentParser, what: str) -> None:
-    """``--resume`` / ``--restart``: what to do with an output folder that already holds a run of ``what``."""
+def run_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The values of :func:`add_run_settings`' options, as the keyword arguments of a job's settings."""
+    return {name: getattr(args, name) for name in ("epochs", "batch_size", "lr", "weight_decay", "seed")}
+
+
+def add_resume(parser: argparse.ArgumentParser, what: str, discarded: str = "its checkpoints") -> None:
+    """``--resume`` / ``--restart``: what to do with an output folder that already holds a run of ``what``
+    (``discarded``: what a restart deletes)."""
     group = parser.add_mutually_exclusive_group()
     group.add_argument(
         "--resume", action="store_true", help=f"continue the {what} run in the output folder exactly where it stopped"
     )
     group.add_argument(
-        "--restart", action="store_true", help=f"start the {what} run in the output folder over (its checkpoints go)"
+        "--restart", action="store_true", help=f"start the {what} run in the output folder over ({discarded} go)"
     )
 
 

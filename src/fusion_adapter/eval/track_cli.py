@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     which.add_argument("--adapter", type=Path, help="adapter directory: runs its recorded tracker fused with it")
     options.add_weights(parser)
     parser.add_argument("--out", required=True, type=Path, help="results folder (<sequence>.txt, <sequence>_time.txt)")
-    options.add_resume(parser, "track")
+    options.add_resume(parser, "track", discarded="its result files")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (sequences are sharded)")
     threads.add_argument(parser, "the cores shared out over the workers, at least 1", per_worker=True)
     precisions.add_arguments(parser)

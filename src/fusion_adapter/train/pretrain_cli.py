@@ -121,11 +121,8 @@ def run(args: argparse.Namespace) -> int:
         datasets.append(select_classes(load_totb(root), args.classes, name=name or f"totb:{root}"))
     config = PretrainConfig(
         tracker=args.tracker,
-        epochs=args.epochs,
+        **options.run_settings(args),
         samples_per_epoch=args.samples_per_epoch,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        weight_decay=args.weight_decay,
         warmup_steps=args.warmup_steps,
         final_lr_fraction=args.final_lr_fraction,
         max_gap=args.max_gap,
@@ -133,7 +130,6 @@ def run(args: argparse.Namespace) -> int:
         network_options=dict(args.network_option),
         init_weights=None if args.init_weights is None else str(args.init_weights),
         freeze=list(args.freeze),
-        seed=args.seed,
         num_workers=args.workers,
         threads=args.threads,
     )

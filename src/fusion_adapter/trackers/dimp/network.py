@@ -20,7 +20,6 @@ Shapes: images (frames, sequences, 3, H, W), or flattened frame-major (frames*se
 
 from __future__ import annotations
 
-import math
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -31,6 +30,7 @@ from torch import nn
 from ...binding import label_sigma
 from ...errors import FusionAdapterError
 from ...nn.iounet import AtomIoUNet
+from ...nn.normalization import head_feature_scale
 from ...nn.layout import frame_major_images
 from ...nn.resnet import BasicBlock, ResNet, resnet18, resnet50
 from .classifier import (
@@ -99,7 +99,7 @@ class DiMPConfig:
     def feature_norm_scale(self) -> float:
         """InstanceL2Norm scale of the classification features, sqrt(1 / (C * k * k)): an adapter writing into
         them must end with the same (``FeatureFusionAdapter(out_norm_scale=...)``)."""
-        return math.sqrt(1.0 / (self.out_feature_dim * self.filter_size * self.filter_size))
+        return head_feature_scale(self.out_feature_dim, self.filter_size)
 
     @property
     def gauss_sigma(self) -> float:
