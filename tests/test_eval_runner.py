@@ -127,9 +127,18 @@ def test_results_written_from_python_name_what_made_them_and_never_mix(dataset, 
     record = json.loads((out / "Beaker_1_record.json").read_text())
     assert (record["tracker"], record["adapter"], record["adapter_sha256"]) == ("tomp_tiny", None, None)
     directory = save_tiny_fused_adapter(tmp_path / "run" / "adapter")
-    fused = fa.load_fused(directory, pretrained=True).online_tracker()
+    model = fa.load_fused(directory, pretrained=True)
+    fused = model.online_tracker()
     with pytest.raises(fa.FusionAdapterError, match="is already there but was made with adapter_sha256 None"):
         run_tracker(fused, dataset, out, progress=False)
+    # Regression: the same tracker run inside fused.disabled() (the frozen tracker) was recorded as the fused one
+    with model.disabled():
+        run_tracker(fused, dataset, tmp_path / "disabled", progress=False)
+        assert run_tracker(fused, dataset, out, progress=False).already_done == [s.name for s in dataset]  # frozen fits
+    record = json.loads((tmp_path / "disabled" / "Beaker_1_record.json").read_text())
+    assert (record["tracker"], record["adapter"], record["adapter_sha256"]) == ("tomp_tiny", None, None)
+    with pytest.raises(fa.FusionAdapterError, match="is already there but was made with adapter_sha256 None"):
+        run_tracker(fused, dataset, tmp_path / "disabled", progress=False)
     run_tracker(fused, dataset, tmp_path / "fused", progress=False)
     record = json.loads((tmp_path / "fused" / "Beaker_1_record.json").read_text())
     info = fa.load_adapter(directory)[1]

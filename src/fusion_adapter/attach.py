@@ -784,12 +784,16 @@ class FusedModel(nn.Module):
         return precisions.record(self.precision, self.autocast_tracker)
 
     def provenance(self) -> dict[str, Any]:
-        """What identifies results made with this model (``fa.eval.run_tracker`` records it): the tracker, the
-        adapter's folder (None when it was not loaded from one) and identity, and the precision."""
+        """What identifies results made with this model now (``fa.eval.run_tracker`` records it): the tracker, the
+        adapter's folder (None when it was not loaded from one) and identity, and the precision. Inside
+        :meth:`disabled` the network is the frozen tracker, so there is no adapter: adapter and identity are None,
+        as for ``fa.trackers.create_tracker``'s trackers."""
         from .checkpoint import fused_identity
 
-        info = getattr(self.adapter, "checkpoint_info", None)
         name = self.tracker_name or type(self.net).__name__
+        if not self.hooks.enabled:
+            return {"tracker": name, "adapter": None, "adapter_sha256": None, **self.precision_record()}
+        info = getattr(self.adapter, "checkpoint_info", None)
         folder = None if info is None or info.path is None else str(info.path.resolve())
         return {"tracker": name, "adapter": folder, "adapter_sha256": fused_identity(self), **self.precision_record()}
 
@@ -848,7 +852,7 @@ class FusedModel(nn.Module):
         tracker = self.binding.tracker_factory(self.eval(), **params)
         if self.autocast_tracker and self.precision.reduced:
             tracker = precisions.AutocastTracker(tracker, self.precision, context=self.autocast)
-        tracker.provenance = self.provenance()
+        tracker.provenance = _LiveProvenance(self)
         tracker.sensor = self.sensor
         return tracker
 
@@ -900,6 +904,23 @@ class FusedModel(nn.Module):
         from .checkpoint import save_fused
 
         return save_fused(self, directory, **training)
+
+
+class _LiveProvenance(Mapping[str, Any]):
+    """A fused model's provenance read when the runner reads it, so that a tracker made outside a
+    ``fused.disabled()`` block and run inside it (or the other way round) is recorded as what it ran as."""
+
+    def __init__(self, fused: FusedModel) -> None:
+        self._fused = fused
+
+    def __getitem__(self, key: str) -> Any:
+        return self._fused.provenance()[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._fused.provenance())
+
+    def __len__(self) -> int:
+        return len(self._fused.provenance())
 
 
 def attach(
