@@ -71,3 +71,17 @@ def test_the_console_script_reports_errors_without_a_traceback(tmp_path):
     )  # fmt: skip
     assert done.returncode == 1 and done.stdout == ""
     assert done.stderr.startswith("error: ") and "adapter.json" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_every_command_that_computes_takes_threads_and_the_shared_groups_say_the_same():
+    """Regression: export had no --threads, and the commands described the shared options each in its own words."""
+    computing = {"demo", "train", "train-side", "pretrain-tracker", "track", "export", "vot"}
+    helps: dict[str, dict[str, str]] = {}
+    for name in COMMANDS:
+        parser = cli.build_parser(name)
+        sub = next(a for a in parser._actions if a.dest == "command").choices[name]
+        helps[name] = {a.option_strings[0]: a.help for a in sub._actions if a.option_strings}
+    assert {name for name, options in helps.items() if "--threads" in options} == computing
+    for option in ("--quiet", "--weight-decay", "--epochs"):  # declared once, in fusion_adapter.options
+        texts = {options[option].split("(default")[0] for options in helps.values() if option in options}
+        assert len(texts) == 1 and sum(option in options for options in helps.values()) >= 2, (option, texts)

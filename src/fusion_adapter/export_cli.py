@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from . import precision as precisions
+from . import threads
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,6 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         auto_help="fp32; bf16 is refused, onnxruntime's CPU provider has no bfloat16 kernels", autocast_tracker=False,
     )  # fmt: skip
     parser.add_argument("--no-check", action="store_true", help="skip the onnxruntime parity check")
+    threads.add_argument(parser)
 
 
 def check_output(out: Path, adapter_dir: Path) -> None:
@@ -49,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
     from .export import PRECISION_ATOL, export_onnx, export_precision
 
     precision = export_precision(args.precision)  # a refusal comes before anything is loaded
+    threads.apply(args)
     atol = PRECISION_ATOL[precision] if args.atol is None else args.atol
     out = args.out if args.out is not None else Path(args.adapter_dir) / "adapter.onnx"
     check_output(out, args.adapter_dir)

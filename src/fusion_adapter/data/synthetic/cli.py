@@ -14,7 +14,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives identical files")
     parser.add_argument("--classes", default=None, help="comma-separated class names to render (default: all)")
     parser.add_argument("--workers", type=int, default=None,
-                        help="parallel render processes (default: up to 2); the output does not depend on it")
+                        help="parallel render processes, each on one torch thread, so there is no --threads "
+                             "(default: up to 2); the output does not depend on it")
     parser.add_argument("--contact-sheet", default=None, metavar="PATH", help="also write a PNG contact sheet")
 
 
