@@ -246,3 +246,19 @@ def test_a_typo_in_the_tracker_or_side_options_is_named_not_a_traceback(tmp_path
         build_fused(recipe_from_dict(data, {"synthetic": str(tmp_path), "tracker-pretraining": str(tmp_path)}))
     with pytest.raises(TypeError, match="pretraind"):  # an OptionError is a TypeError too
         (fa.trackers if table == "tracker" else fa.side_branches).create(name, pretraind=True)
+
+
+def test_the_recipe_table_of_the_training_guide_names_every_bundled_recipe():
+    """Regression: the table left out recipes that shipped (tomp_tiny-thermal and the OSTrack ones)."""
+    import re
+    from pathlib import Path
+
+    page = (Path(__file__).parents[1] / "docs" / "training.md").read_text()
+    section = page.split("## Recipes", 1)[1].split("\n\n**", 1)[0]
+    named = set()
+    for cell in re.findall(r"^\| (.+?) \|", section, flags=re.M):
+        for name in re.findall(r"`([^`]+)`", cell):
+            stem, _, rest = name.partition("{")
+            options, _, tail = rest.partition("}")
+            named.update(f"{stem}{o}{tail}" for o in options.split(",")) if rest else named.add(name)
+    assert named == set(bundled_recipes())
