@@ -25,7 +25,7 @@ def test_track_writes_results_and_resumes(synthetic_tiny, tmp_path, capsys):
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == stamps  # nothing was tracked or written again
 
 
-def test_track_with_an_adapter_directory_runs_the_fused_tracker(synthetic_tiny, tmp_path):
+def test_track_with_an_adapter_directory_runs_the_fused_tracker(synthetic_tiny, tmp_path, capsys):
     torch.manual_seed(0)
     adapter = fa.FeatureFusionAdapter(main_dim=64, side_dims=(128,), d_model=32, num_layers=1, nhead=4, dim_feedforward=64)
     side = fa.side_branches.create("trans2seg_tiny", pretrained=True)
@@ -35,6 +35,9 @@ def test_track_with_an_adapter_directory_runs_the_fused_tracker(synthetic_tiny, 
             "--split", "classes:Beaker,GlassBall", "--out", str(out)]
     assert main(args) == 0
     assert sorted(p.name for p in out.glob("*_1.txt")) == ["Beaker_1.txt", "GlassBall_1.txt"]
+    # Regression: the printed eval command left out --split, so it scored the whole benchmark
+    printed = capsys.readouterr().out
+    assert f"fusion-adapter eval --dataset-root {synthetic_tiny} --split classes:Beaker,GlassBall --results {out}" in printed
 
 
 def test_track_takes_threads_per_worker_and_records_them(synthetic_tiny, tmp_path, capsys):
