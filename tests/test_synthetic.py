@@ -141,6 +141,20 @@ def test_synth_never_renders_into_a_folder_that_is_not_its_own(tmp_path: Path, c
     assert _hashes(dataset) == before and (dataset / "list.txt").read_text() == "Cup_1\n"
 
 
+def test_a_damaged_manifest_is_named_with_the_fix(tmp_path: Path, capsys) -> None:
+    """Regression: a damaged manifest.json of a render folder ended synth in a JSONDecodeError or AttributeError."""
+    from fusion_adapter.cli import main
+
+    out = tmp_path / "synth"
+    out.mkdir()
+    for damage in ("{not json", "[1]", '{"preset": 3}', '{"sequences": {}}', b"\xff\xfe"):
+        path = out / "manifest.json"
+        path.write_bytes(damage) if isinstance(damage, bytes) else path.write_text(damage)
+        assert main(["synth", "--out", str(out), "--preset", "tiny"]) == 1
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {path} is damaged") and "render again" in err, (damage, err)
+
+
 def test_unknown_names_are_explained() -> None:
     with pytest.raises(ValueError, match="known presets: tiny, totb-mini"):
         get_preset("totb-huge")

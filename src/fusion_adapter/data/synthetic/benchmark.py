@@ -258,6 +258,21 @@ def _write_lists(preset: SynthPreset, root: Path, entries: list[dict[str, Any]])
                           "".join(f"{e['path']}\n" for e in entries if e.get("condition") == "low-light"))
 
 
+def _read_manifest(path: Path) -> dict[str, Any]:
+    """A render's manifest, or an error naming the damaged file and the fix (a render resumes from it)."""
+    try:
+        manifest = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        manifest = exc
+    fields_fit = isinstance(manifest, dict) and isinstance(manifest.get("sequences", []), list)
+    if not fields_fit or not isinstance(manifest.get("preset", {}), dict):
+        raise FusionAdapterError(
+            f"{path} is damaged ({manifest if isinstance(manifest, Exception) else 'not a render manifest'}), so the "
+            "render cannot resume: delete its folder and render again, or choose another --out"
+        )
+    return manifest
+
+
 def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset = "totb-mini", seed: int = 0,
                      classes: Sequence[str] | None = None, workers: int | None = None,
                      progress: bool = True) -> dict[str, Any]:
@@ -286,7 +301,7 @@ def render_benchmark(out_dir: str | os.PathLike[str], preset: str | SynthPreset 
     root.mkdir(parents=True, exist_ok=True)
     previous: dict[str, dict[str, Any]] = {}
     if manifest_path.exists():
-        old = json.loads(manifest_path.read_text())
+        old = _read_manifest(manifest_path)
         if old.get("preset") != preset.to_dict() or old.get("seed") != seed:
             raise FusionAdapterError(
                 f"{root} already holds a benchmark of preset {old.get('preset', {}).get('name')!r} "
