@@ -7,6 +7,7 @@ one-channel depth_tiny on the JET map's first channel. Only channel counts were 
 
 from __future__ import annotations
 
+import argparse
 import json
 
 import cv2
@@ -107,6 +108,31 @@ def _recipe(root, kind: str, **dataset_options) -> dict:
                  "datasets": [{"name": "synthetic", "kind": kind, "options": dataset_options}]},
         "steps": [{"name": "fused", "epochs": 1, "samples_per_epoch": 2, "batch_size": 2}],
     }  # fmt: skip
+
+
+def test_track_and_vot_prepare_the_frames_as_the_adapter_was_trained(tmp_path, capsys):
+    """Regression: an adapter trained on depth clipped at 2500 mm could not be tracked from the command line at its
+    own preparation (the commands offered only --depth-form, and the readers' default clip was refused)."""
+    from fusion_adapter.eval.cli import load_dataset_from_args
+    from fusion_adapter.eval.track_cli import add_arguments
+    from fusion_adapter.sensor import preparation
+
+    root = _write_depthtrack(tmp_path / "rgbd", frames=6)
+    recipe = recipe_from_dict(_recipe(root, "depthtrack", depth={"clip_mm": 2500}), {"synthetic": str(root)})
+    result = TwoStepTrainer(build_fused(recipe), recipe, out_dir=tmp_path / "run", progress=False).fit()
+    sensor = fa.load_fused(result.adapter_dir, pretrained=True).sensor
+    assert sensor["preprocessing"]["clip_mm"] == 2500
+    common = ["track", "--adapter", str(result.adapter_dir), "--pretrained", "--dataset", "depthtrack",
+              "--dataset-root", str(root), "--quiet"]  # fmt: skip
+    assert main([*common, "--out", str(tmp_path / "tracked")]) == 0
+    assert json.loads(next((tmp_path / "tracked").glob("*_record.json")).read_text())["aux"]["preprocessing"][
+        "clip_mm"] == 2500  # fmt: skip
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args([*common[1:], "--depth-form", "jet", "--out", str(tmp_path / "x")])
+    jet = load_dataset_from_args(args, sensor=sensor)[0].meta["aux"]["preprocessing"]
+    assert (jet["form"], jet["clip_mm"]) == ("jet", 2500)  # the form option replaces the form alone
+    assert preparation(sensor, "thermal", None) == {} and preparation(None, "depth", "gray") == {"form": "gray"}
 
 
 def test_the_trainer_refuses_data_of_another_sensor_or_more_channels_than_the_branch_reads(tmp_path):

@@ -130,7 +130,8 @@ def add_depth_form(parser: argparse.ArgumentParser, what: str = "depth frames") 
     """``--depth-form``: a depth frame as one grey channel or a JET colour map (3 channels)."""
     parser.add_argument(
         "--depth-form", choices=DEPTH_FORMS, default=None,
-        help=f"{what}: one grey channel (gray) or a JET colour map, 3 channels (jet) (default gray)",
+        help=f"{what}: one grey channel (gray) or a JET colour map, 3 channels (jet) "
+        "(default: as the adapter was trained, else gray)",
     )  # fmt: skip
 
 
@@ -138,7 +139,7 @@ def add_infrared_form(parser: argparse.ArgumentParser, what: str = "infrared fra
     """``--infrared-form``: an infrared frame as one grey channel or three."""
     parser.add_argument(
         "--infrared-form", choices=INFRARED_FORMS, default=None,
-        help=f"{what}: one grey channel (gray) or three (rgb) (default gray)",
+        help=f"{what}: one grey channel (gray) or three (rgb) (default: as the adapter was trained, else gray)",
     )  # fmt: skip
 
 

@@ -20,7 +20,15 @@ from .errors import FusionAdapterError
 #: The parts of a sensor record that must agree (a record may leave out what it does not know).
 SENSOR_KEYS: tuple[str, ...] = ("modality", "channels", "preprocessing", "bit_depth")
 
-__all__ = ["SENSOR_KEYS", "SensorMismatchError", "check_sensor", "describe_sensor", "sensor_mismatch", "sensor_record"]
+__all__ = [
+    "SENSOR_KEYS",
+    "SensorMismatchError",
+    "check_sensor",
+    "describe_sensor",
+    "preparation",
+    "sensor_mismatch",
+    "sensor_record",
+]
 
 
 class SensorMismatchError(FusionAdapterError):
@@ -74,3 +82,12 @@ def check_sensor(expected: Mapping[str, Any] | None, found: Mapping[str, Any] | 
         raise SensorMismatchError(
             f"{where}: {difference} (given: {describe_sensor(found)}; expected: {describe_sensor(expected)}); {fix}"
         )
+
+
+def preparation(expected: Mapping[str, Any] | None, modality: str, form: str | None) -> dict[str, Any]:
+    """How to prepare ``modality`` frames for a tracker that expects the sensor ``expected``: the preparation it
+    records (an adapter's clip, range, form, ...) when it reads that modality, with ``form`` (a command's
+    ``--depth-form`` / ``--infrared-form``) in place of the recorded form when given; ``{}`` leaves the readers'
+    defaults."""
+    recorded = dict((expected or {}).get("preprocessing") or {}) if (expected or {}).get("modality") == modality else {}
+    return {**recorded, "form": form} if form is not None else recorded

@@ -8,7 +8,7 @@ toolkit's PR / NPR / SR and MPR / MSR.
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -53,9 +53,12 @@ _SENSOR_OPTIONS = {
 }
 
 
-def load_dataset_from_args(args: argparse.Namespace):  # -> Dataset
-    """The dataset the options of :func:`add_dataset_arguments` name; SystemExit(2) with a message on misuse."""
+def load_dataset_from_args(args: argparse.Namespace, sensor: Mapping[str, Any] | None = None):  # -> Dataset
+    """The dataset the options of :func:`add_dataset_arguments` name; SystemExit(2) with a message on misuse.
+    ``sensor``: what the tracker expects (an adapter's record), whose preparation of its modality the frames get
+    unless a form option says otherwise."""
     from ..data.readers import load_dataset
+    from ..sensor import preparation
 
     reader_options: dict[str, object] = {"on_error": args.on_error}
     if args.dataset not in _UNSPLIT:
@@ -64,11 +67,11 @@ def load_dataset_from_args(args: argparse.Namespace):  # -> Dataset
         usage_error(f"--split applies to benchmarks of several sequences, not {args.dataset}")
     for option, (reader_option, kinds) in _SENSOR_OPTIONS.items():
         form = getattr(args, option, None)
-        if form is None:
-            continue
-        if args.dataset not in kinds:
+        if form is not None and args.dataset not in kinds:
             usage_error(f"--{option.replace('_', '-')} is for {' and '.join(kinds)}, not {args.dataset}")
-        reader_options[reader_option] = {"form": form}
+        prepared = preparation(sensor, reader_option, form) if args.dataset in kinds else {}
+        if prepared:
+            reader_options[reader_option] = prepared
     if args.subset:
         if args.dataset != "got10k":
             usage_error("--subset is for GOT-10k (train, val or test)")

@@ -88,15 +88,17 @@ def run(args: argparse.Namespace) -> int:
     if args.tracker is not None:
         fa.trackers.get(args.tracker)  # an unknown name fails before any data is read
     check_out_folder(args.out, args.resume, args.restart)
-    dataset = load_dataset_from_args(args)
-    provenance: dict[str, object] = {
-        "checkpoint": None if args.checkpoint is None else str(args.checkpoint.resolve()),
-        "pretrained": bool(args.pretrained),
-    }
+    fused = None
     if args.adapter is not None:
         fused = fa.load_fused(
             args.adapter, precision=args.precision, autocast_tracker=args.autocast_tracker, **network_kwargs
         )
+    dataset = load_dataset_from_args(args, sensor=None if fused is None else fused.sensor)  # the adapter's preparation
+    provenance: dict[str, object] = {
+        "checkpoint": None if args.checkpoint is None else str(args.checkpoint.resolve()),
+        "pretrained": bool(args.pretrained),
+    }
+    if fused is not None:
         tracker = fused.online_tracker()  # it carries its provenance: tracker, adapter identity, precision
         if args.allow_sensor_mismatch:
             tracker.sensor = None  # the modality and preparation checks off; the channel count still holds

@@ -43,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from ..cli import usage_error
     from ..data.multimodal import DepthPreprocessing, ThermalPreprocessing
     from ..errors import FusionAdapterError
+    from ..sensor import preparation
     from . import adapter_result_name, fused_for_tracking
     from .vot import check_channels, check_tracker_channels, protect_protocol_stream, serve
 
@@ -65,10 +66,10 @@ def run(args: argparse.Namespace) -> int:
         **network_kwargs,
     )
     tracker = fused.online_tracker()
-    if "depth" in channels:
-        aux = DepthPreprocessing(form=args.depth_form or "gray")
+    if "depth" in channels:  # the adapter's recorded preparation, the form option in place of its form
+        aux = DepthPreprocessing(**preparation(fused.sensor, "depth", args.depth_form))
     elif "ir" in channels:
-        aux = ThermalPreprocessing(form=args.infrared_form or "gray")
+        aux = ThermalPreprocessing(**preparation(fused.sensor, "thermal", args.infrared_form))
     else:
         aux = None
     if args.allow_sensor_mismatch:
