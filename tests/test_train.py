@@ -226,6 +226,35 @@ def test_an_end_to_end_run_reloads_with_its_fine_tuned_weights_and_tracks_as_it_
     assert boxes[0] == boxes[1]
 
 
+def test_an_end_to_end_run_tracks_as_trained_through_the_track_command_and_the_got10k_toolkit(root, tmp_path):
+    """The command line and the toolkits load an e2e adapter through load_fused, fine-tuned weights included."""
+    from fusion_adapter.cli import main
+    from fusion_adapter.integrations import got10k
+
+    steps = [{"name": "end-to-end", "epochs": 1, "samples_per_epoch": 4, "batch_size": 2, "lr": 1e-3,
+              "finetune": ["head.classifier"], "finetune_lr": 1e-2}]  # fmt: skip
+    bundled = {"tracker": {"name": "tomp_tiny", "options": {"pretrained": True}},
+               "side": {"name": "trans2seg_tiny", "options": {"pretrained": True}}}  # fmt: skip
+    recipe = tiny_recipe(root, steps=steps, **bundled)
+    trained = build_fused(recipe)
+    result = TwoStepTrainer(trained, recipe, out_dir=tmp_path / "run", progress=False).fit()
+    assert (result.adapter_dir / "finetuned.safetensors").is_file()
+    sequence = fa.data.load_totb(root, split="classes:Beaker")[0]
+    fa.eval.run_tracker(trained.eval().online_tracker(), [sequence], tmp_path / "in-memory", progress=False)
+    with trained.disabled():
+        fa.eval.run_tracker(trained.online_tracker(), [sequence], tmp_path / "frozen", progress=False)
+    assert main(["track", "--adapter", str(result.adapter_dir), "--pretrained", "--dataset-root", str(root),
+                 "--split", "classes:Beaker", "--out", str(tmp_path / "cli"), "--quiet", "--workers", "1"]) == 0  # fmt: skip
+    name = f"{sequence.name}.txt"
+    assert (tmp_path / "cli" / name).read_text() == (tmp_path / "in-memory" / name).read_text()
+    assert (tmp_path / "frozen" / name).read_text() != (tmp_path / "in-memory" / name).read_text()
+    toolkit = got10k.tracker(result.adapter_dir, pretrained=True)
+    toolkit.init(sequence.frame(0), sequence.init_box)
+    online = trained.online_tracker()
+    online.initialize(sequence.frame(0), sequence.init_box)
+    assert list(toolkit.update(sequence.frame(1))) == list(online.track(sequence.frame(1))[0])
+
+
 def test_cli_trains_a_recipe_and_reports_bad_input(root, tmp_path, capsys):
     from fusion_adapter.cli import main
 
