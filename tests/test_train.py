@@ -243,8 +243,9 @@ def test_an_end_to_end_run_tracks_as_trained_through_the_track_command_and_the_g
     fa.eval.run_tracker(trained.eval().online_tracker(), [sequence], tmp_path / "in-memory", progress=False)
     with trained.disabled():
         fa.eval.run_tracker(trained.online_tracker(), [sequence], tmp_path / "frozen", progress=False)
-    assert main(["track", "--adapter", str(result.adapter_dir), "--pretrained", "--dataset-root", str(root),
-                 "--split", "classes:Beaker", "--out", str(tmp_path / "cli"), "--quiet", "--workers", "1"]) == 0  # fmt: skip
+    command = ["track", "--adapter", str(result.adapter_dir), "--pretrained", "--dataset-root", str(root),
+               "--split", "classes:Beaker", "--out", str(tmp_path / "cli"), "--quiet", "--workers", "1"]  # fmt: skip
+    assert main(command) == 0
     name = f"{sequence.name}.txt"
     assert (tmp_path / "cli" / name).read_text() == (tmp_path / "in-memory" / name).read_text()
     assert (tmp_path / "frozen" / name).read_text() != (tmp_path / "in-memory" / name).read_text()
