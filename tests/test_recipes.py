@@ -262,3 +262,13 @@ def test_the_recipe_table_of_the_training_guide_names_every_bundled_recipe():
             options, _, tail = rest.partition("}")
             named.update(f"{stem}{o}{tail}" for o in options.split(",")) if rest else named.add(name)
     assert named == set(bundled_recipes())
+
+
+def test_the_benchmark_recipes_load_and_are_named_after_their_files():
+    """docs/results.md reports runs of benchmarks/recipes/*.toml by their recipe names."""
+    from pathlib import Path
+
+    files = sorted((Path(__file__).parents[1] / "benchmarks" / "recipes").glob("*.toml"))
+    assert files
+    for path in files:
+        assert load_recipe(path).name == path.stem, path
