@@ -19,7 +19,7 @@ from fusion_adapter.cli import main
 from fusion_adapter.eval import ResultsMismatchError
 from tests.test_eval_runner import ShiftTracker
 from tests.test_second_sensor import _write_depthtrack
-from tests.test_sensor_identity import _write_lasher
+from tests.faults.test_sensor_identity import _write_lasher
 
 
 @pytest.fixture()
