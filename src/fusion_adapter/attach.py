@@ -50,7 +50,7 @@ import sys
 import threading
 import weakref
 from collections import OrderedDict
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, ItemsView, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -921,6 +921,9 @@ class _LiveProvenance(Mapping[str, Any]):
 
     def __len__(self) -> int:
         return len(self._fused.provenance())
+
+    def items(self) -> ItemsView[str, Any]:  # one reading of the model (its identity hashes the weights), not one a key
+        return self._fused.provenance().items()
 
 
 def attach(

@@ -245,7 +245,7 @@ def run_provenance(tracker: object, provenance: Mapping[str, Any] | None = None)
     run.update(IDENTITY_DEFAULTS)
     carried = getattr(tracker, "provenance", None)
     if isinstance(carried, Mapping):
-        run.update(carried)
+        run.update(carried.items())  # read once: a fused model's provenance is computed when read
     given = {k: os.fspath(v) if isinstance(v, os.PathLike) else v for k, v in (provenance or {}).items()}
     clash = sorted(set(given) & SEQUENCE_KEYS)
     if clash:
