@@ -206,6 +206,44 @@ def test_load_fused_refuses_frozen_weights_other_than_the_training_runs(tmp_path
     fa.load_fused(tmp_path, verify=False).detach()
 
 
+def test_an_adapter_trained_on_an_earlier_release_of_bundled_weights_fuses_with_that_release(tmp_path, monkeypatch):
+    """A bundled network replaced by a better release (NAME.safetensors) keeps the old one as NAME.TAG.safetensors;
+    load_fused(dir, pretrained=True) finds the release the adapter's frozen digest names, says so, and fuses with it."""
+    import shutil
+
+    from safetensors.torch import save_file
+
+    import fusion_adapter.weights as bundled
+    from fusion_adapter.checkpoint import EarlierWeightsWarning
+
+    torch.manual_seed(0)
+    trained_on = fa.trackers.create("tomp_tiny", pretrained=True)
+    side = fa.side_branches.create("trans2seg_tiny", pretrained=True)
+    adapter = fa.FeatureFusionAdapter(64, (128,), d_model=32, num_layers=1, nhead=4, dim_feedforward=64)
+    fa.attach(trained_on, adapter, side, tracker="tomp_tiny").save(tmp_path / "adapter")
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    shutil.copy(bundled.bundled_weights("trans2seg_tiny"), weights)
+    shutil.copy(bundled.bundled_weights("tomp_tiny"), weights / "tomp_tiny.r1.safetensors")
+    current = load_file(bundled.bundled_weights("tomp_tiny"))
+    newer = {k: v + 0.01 if v.is_floating_point() else v for k, v in current.items()}
+    save_file(newer, weights / "tomp_tiny.safetensors")
+    monkeypatch.setattr(bundled, "WEIGHTS_DIR", weights)
+    assert bundled.earlier_releases() == ["r1"]
+    original = trained_on.state_dict()
+
+    with pytest.warns(EarlierWeightsWarning, match=r"release 'r1' of the bundled tomp_tiny.*pretrained='r1'"):
+        fused = fa.load_fused(tmp_path / "adapter", pretrained=True)
+    assert all(torch.equal(fused.net.state_dict()[k], v) for k, v in original.items())
+    explicit = fa.load_fused(tmp_path / "adapter", pretrained="r1")  # asked for: no warning
+    assert all(torch.equal(explicit.net.state_dict()[k], v) for k, v in original.items())
+    with pytest.raises(FileNotFoundError, match=r"no bundled weights for 'tomp_tiny.r9'"):
+        fa.trackers.create("tomp_tiny", pretrained="r9")
+    (weights / "tomp_tiny.r1.safetensors").unlink()  # no release matches: the error names the fix as before
+    with pytest.raises(ValueError, match=r"not the ones this adapter was trained with.*pretrained=True"):
+        fa.load_fused(tmp_path / "adapter", pretrained=True)
+
+
 def test_checkpoint_files_are_readable_by_others(saved):
     """Regression: mkstemp's private 0600 mode leaked into every atomically written file."""
     _, directory = saved

@@ -146,6 +146,33 @@ def test_results_written_from_python_name_what_made_them_and_never_mix(dataset, 
         "tomp_tiny", str(directory.resolve()), info.adapter_sha256)  # fmt: skip
 
 
+def test_frozen_results_name_the_weights_so_two_releases_of_a_network_never_mix(dataset, tmp_path):
+    """Regression: a frozen tracker's records named only its binding, so after a bundled network was replaced by
+    a better release, a folder of the old release's results was kept as finished (the demo reuses its folders)."""
+    import json
+
+    import torch
+
+    import fusion_adapter as fa
+    from fusion_adapter.state_dict import network_digest
+    from tests.helpers import save_tiny_fused_adapter
+
+    out = tmp_path / "results"
+    frozen = fa.trackers.create_tracker("tomp_tiny", pretrained=True)
+    run_tracker(frozen, dataset, out, progress=False)
+    digest = json.loads((out / "Beaker_1_record.json").read_text())["network_sha256"]
+    assert digest == network_digest(fa.trackers.create("tomp_tiny", pretrained=True))
+    torch.manual_seed(0)
+    other_release = fa.trackers.create_tracker("tomp_tiny")
+    refused = rf"made with network_sha256 '{digest}' \(this run: '[0-9a-f]{{64}}'\)"
+    with pytest.raises(fa.FusionAdapterError, match=refused):
+        run_tracker(other_release, dataset, out, progress=False)
+    model = fa.load_fused(save_tiny_fused_adapter(tmp_path / "run" / "adapter"), pretrained=True)
+    with model.disabled():  # the frozen tracker: its records carry the same weights' digest
+        summary = run_tracker(model.online_tracker(), dataset, out, progress=False)
+    assert summary.already_done == [s.name for s in dataset]
+
+
 HANG_SCRIPT = """
 import sys, torch
 import fusion_adapter as fa

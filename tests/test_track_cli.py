@@ -10,7 +10,7 @@ from fusion_adapter.cli import main
 
 def test_track_writes_results_and_resumes(synthetic_tiny, tmp_path, capsys):
     out = tmp_path / "results"
-    args = ["track", "--tracker", "tomp_tiny", "--dataset-root", str(synthetic_tiny), "--out", str(out),
+    args = ["track", "--tracker", "tomp_tiny", "--pretrained", "--dataset-root", str(synthetic_tiny), "--out", str(out),
             "--split", "classes:Beaker,GlassBall,OpaqueBall"]
     assert main(args) == 0
     written = sorted(p.name for p in out.glob("*.txt") if not p.name.endswith(("_time.txt", "_confidence.txt")))

@@ -787,12 +787,14 @@ class FusedModel(nn.Module):
         """What identifies results made with this model now (``fa.eval.run_tracker`` records it): the tracker, the
         adapter's folder (None when it was not loaded from one) and identity, and the precision. Inside
         :meth:`disabled` the network is the frozen tracker, so there is no adapter: adapter and identity are None,
-        as for ``fa.trackers.create_tracker``'s trackers."""
+        and ``network_sha256`` names the frozen weights, as for ``fa.trackers.create_tracker``'s trackers."""
         from .checkpoint import fused_identity
+        from .state_dict import network_digest
 
         name = self.tracker_name or type(self.net).__name__
         if not self.hooks.enabled:
-            return {"tracker": name, "adapter": None, "adapter_sha256": None, **self.precision_record()}
+            frozen = {"adapter": None, "adapter_sha256": None, "network_sha256": network_digest(self.net)}
+            return {"tracker": name, **frozen, **self.precision_record()}
         info = getattr(self.adapter, "checkpoint_info", None)
         folder = None if info is None or info.path is None else str(info.path.resolve())
         return {"tracker": name, "adapter": folder, "adapter_sha256": fused_identity(self), **self.precision_record()}

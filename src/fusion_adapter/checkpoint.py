@@ -74,6 +74,10 @@ class FormatWarning(UserWarning):
     """An adapter folder of an older format: it loads, and the warning says what could not be checked."""
 
 
+class EarlierWeightsWarning(UserWarning):
+    """An adapter trained on an earlier release of a bundled network's weights: it fuses with that release."""
+
+
 @dataclass(frozen=True)
 class FinetunedWeights:
     """Tracker modules trained end to end with the adapter (dotted paths) and their weight file's checksum
@@ -563,6 +567,8 @@ def load_fused(
             )
         side = [rebuild_side(record, directory) for record in info.sides]
     if verify:
+        if given_net is None and network_kwargs.get("pretrained") is True:
+            net = _release_trained_on(info, net, side, directory, network_kwargs)
         check_frozen_parts(info, net, side, directory, net_given=given_net is not None)
     options = {
         "precision": precision or info.precision or "fp32",
@@ -582,23 +588,55 @@ def load_fused(
     return fused
 
 
+def _frozen_digest(info: AdapterInfo, net: nn.Module, side: nn.Module | list[nn.Module]) -> str:
+    """The digest of the frozen parts as the adapter's format records it."""
+    # Format 1 left the fine-tuned modules out of the digest (they were trained in place); format 2 keeps the
+    # originals untouched beside the trained copies and digests all of them.
+    left_out = info.finetuned.modules if info.finetuned is not None and info.format_version < 2 else ()
+    return combined_digest(frozen_part_checksums(net, side, left_out))
+
+
+def _release_trained_on(
+    info: AdapterInfo, net: nn.Module, side: list[nn.Module], directory: str | os.PathLike, network_kwargs: dict,
+) -> nn.Module:
+    """``net`` (built from the current bundled weights), or the network of the earlier bundled release the adapter
+    was trained on when its recorded digest names one: a bundled network replaced by a better release never strands
+    the adapters trained on the old one."""
+    from .registry import TRACKERS
+    from .weights import earlier_releases
+
+    if not info.frozen_sha256 or _frozen_digest(info, net, side) == info.frozen_sha256:
+        return net
+    for release in earlier_releases():
+        try:
+            candidate = TRACKERS.create(info.tracker, **{**network_kwargs, "pretrained": release})
+        except MissingFileError:
+            continue  # this network has no release of that name
+        if _frozen_digest(info, candidate, side) == info.frozen_sha256:
+            warnings.warn(
+                f"{directory} was trained on release {release!r} of the bundled {info.tracker} weights, not on the "
+                f"current ones; it fuses with that release (pass pretrained={release!r} to ask for it)",
+                EarlierWeightsWarning,
+                stacklevel=3,
+            )
+            return candidate
+    return net
+
+
 def check_frozen_parts(
     info: AdapterInfo, net: nn.Module, side: nn.Module | list[nn.Module], directory: str | os.PathLike, net_given: bool,
 ) -> None:
     """Refuse a network or side branches whose frozen weights differ from those the adapter was trained on."""
     if not info.frozen_sha256:
         return  # adapters saved outside a fused model (fa.save_adapter) record no digest
-    # Format 1 left the fine-tuned modules out of the digest (they were trained in place); format 2 keeps the
-    # originals untouched beside the trained copies and digests all of them.
-    left_out = info.finetuned.modules if info.finetuned is not None and info.format_version < 2 else ()
-    found = combined_digest(frozen_part_checksums(net, side, left_out))
+    found = _frozen_digest(info, net, side)
     if found != info.frozen_sha256:
         source = "the net= you passed" if net_given else f"the {info.tracker} network built from the arguments given"
         raise FusionAdapterError(
             f"{directory}: the frozen tracker and side branch weights (digest {found[:12]}) are not the ones this "
             f"adapter was trained with (digest {info.frozen_sha256[:12]}); {source} differs. Build the network the "
-            "run used (pretrained=True for the bundled tiny trackers, or checkpoint=PATH), pass net=/side= with those "
-            "weights, or verify=False to fuse anyway"
+            "run used (pretrained=True for the bundled tiny trackers, pretrained='TAG' for an earlier release of "
+            "them, or checkpoint=PATH), pass net=/side= with those weights, or verify=False to fuse anyway"
         )
 
 

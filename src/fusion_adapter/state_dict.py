@@ -174,6 +174,12 @@ def combined_digest(digests: dict[str, str]) -> str:
     return h.hexdigest()
 
 
+def network_digest(net: nn.Module) -> str:
+    """One digest of a network's parameters and buffers: the identity of a frozen tracker's weights in results
+    records (``network_sha256``), so that results of two releases of a network's weights never mix."""
+    return combined_digest(frozen_checksums({"net": net}))
+
+
 def frozen_part_checksums(
     net: nn.Module, side: nn.Module | Sequence[nn.Module], finetuned: Iterable[str] = ()
 ) -> dict[str, str]:

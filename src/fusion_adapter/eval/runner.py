@@ -54,7 +54,8 @@ _PROGRESS_EVERY = 25
 RECORD_FORMAT = "fusion-adapter-results"
 RECORD_VERSION = 1
 #: The run settings that must agree before a resumed run may keep results already in the folder.
-IDENTITY_KEYS: tuple[str, ...] = ("tracker", "adapter_sha256", "precision", "tracker_precision")
+#: ``network_sha256`` (a frozen tracker's weights) is None for a fused one, whose adapter identity covers them.
+IDENTITY_KEYS: tuple[str, ...] = ("tracker", "adapter_sha256", "network_sha256", "precision", "tracker_precision")
 #: What the results were made on beside the frame count and first box, compared by resume and by ``evaluate``:
 #: the dataset's kind, the split the sequence was tracked in (it must take the sequence) and the second sensor
 #: with its preparation (``aux``). A record of an older release that lacks one is kept, with a note saying so.

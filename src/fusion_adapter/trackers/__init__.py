@@ -28,7 +28,9 @@ def get(name: str) -> TrackerBinding:
 
 
 def create(name: str, **kwargs: Any) -> nn.Module:
-    """Build the tracker network (``checkpoint=PATH`` loads a pytracking checkpoint)."""
+    """Build the tracker network (``checkpoint=PATH`` loads a pytracking checkpoint, ``pretrained=True`` the bundled
+    weights, ``pretrained="TAG"`` an earlier bundled release of them, listed by
+    ``fusion_adapter.weights.earlier_releases()``)."""
     return TRACKERS.create(name, **kwargs)
 
 
@@ -39,9 +41,11 @@ def create_tracker(name: str, *, params: Mapping[str, Any] | None = None, **netw
 
     This is how to get a frozen tracker; a fused one is ``fused.online_tracker(**params)``, and toolkits take
     either through ``fa.integrations.online_tracker``. The tracker carries ``provenance`` (the binding's name,
-    no adapter, float32), which results records keep, so results of a plain and a fused tracker never mix.
+    no adapter, the digest of the network's weights, float32), which results records keep, so results of a plain
+    and a fused tracker, or of two releases of a network's weights, never mix.
     """
     from .. import precision as precisions
+    from ..state_dict import network_digest
 
     binding = TRACKERS.get(name)
     if binding.tracker_factory is None:
@@ -51,7 +55,10 @@ def create_tracker(name: str, *, params: Mapping[str, Any] | None = None, **netw
     except OptionError as exc:
         raise OptionError(f"{exc} (the online tracker's parameters go in params={{...}})") from None
     tracker = binding.tracker_factory(net, **dict(params or {}))
-    tracker.provenance = {"tracker": name, "adapter": None, "adapter_sha256": None, **precisions.record(precisions.FP32)}
+    tracker.provenance = {
+        "tracker": name, "adapter": None, "adapter_sha256": None, "network_sha256": network_digest(net),
+        **precisions.record(precisions.FP32),
+    }  # fmt: skip
     return tracker
 
 

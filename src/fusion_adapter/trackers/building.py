@@ -35,11 +35,12 @@ def build_configured(
 
 
 def choose_weights(
-    name: str, checkpoint: str | os.PathLike[str] | None, pretrained: bool
+    name: str, checkpoint: str | os.PathLike[str] | None, pretrained: bool | str
 ) -> str | os.PathLike[str] | Path | None:
-    """The weights to load: ``checkpoint``, the package's bundled file for ``name`` (``pretrained``), or none."""
+    """The weights to load: ``checkpoint``, the package's bundled file for ``name`` (``pretrained=True``; a
+    release tag such as ``"r1"`` picks an earlier release of it), or none."""
     if pretrained:
         if checkpoint is not None:
             raise FusionAdapterError("pass either pretrained=True or checkpoint=..., not both")
-        return bundled_weights(name)
+        return bundled_weights(name, None if pretrained is True else pretrained)
     return checkpoint

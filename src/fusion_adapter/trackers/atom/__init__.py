@@ -77,13 +77,17 @@ def _build(
     return load_checkpoint(net, checkpoint) if checkpoint is not None else net
 
 
-def atom(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> ATOMnet:
+def atom(
+    checkpoint: str | os.PathLike[str] | None = None, pretrained: bool | str = False, **overrides: Any
+) -> ATOMnet:
     """ATOM (ResNet-18, IoU-Net on layer2 + layer3, 288 px crops); loads pytracking's atom_default.pth. No weights
     ship with the package: ``pretrained=True`` is an error naming the alternative."""
     return _build(ATOM_CONFIG, choose_weights("atom", checkpoint, pretrained), overrides)
 
 
-def atom_tiny(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> ATOMnet:
+def atom_tiny(
+    checkpoint: str | os.PathLike[str] | None = None, pretrained: bool | str = False, **overrides: Any
+) -> ATOMnet:
     """A small ATOM (ResNet-18 at width 16 with one block per stage, 64-channel layer3, 32-d IoU predictor, 160 px
     crops) for tests and demos; ``pretrained`` loads the package's bundled ``atom_tiny`` weights."""
     return _build(TINY_CONFIG, choose_weights("atom_tiny", checkpoint, pretrained), overrides)

@@ -79,19 +79,25 @@ def _build(base: DiMPConfig, checkpoint: str | os.PathLike[str] | None, override
     return load_checkpoint(net, checkpoint) if checkpoint is not None else net
 
 
-def dimp50(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> DiMPnet:
+def dimp50(
+    checkpoint: str | os.PathLike[str] | None = None, pretrained: bool | str = False, **overrides: Any
+) -> DiMPnet:
     """DiMP-50 (ResNet-50, 512-d classification features, 4x4 filter, 288 px crops); ``checkpoint`` loads
     pytracking's dimp50.pth (``pretrained`` is refused: no weights of it are shipped)."""
     return _build(DIMP50_CONFIG, choose_weights("dimp50", checkpoint, pretrained), overrides)
 
 
-def dimp18(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> DiMPnet:
+def dimp18(
+    checkpoint: str | os.PathLike[str] | None = None, pretrained: bool | str = False, **overrides: Any
+) -> DiMPnet:
     """DiMP-18 (ResNet-18, 256-d classification features, otherwise as DiMP-50); ``checkpoint`` loads pytracking's
     dimp18.pth (``pretrained`` is refused: no weights of it are shipped)."""
     return _build(DIMP18_CONFIG, choose_weights("dimp18", checkpoint, pretrained), overrides)
 
 
-def dimp_tiny(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> DiMPnet:
+def dimp_tiny(
+    checkpoint: str | os.PathLike[str] | None = None, pretrained: bool | str = False, **overrides: Any
+) -> DiMPnet:
     """A small DiMP (ResNet-18 at width 16 with one block per stage, 32-d features, 160 px crops) for tests and demos;
     ``pretrained`` loads the package's bundled ``dimp_tiny`` weights."""
     return _build(TINY_CONFIG, choose_weights("dimp_tiny", checkpoint, pretrained), overrides)

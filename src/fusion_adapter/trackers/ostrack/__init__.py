@@ -93,19 +93,23 @@ def _build(base: OSTrackConfig, checkpoint: str | os.PathLike[str] | None, overr
     return load_checkpoint(net, checkpoint) if checkpoint is not None else net
 
 
-def ostrack256(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> OSTrack:
+def ostrack256(
+    checkpoint: str | os.PathLike[str] | None = None, pretrained: bool | str = False, **overrides: Any
+) -> OSTrack:
     """OSTrack-256 (ViT-B/16, CE at blocks 3/6/9 keeping 0.7; ``ce_loc=()`` without CE); ``checkpoint`` loads
     OSTrack's ``OSTrack_ep0300.pth.tar`` (``pretrained`` is refused: no weights of it are shipped)."""
     return _build(OSTRACK256_CONFIG, choose_weights("ostrack256", checkpoint, pretrained), overrides)
 
 
-def ostrack384(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> OSTrack:
+def ostrack384(
+    checkpoint: str | os.PathLike[str] | None = None, pretrained: bool | str = False, **overrides: Any
+) -> OSTrack:
     """OSTrack-384 (as OSTrack-256 with 192 / 384 px crops, 12 x 12 / 24 x 24 tokens)."""
     return _build(OSTRACK384_CONFIG, choose_weights("ostrack384", checkpoint, pretrained), overrides)
 
 
 def ostrack_tiny(
-    checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any
+    checkpoint: str | os.PathLike[str] | None = None, pretrained: bool | str = False, **overrides: Any
 ) -> OSTrack:
     """A small OSTrack (embed 128, 4 blocks, 4 heads, CE at block 2, 64 / 128 px crops) for tests and demos;
     ``pretrained=True`` loads the bundled weights (docs/results.md)."""

@@ -73,18 +73,24 @@ def _build(base: ToMPConfig, checkpoint: str | os.PathLike[str] | None, override
     return load_checkpoint(net, checkpoint) if checkpoint is not None else net
 
 
-def tomp50(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> ToMPnet:
+def tomp50(
+    checkpoint: str | os.PathLike[str] | None = None, pretrained: bool | str = False, **overrides: Any
+) -> ToMPnet:
     """ToMP-50 (ResNet-50, d 256, 6+6 layers, 288 px crops); ``checkpoint`` loads pytracking's tomp50.pth.tar
     (``pretrained`` is refused: no weights of it are shipped)."""
     return _build(TOMP50_CONFIG, choose_weights("tomp50", checkpoint, pretrained), overrides)
 
 
-def tomp101(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> ToMPnet:
+def tomp101(
+    checkpoint: str | os.PathLike[str] | None = None, pretrained: bool | str = False, **overrides: Any
+) -> ToMPnet:
     """ToMP-101 (ResNet-101 backbone, otherwise as ToMP-50)."""
     return _build(TOMP101_CONFIG, choose_weights("tomp101", checkpoint, pretrained), overrides)
 
 
-def tomp_tiny(checkpoint: str | os.PathLike[str] | None = None, pretrained: bool = False, **overrides: Any) -> ToMPnet:
+def tomp_tiny(
+    checkpoint: str | os.PathLike[str] | None = None, pretrained: bool | str = False, **overrides: Any
+) -> ToMPnet:
     """A small ToMP (ResNet-18 at width 16 with one block per stage, d 64, 2+2 layers, 160 px crops) for tests and demos."""
     return _build(TINY_CONFIG, choose_weights("tomp_tiny", checkpoint, pretrained), overrides)
 
