@@ -33,3 +33,23 @@ def test_bundled_tracker_weights_load_with_pretrained_and_record_how_they_were_m
     sidecar = json.loads(weights.with_suffix(".json").read_text())
     assert sidecar["tracker"] == name and sidecar["epochs"] >= 1 and sidecar["pretrain_config"]["seed"] == 0
     assert weights.stat().st_size < 8 * 2**20  # a few MB at most
+
+
+def test_the_first_release_of_tomp_tiny_stays_loadable_beside_the_current_one():
+    """tomp_tiny was replaced by a stronger release; adapters trained on the first one still need its weights."""
+    import json
+
+    import torch
+    from safetensors.torch import load_file
+
+    import fusion_adapter as fa
+    from fusion_adapter.weights import earlier_releases
+
+    assert "r1" in earlier_releases()
+    first = fa.trackers.create("tomp_tiny", pretrained="r1")
+    saved = load_file(str(bundled_weights("tomp_tiny", "r1")))
+    assert all(torch.equal(first.state_dict()[k], v) for k, v in saved.items())
+    current = fa.trackers.create("tomp_tiny", pretrained=True).state_dict()
+    assert not torch.equal(current["feature_extractor.conv1.weight"], first.state_dict()["feature_extractor.conv1.weight"])
+    sidecars = [json.loads(bundled_weights("tomp_tiny", r).with_suffix(".json").read_text()) for r in ("r1", None)]
+    assert [s["epochs"] for s in sidecars] == [10, 30]

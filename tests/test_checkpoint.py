@@ -269,8 +269,13 @@ FORMAT1_E2E = DATA / "adapter-format1-e2e"
 def test_an_adapter_folder_of_format_1_still_loads_with_its_fine_tuned_weights():
     """A run saved by the previous release (tomp_tiny + trans2seg_tiny, an end-to-end step that fine-tuned
     head.feature_extractor in place): load_fused puts its fine-tuned weights into modules_to_save, verifies the
-    frozen parts as that release digested them, and fuses exactly as the run did when it was saved."""
-    with pytest.warns(FormatWarning, match="format 1.*settings carry no checksum"):
+    frozen parts as that release digested them, and fuses exactly as the run did when it was saved. It was trained on
+    the first release of the bundled tomp_tiny weights, which load_fused finds and says it uses."""
+    from fusion_adapter.checkpoint import EarlierWeightsWarning
+
+    with pytest.warns(FormatWarning, match="format 1.*settings carry no checksum"), pytest.warns(
+        EarlierWeightsWarning, match="release 'r1' of the bundled tomp_tiny"
+    ):
         fused = fa.load_fused(FORMAT1_E2E, pretrained=True)
     info = fused.adapter.checkpoint_info
     assert (info.format_version, info.precision, info.finetuned.modules) == (1, "fp32", ("head.feature_extractor",))
@@ -278,7 +283,7 @@ def test_an_adapter_folder_of_format_1_still_loads_with_its_fine_tuned_weights()
     expected = load_file(DATA / "adapter-format1-e2e-expected.safetensors")["fused_features"]
     torch.manual_seed(11)
     images = fa.IMAGENET(torch.rand(2, 3, 160, 160))
-    plain = fa.trackers.create("tomp_tiny", pretrained=True)
+    plain = fa.trackers.create("tomp_tiny", pretrained="r1")
     with torch.no_grad():
         fused_features = fused.eval().net.head.feature_extractor(fused.net.extract_backbone_features(images)["layer3"])
         with fused.disabled():
