@@ -117,8 +117,11 @@ def test_adapter_objective_matches_how_each_trackers_weights_were_trained():
     assert fa.trackers.get("tomp50").objective.giou_smooth == 1.0
     assert fa.trackers.get("tomp101").objective.giou_smooth == 1.0
     assert fa.trackers.get("tomp_tiny").objective.giou_smooth == 0.0
-    sidecar = json.loads(bundled_weights("tomp_tiny").with_suffix(".json").read_text())
-    assert sidecar["pretrain_config"]["giou_smooth"] == fa.trackers.get("tomp_tiny").objective.giou_smooth
+    plain = fa.trackers.get("tomp_tiny").objective.giou_smooth
+    first = json.loads(bundled_weights("tomp_tiny", "r1").with_suffix(".json").read_text())
+    assert first["pretrain_config"]["giou_smooth"] == plain  # release 1 recorded the flag itself
+    current = json.loads(bundled_weights("tomp_tiny").with_suffix(".json").read_text())
+    assert current["tracker"] == "tomp_tiny" and "giou_smooth" not in current["pretrain_config"]["objective_options"]
 
 
 def test_objective_trains_only_the_adapter_of_a_fused_network():

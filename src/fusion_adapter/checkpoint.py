@@ -603,7 +603,7 @@ def _release_trained_on(
     was trained on when its recorded digest names one: a bundled network replaced by a better release never strands
     the adapters trained on the old one."""
     from .registry import TRACKERS
-    from .weights import earlier_releases
+    from .trackers.building import earlier_releases
 
     if not info.frozen_sha256 or _frozen_digest(info, net, side) == info.frozen_sha256:
         return net
