@@ -25,6 +25,19 @@ def test_track_writes_results_and_resumes(synthetic_tiny, tmp_path, capsys):
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == stamps  # nothing was tracked or written again
 
 
+def test_track_pretrained_takes_an_earlier_release_and_records_it(synthetic_tiny, tmp_path):
+    import json
+
+    from fusion_adapter.state_dict import network_digest
+
+    out = tmp_path / "r1"
+    assert main(["track", "--tracker", "tomp_tiny", "--pretrained", "r1", "--dataset-root", str(synthetic_tiny),
+                 "--split", "classes:Beaker", "--out", str(out)]) == 0  # fmt: skip
+    record = json.loads((out / "Beaker_1_record.json").read_text())
+    assert record["pretrained"] == "r1"
+    assert record["network_sha256"] == network_digest(fa.trackers.create("tomp_tiny", pretrained="r1"))
+
+
 def test_track_with_an_adapter_directory_runs_the_fused_tracker(synthetic_tiny, tmp_path, capsys):
     torch.manual_seed(0)
     adapter = fa.FeatureFusionAdapter(main_dim=64, side_dims=(128,), d_model=32, num_layers=1, nhead=4, dim_feedforward=64)

@@ -85,12 +85,22 @@ def add_run_settings(parser: argparse.ArgumentParser, defaults: Any, lr_help: st
 
 
 def add_weights(parser: argparse.ArgumentParser, what: str = "the tracker network") -> None:
-    """``--checkpoint PATH`` or ``--pretrained``: the weights of ``what``."""
+    """``--checkpoint PATH`` or ``--pretrained [RELEASE]``: the weights of ``what``."""
     weights = parser.add_mutually_exclusive_group()
     weights.add_argument(
         "--checkpoint", type=Path, help=f"weights of {what}: a pytracking .pth.tar or a .safetensors state dict"
     )
-    weights.add_argument("--pretrained", action="store_true", help=f"the weights of {what} bundled with the package")
+    weights.add_argument(
+        "--pretrained", nargs="?", const=True, default=False, metavar="RELEASE",
+        help=f"the weights of {what} bundled with the package; RELEASE (e.g. r1) picks an earlier release of them",
+    )  # fmt: skip
+
+
+def weights_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The network builder's keyword arguments for :func:`add_weights`' options (none: the builder's default)."""
+    if args.checkpoint is not None:
+        return {"checkpoint": args.checkpoint}
+    return {"pretrained": args.pretrained} if args.pretrained else {}
 
 
 def add_device(parser: argparse.ArgumentParser, default: str | None = "auto", default_help: str | None = None) -> None:

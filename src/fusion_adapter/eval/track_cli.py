@@ -80,11 +80,7 @@ def run(args: argparse.Namespace) -> int:
 
     from .runner import run_tracker
 
-    network_kwargs: dict[str, object] = {}
-    if args.checkpoint is not None:
-        network_kwargs["checkpoint"] = args.checkpoint
-    if args.pretrained:
-        network_kwargs["pretrained"] = True
+    network_kwargs = options.weights_kwargs(args)
     if args.tracker is not None:
         fa.trackers.get(args.tracker)  # an unknown name fails before any data is read
     check_out_folder(args.out, args.resume, args.restart)
@@ -96,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     dataset = load_dataset_from_args(args, sensor=None if fused is None else fused.sensor)  # the adapter's preparation
     provenance: dict[str, object] = {
         "checkpoint": None if args.checkpoint is None else str(args.checkpoint.resolve()),
-        "pretrained": bool(args.pretrained),
+        "pretrained": args.pretrained,
     }
     if fused is not None:
         tracker = fused.online_tracker()  # it carries its provenance: tracker, adapter identity, precision

@@ -56,11 +56,7 @@ def run(args: argparse.Namespace) -> int:
             usage_error(f"--{option.replace('_', '-')} prepares the {channel} channel; pass --channels color,{channel}")
     protect_protocol_stream()  # before anything can print: the protocol owns stdout from here on
     threads.apply(args)
-    network_kwargs: dict[str, object] = {}
-    if args.checkpoint is not None:
-        network_kwargs["checkpoint"] = args.checkpoint
-    if args.pretrained:
-        network_kwargs["pretrained"] = True
+    network_kwargs = options.weights_kwargs(args)
     fused = fused_for_tracking(
         args.adapter, device=args.device, precision=args.precision, autocast_tracker=args.autocast_tracker,
         **network_kwargs,
