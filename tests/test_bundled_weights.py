@@ -50,6 +50,7 @@ def test_the_first_release_of_tomp_tiny_stays_loadable_beside_the_current_one():
     saved = load_file(str(bundled_weights("tomp_tiny", "r1")))
     assert all(torch.equal(first.state_dict()[k], v) for k, v in saved.items())
     current = fa.trackers.create("tomp_tiny", pretrained=True).state_dict()
-    assert not torch.equal(current["feature_extractor.conv1.weight"], first.state_dict()["feature_extractor.conv1.weight"])
+    key = "feature_extractor.conv1.weight"
+    assert not torch.equal(current[key], first.state_dict()[key])
     sidecars = [json.loads(bundled_weights("tomp_tiny", r).with_suffix(".json").read_text()) for r in ("r1", None)]
     assert [s["epochs"] for s in sidecars] == [10, 30]

@@ -272,3 +272,20 @@ def test_the_benchmark_recipes_load_and_are_named_after_their_files():
     assert files
     for path in files:
         assert load_recipe(path).name == path.stem, path
+
+
+@pytest.mark.parametrize(
+    "name", ["tomp_tiny-synthetic", "tomp_tiny-synthetic-ffn", "tomp_tiny-depth-camouflage", "tomp_tiny-thermal"]
+)
+def test_the_tomp_tiny_demos_track_the_release_their_tables_were_measured_on(name):
+    """docs/results.md measured the ToMP demos on release 1 of the bundled tomp_tiny; a newer release of the weights
+    must not change what the recipes reproduce."""
+    import torch
+    from safetensors.torch import load_file
+
+    from fusion_adapter.weights import bundled_weights
+
+    spec = load_recipe(recipe_path(name)).tracker
+    net = fa.trackers.create(spec.name, **spec.factory_kwargs())
+    first = load_file(bundled_weights("tomp_tiny", "r1"))
+    assert all(torch.equal(net.state_dict()[k], v) for k, v in first.items())
