@@ -1,9 +1,9 @@
 """The layers hold by themselves: core imports nothing above it, and ``import fusion_adapter`` stays cheap.
 
 Core is what every other part builds on and what knows no tracker, branch, dataset, trainer or toolkit. A core
-module may import the standard library, torch and the other dependencies, other core modules and the shared
-layers of ``fusion_adapter.nn``; nothing else of the package, at the top or inside a function. docs/design.md
-draws the layers.
+module may import the standard library, torch and the other dependencies, other core modules, the shared
+layers of ``fusion_adapter.nn`` and the bundled-weights index ``fusion_adapter.weights`` (which knows file names,
+no tracker); nothing else of the package, at the top or inside a function. docs/design.md draws the layers.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ CORE = (
 )  # fmt: skip
 #: What core may import of the package: itself, the shared layers, and the two name spaces it re-exports
 #: (``trackers`` and ``side_branches`` delegate to the registries; the families load only on first use).
-ALLOWED = {*CORE, "nn", "trackers"}
+ALLOWED = {*CORE, "nn", "weights", "trackers"}
 #: What ``fusion_adapter.trackers`` itself may import at the top (its families load through the registry).
 TRACKERS_PACKAGE_ALLOWED = {*CORE, "nn"}
 
@@ -58,7 +58,7 @@ def _package_imports(path: Path, package: str) -> set[str]:
 #: share through ``trackers/common`` and ``nn``, never through each other. docs/design.md draws the same.
 COMMANDS = {"cli", "demo", "export_cli", "list_cli"}  # the command line: may import anything
 LAYERS: dict[str, set[str]] = {
-    "core": {"core", "nn", "trackers"},
+    "core": {"core", "nn", "weights", "trackers"},
     "nn": {"core"},
     "weights": {"core"},
     "recipes": {"core"},

@@ -567,9 +567,7 @@ def load_fused(
             )
         side = [rebuild_side(record, directory) for record in info.sides]
     if verify:
-        if given_net is None and network_kwargs.get("pretrained") is True:
-            net = _release_trained_on(info, net, side, directory, network_kwargs)
-        check_frozen_parts(info, net, side, directory, net_given=given_net is not None)
+        net = verified_frozen_parts(info, net, side, directory, given_net is not None, network_kwargs)
     options = {
         "precision": precision or info.precision or "fp32",
         "autocast_tracker": autocast_tracker,
@@ -596,17 +594,14 @@ def _frozen_digest(info: AdapterInfo, net: nn.Module, side: nn.Module | list[nn.
     return combined_digest(frozen_part_checksums(net, side, left_out))
 
 
-def _release_trained_on(
-    info: AdapterInfo, net: nn.Module, side: list[nn.Module], directory: str | os.PathLike, network_kwargs: dict,
-) -> nn.Module:
-    """``net`` (built from the current bundled weights), or the network of the earlier bundled release the adapter
-    was trained on when its recorded digest names one: a bundled network replaced by a better release never strands
-    the adapters trained on the old one."""
+def _earlier_release(
+    info: AdapterInfo, side: list[nn.Module], directory: str | os.PathLike, network_kwargs: dict[str, Any]
+) -> nn.Module | None:
+    """The network of the earlier bundled release whose digest the adapter recorded (None when none is): a bundled
+    network replaced by a better release never strands the adapters trained on the old one."""
     from .registry import TRACKERS
-    from .trackers.building import earlier_releases
+    from .weights import earlier_releases
 
-    if not info.frozen_sha256 or _frozen_digest(info, net, side) == info.frozen_sha256:
-        return net
     for release in earlier_releases():
         try:
             candidate = TRACKERS.create(info.tracker, **{**network_kwargs, "pretrained": release})
@@ -617,27 +612,38 @@ def _release_trained_on(
                 f"{directory} was trained on release {release!r} of the bundled {info.tracker} weights, not on the "
                 f"current ones; it fuses with that release (pass pretrained={release!r} to ask for it)",
                 EarlierWeightsWarning,
-                stacklevel=3,
+                stacklevel=4,
             )
             return candidate
-    return net
+    return None
 
 
-def check_frozen_parts(
-    info: AdapterInfo, net: nn.Module, side: nn.Module | list[nn.Module], directory: str | os.PathLike, net_given: bool,
-) -> None:
-    """Refuse a network or side branches whose frozen weights differ from those the adapter was trained on."""
+def verified_frozen_parts(
+    info: AdapterInfo,
+    net: nn.Module,
+    side: list[nn.Module],
+    directory: str | os.PathLike,
+    net_given: bool,
+    network_kwargs: dict[str, Any],
+) -> nn.Module:
+    """``net`` when its frozen weights and the side branches' are those the adapter was trained on; for a network
+    built with ``pretrained=True``, the earlier bundled release they are; otherwise an error naming the fix."""
     if not info.frozen_sha256:
-        return  # adapters saved outside a fused model (fa.save_adapter) record no digest
+        return net  # adapters saved outside a fused model (fa.save_adapter) record no digest
     found = _frozen_digest(info, net, side)
-    if found != info.frozen_sha256:
-        source = "the net= you passed" if net_given else f"the {info.tracker} network built from the arguments given"
-        raise FusionAdapterError(
-            f"{directory}: the frozen tracker and side branch weights (digest {found[:12]}) are not the ones this "
-            f"adapter was trained with (digest {info.frozen_sha256[:12]}); {source} differs. Build the network the "
-            "run used (pretrained=True for the bundled tiny trackers, pretrained='TAG' for an earlier release of "
-            "them, or checkpoint=PATH), pass net=/side= with those weights, or verify=False to fuse anyway"
-        )
+    if found == info.frozen_sha256:
+        return net
+    if not net_given and network_kwargs.get("pretrained") is True:
+        earlier = _earlier_release(info, side, directory, network_kwargs)
+        if earlier is not None:
+            return earlier
+    source = "the net= you passed" if net_given else f"the {info.tracker} network built from the arguments given"
+    raise FusionAdapterError(
+        f"{directory}: the frozen tracker and side branch weights (digest {found[:12]}) are not the ones this "
+        f"adapter was trained with (digest {info.frozen_sha256[:12]}); {source} differs. Build the network the "
+        "run used (pretrained=True for the bundled tiny trackers, pretrained='TAG' for an earlier release of "
+        "them, or checkpoint=PATH), pass net=/side= with those weights, or verify=False to fuse anyway"
+    )
 
 
 def rebuild_side(record: dict[str, Any], directory: str | os.PathLike) -> nn.Module:

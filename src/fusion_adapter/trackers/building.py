@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from ..errors import FusionAdapterError, OptionError
-from ..weights import bundled_weights, earlier_releases  # noqa: F401  (load_fused looks up releases here)
+from ..weights import bundled_weights
 
 ConfigT = TypeVar("ConfigT")
 
