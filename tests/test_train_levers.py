@@ -1,4 +1,4 @@
-"""The trainer's do-no-harm levers: distilling the frozen head and closing the gate on marked datasets, and
+"""The trainer's do-no-harm levers: distilling the frozen head's outputs and features on marked datasets, and
 objective options."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import torch
 
 from fusion_adapter.errors import StateError
 from fusion_adapter.train import RecipeError, TwoStepTrainer, build_fused
-from fusion_adapter.train.trainer import _GateCloser, _recipe_differences
+from fusion_adapter.train.trainer import _Anchor, _recipe_differences
 from tests.helpers import tiny_recipe
 
 STEP = {"name": "fused", "epochs": 1, "samples_per_epoch": 4, "batch_size": 2, "lr": 1e-3}
@@ -53,39 +53,36 @@ def test_distillation_pulls_the_head_towards_the_frozen_one_on_marked_datasets_o
         _recipe(synthetic_tiny, -1.0)
 
 
-def test_gate_weight_closes_the_gate_on_marked_datasets(synthetic_tiny, tmp_path):
-    closing = _recipe(synthetic_tiny, 0.0, "gated", gate_weight=100.0, lr=1e-2, samples_per_epoch=16)
-    result = _train(closing, tmp_path / "closing")
+def test_feature_distillation_holds_the_features_of_marked_datasets_only(synthetic_tiny, tmp_path):
+    result = _train(_recipe(synthetic_tiny, 0.0, feature_distill_weight=3.0), tmp_path / "paper")
     losses = result.final_losses
+    assert losses["loss_feature_distill"] > 0   # the paper's module replaces the features on every sample
     assert losses["loss"] == pytest.approx(
-        losses["loss_giou"] + 100 * losses["loss_clf"] + 100.0 * losses["loss_gate"], rel=1e-4
+        losses["loss_giou"] + 100 * losses["loss_clf"] + 3.0 * losses["loss_feature_distill"], rel=1e-4
     )
-    gate = [entry["loss_gate"] for entry in map(json.loads, (result.out_dir / "metrics.jsonl").read_text().splitlines())
-            if "event" not in entry]  # fmt: skip
-    assert 0.2 < gate[0] < 0.8                       # a fresh gate is half open on the opaque samples
-    assert max(gate[len(gate) // 2 :]) < gate[0] / 4   # and the term shuts it there
-    assert "loss_gate" not in _train(_recipe(synthetic_tiny, 0.0, "gated"), tmp_path / "free").final_losses
-    with pytest.raises(RecipeError, match="gate_weight must be >= 0"):
-        _recipe(synthetic_tiny, 0.0, "gated", gate_weight=-1.0)
-    with pytest.raises(RecipeError, match='no gate: set \\[adapter\\] residual = "gated"'):
-        _train(_recipe(synthetic_tiny, 0.0, "zero", gate_weight=1.0), tmp_path / "ungated")
+    # A residual adapter starts as the frozen tracker: nothing to hold at the first step.
+    zero = _train(_recipe(synthetic_tiny, 0.0, "zero", feature_distill_weight=3.0), tmp_path / "zero")
+    assert _first_step(zero.out_dir)["loss_feature_distill"] < 1e-6
+    assert "loss_feature_distill" not in _train(_recipe(synthetic_tiny, 0.0), tmp_path / "off").final_losses
+    with pytest.raises(RecipeError, match="feature_distill_weight must be >= 0"):
+        _recipe(synthetic_tiny, 0.0, feature_distill_weight=-1.0)
     with pytest.raises(RecipeError, match="no dataset is: mark"):
-        _train(_recipe(synthetic_tiny, 0.0, "gated", distill=False, gate_weight=1.0), tmp_path / "unmarked")
+        _train(_recipe(synthetic_tiny, 0.0, distill=False, feature_distill_weight=1.0), tmp_path / "unmarked")
 
 
-def test_the_gate_term_averages_the_marked_samples_images_only():
-    closer = _GateCloser(1.0, torch.tensor([True, False]))
-    shut, open_ = torch.full((6, 1), -20.0), torch.full((6, 1), 20.0)   # 6 pixels per image
+def test_feature_distillation_averages_the_marked_samples_images_only():
+    held = _Anchor(1.0, torch.tensor([True, False]), "loss_feature_distill")
+    main = torch.randn(4, 8, 2, 3)
     # Two frames of two samples, stacked frame-major: images 0 and 2 are sample 0's (marked), 1 and 3 sample 1's.
-    closer.record_images(None, (torch.zeros(4, 8, 2, 3),))
-    closer.record_gate(None, (), torch.cat([shut, open_, shut, open_]))
-    assert closer.terms[0].item() < 1e-6
-    closer.record_images(None, (torch.zeros(4, 8, 2, 3),))
-    closer.record_gate(None, (), torch.cat([open_, shut, open_, shut]))
-    assert closer.terms[1].item() == pytest.approx(1.0)
-    closer.record_images(None, (torch.zeros(3, 8, 2, 3),))
+    held.record(None, (main,), main * torch.tensor([1.0, -1.0, 1.0, -1.0]).view(4, 1, 1, 1))
+    assert held.terms[0].item() == pytest.approx(0.0, abs=1e-6)
+    held.record(None, (main,), main * torch.tensor([-1.0, 1.0, -1.0, 1.0]).view(4, 1, 1, 1))
+    assert held.terms[1].item() == pytest.approx(2.0)    # opposite features: cosine distance 2
+    everyone = _Anchor(1.0)
+    everyone.record(None, (main,), main * torch.tensor([1.0, -1.0, 1.0, -1.0]).view(4, 1, 1, 1))
+    assert everyone.terms[0].item() == pytest.approx(1.0)
     with pytest.raises(StateError, match="3 images for a batch of 2 samples"):
-        closer.record_gate(None, (), torch.zeros(18, 1))
+        held.record(None, (main[:3],), main[:3])
 
 
 def test_a_recipe_sets_the_objectives_options(synthetic_tiny, tmp_path):
@@ -104,7 +101,7 @@ def test_runs_of_recipes_from_before_the_levers_resume():
     new = tiny_recipe(Path("/data"), steps=[STEP]).to_dict()
     old = json.loads(json.dumps(new))
     for step in old["steps"]:
-        del step["distill_weight"], step["gate_weight"]
+        del step["distill_weight"], step["feature_distill_weight"]
     for dataset in old["data"]["datasets"]:
         del dataset["distill"]
     del old["objective"]

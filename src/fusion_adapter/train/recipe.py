@@ -69,8 +69,9 @@ class DatasetSpec:
 
     ``source`` (default: ``name``) is the ``--data`` key; entries that cut different splits out of one
     folder share it, so the folder is given once. ``distill`` marks a dataset whose samples the steps with a
-    ``distill_weight`` distil the frozen tracker's head outputs on, and whose gate the steps with a
-    ``gate_weight`` close (sequences the side branch has nothing to add to, such as opaque targets).
+    ``distill_weight`` distil the frozen tracker's head outputs on, and whose features the steps with a
+    ``feature_distill_weight`` hold to the frozen ones (sequences the side branch has nothing to add to, such as
+    opaque targets).
     """
 
     name: str
@@ -120,10 +121,10 @@ class StepSpec(RunSettings):
     ``anchor_weight`` adds that weight times the cosine distance between the adapter's output and the
     frozen features it replaces (0, the paper's recipe: no such term); ``distill_weight`` adds that weight
     times the distance of the fused tracker's head outputs to the frozen tracker's on the samples of the
-    datasets marked ``distill`` (0: none; the objective's ``distillation``); ``gate_weight`` adds that weight
-    times the mean of the gated residual's gate on those samples' images, so the adapter learns to leave the
-    features alone where the side branch has nothing to add (0: none; needs ``residual = "gated"``). ``scheduler``
-    is a :class:`~.run.Schedule` kind that steps per epoch (``lr_step`` / ``lr_gamma`` for ``step``)."""
+    datasets marked ``distill`` (0: none; the objective's ``distillation``); ``feature_distill_weight`` adds that
+    weight times the anchor's cosine distance on those samples' images only, so the adapter is held to the frozen
+    features where the side branch has nothing to add and free elsewhere (0: none). ``scheduler`` is a
+    :class:`~.run.Schedule` kind that steps per epoch (``lr_step`` / ``lr_gamma`` for ``step``)."""
 
     name: str
     side_only: bool = False
@@ -139,7 +140,7 @@ class StepSpec(RunSettings):
     finetune_lr: float = 1e-5
     anchor_weight: float = 0.0
     distill_weight: float = 0.0
-    gate_weight: float = 0.0
+    feature_distill_weight: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -161,8 +162,10 @@ class StepSpec(RunSettings):
             raise RecipeError(f"{where}.anchor_weight must be >= 0 (0: no anchoring), got {self.anchor_weight}")
         if not self.distill_weight >= 0:
             raise RecipeError(f"{where}.distill_weight must be >= 0 (0: no distillation), got {self.distill_weight}")
-        if not self.gate_weight >= 0:
-            raise RecipeError(f"{where}.gate_weight must be >= 0 (0: the gate is free), got {self.gate_weight}")
+        if not self.feature_distill_weight >= 0:
+            raise RecipeError(
+                f"{where}.feature_distill_weight must be >= 0 (0: no distillation), got {self.feature_distill_weight}"
+            )
 
     def invalid(self, message: str) -> RecipeError:
         return RecipeError(f"steps[{self.name!r}].{message}")

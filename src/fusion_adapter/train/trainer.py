@@ -54,7 +54,7 @@ logger = logging.getLogger("fusion_adapter.train")
 #: Recipe keys a checkpoint of an older release may lack, and the value that means.
 _RESUME_DEFAULTS = {
     "autocast_tracker": False, "allow_sensor_mismatch": False, "steps[].distill_weight": 0.0,
-    "steps[].gate_weight": 0.0, "data.datasets[].distill": False,
+    "steps[].feature_distill_weight": 0.0, "data.datasets[].distill": False,
 }  # fmt: skip
 _RESUME_IGNORED = (
     "device",
@@ -209,17 +209,12 @@ class TwoStepTrainer(Job):
                 f"distill_weight needs an objective that can compare two training passes; "
                 f"{type(self.objective).__name__} has no distillation(): set distill_weight = 0"
             )
-        gated_steps = [step.name for step in recipe.steps if step.gate_weight > 0]
-        if gated_steps and getattr(fused.adapter, "gate", None) is None:
+        held = [step.name for step in recipe.steps if step.feature_distill_weight > 0]
+        if held and not self._distilled:
             raise RecipeError(
-                f"steps {gated_steps} set gate_weight, which closes the gated residual's gate, but the adapter has "
-                "no gate: set [adapter] residual = \"gated\", or gate_weight = 0"
-            )
-        if gated_steps and not self._distilled:
-            raise RecipeError(
-                f"steps {gated_steps} set gate_weight, which closes the gate on the datasets marked distill, but no "
-                "dataset is: mark the ones the side branch has nothing to add to (e.g. opaque sequences) "
-                "with distill = true, or set gate_weight = 0"
+                f"steps {held} set feature_distill_weight, which holds the features of the datasets marked distill "
+                "to the frozen ones, but no dataset is: mark the ones the side branch has nothing to add to "
+                "(e.g. opaque sequences) with distill = true, or set feature_distill_weight = 0"
             )
         self.crop = fused.binding.crop
         self.normalization = fused.binding.normalization
@@ -391,23 +386,24 @@ class TwoStepTrainer(Job):
     def losses(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
         weights = self._tracker_weights.installed() if self._tracker_weights is not None else contextlib.nullcontext()
         distill = self._step_spec.distill_weight
-        gate_weight = self._step_spec.gate_weight
+        feature_distill = self._step_spec.feature_distill_weight
         kept = (
             torch.tensor([meta["dataset"] in self._distilled for meta in batch["meta"]])
-            if distill > 0 or gate_weight > 0
+            if distill > 0 or feature_distill > 0
             else None
         )
         with (
             _anchoring(self.fused.adapter, self._step_spec.anchor_weight) as anchor,
-            _gate_closing(self.fused.adapter, gate_weight, kept) as gate,
+            _anchoring(self.fused.adapter, feature_distill, kept, "loss_feature_distill") as features,
             weights,
         ):
             if distill > 0:
                 losses = _distilled(self.objective, self.fused, batch, distill, kept)
             else:
                 losses = self.objective.loss(self.fused, batch)
-        losses = anchor.add_to(losses) if anchor.terms else losses
-        return gate.add_to(losses) if gate.terms else losses
+        for term in (anchor, features):
+            losses = term.add_to(losses) if term.terms else losses
+        return losses
 
     # ----------------------------------------------------------------------------------- run
     def fit(self, resume: bool = False, restart: bool = False) -> TrainResult:
@@ -558,72 +554,42 @@ def _same(a: Any, b: Any) -> bool:
 
 
 class _Anchor:
-    """Cosine distances between the adapter's outputs and the frozen features they replace, per call."""
+    """Cosine distances between the adapter's outputs and the frozen features they replace, per call: over every
+    image, or with ``keep`` (B,) over the images of the samples it marks. The adapter sees a batch's frames
+    stacked frame-major (pytracking's ``images.reshape(-1, C, H, W)``), so image ``i`` belongs to sample ``i % B``."""
 
-    def __init__(self, weight: float) -> None:
+    def __init__(self, weight: float, keep: torch.Tensor | None = None, key: str = "loss_anchor") -> None:
         self.weight = weight
+        self.keep = keep
+        self.key = key
         self.terms: list[torch.Tensor] = []
 
     def record(self, module: nn.Module, args: tuple, output: torch.Tensor) -> None:
         main = args[0].detach().flatten(1).float()
-        self.terms.append(1.0 - F.cosine_similarity(output.flatten(1).float(), main, dim=1).mean())
+        distance = 1.0 - F.cosine_similarity(output.flatten(1).float(), main, dim=1)
+        if self.keep is None:
+            self.terms.append(distance.mean())
+            return
+        images, samples = distance.numel(), self.keep.numel()
+        if images % samples:
+            raise StateError(
+                f"the adapter got {images} images for a batch of {samples} samples; feature_distill_weight needs "
+                "every sample's frames in each call, stacked frame-major (pytracking's images.reshape(-1, C, H, W))"
+            )
+        kept = self.keep.to(distance).repeat(images // samples)
+        self.terms.append((distance * kept).sum() / kept.sum().clamp(min=1.0))
 
     def add_to(self, losses: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         distance = torch.stack(self.terms).mean()
-        return {**losses, "total": losses["total"] + self.weight * distance, "loss_anchor": distance.detach()}
-
-
-class _GateCloser:
-    """The gated residual's mean gate over the images of the samples ``keep`` (B,) marks, per adapter call.
-
-    The adapter sees a batch's frames stacked frame-major (pytracking's ``images.reshape(-1, C, H, W)``), so
-    image ``i`` of a call belongs to sample ``i % B``."""
-
-    def __init__(self, weight: float, keep: torch.Tensor | None) -> None:
-        self.weight = weight
-        self.keep = keep
-        self.terms: list[torch.Tensor] = []
-        self._images: list[int] = []
-
-    def record_images(self, module: nn.Module, args: tuple) -> None:
-        self._images.append(args[0].shape[0])
-
-    def record_gate(self, module: nn.Module, args: tuple, logits: torch.Tensor) -> None:
-        images, samples = self._images.pop(), self.keep.numel()
-        if images % samples:
-            raise StateError(
-                f"the adapter got {images} images for a batch of {samples} samples; gate_weight needs every "
-                "sample's frames in each call (frame-major, as pytracking's images.reshape(-1, C, H, W))"
-            )
-        per_image = torch.sigmoid(logits.float()).view(images, -1).mean(dim=1)
-        kept = self.keep.to(per_image).repeat(images // samples)
-        self.terms.append((per_image * kept).sum() / kept.sum().clamp(min=1.0))
-
-    def add_to(self, losses: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        closing = torch.stack(self.terms).mean()
-        return {**losses, "total": losses["total"] + self.weight * closing, "loss_gate": closing.detach()}
+        return {**losses, "total": losses["total"] + self.weight * distance, self.key: distance.detach()}
 
 
 @contextlib.contextmanager
-def _gate_closing(adapter: nn.Module, weight: float, keep: torch.Tensor | None) -> Iterator[_GateCloser]:
-    """Record the gate-closing term while the objective runs (nothing at weight 0); the hooks are always removed."""
-    closer = _GateCloser(weight, keep)
-    handles = (
-        [adapter.register_forward_pre_hook(closer.record_images), adapter.gate.register_forward_hook(closer.record_gate)]
-        if weight > 0
-        else []
-    )
-    try:
-        yield closer
-    finally:
-        for handle in handles:
-            handle.remove()
-
-
-@contextlib.contextmanager
-def _anchoring(adapter: nn.Module, weight: float) -> Iterator[_Anchor]:
+def _anchoring(
+    adapter: nn.Module, weight: float, keep: torch.Tensor | None = None, key: str = "loss_anchor"
+) -> Iterator[_Anchor]:
     """Record the anchoring term while the objective runs (nothing at weight 0); the hook is always removed."""
-    anchor = _Anchor(weight)
+    anchor = _Anchor(weight, keep, key)
     handle = adapter.register_forward_hook(anchor.record) if weight > 0 else None
     try:
         yield anchor
