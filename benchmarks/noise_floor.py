@@ -1,7 +1,7 @@
 """The noise floor of a demo split: what a random change of the frozen features costs the frozen tracker.
 
     python benchmarks/noise_floor.py --out runs/r2-tomp --recipe benchmarks/recipes/tomp_tiny-r2-synthetic.toml \
-        --distances 0.0003 0.001 --seeds 0 1
+        --distances 0.0003 0.001 --seeds 0 1 --adapters runs/r2-tomp/runs/tomp-gated-a0-seed0/adapter
 
 An adapter that does no harm changes the features it fuses a little everywhere; whether a small change costs
 anything on its own is what this measures. The recipe's frozen tracker tracks the split with Gaussian noise added
@@ -9,15 +9,21 @@ to the features at the binding's fusion point, scaled per image so that its cosi
 is about ``distance`` (the anchor's measure, docs/training.md), drawn anew at every call from ``seed``. It is scored
 against the frozen tracker's results of a ``benchmarks/results.py`` folder (``--out``: its rendered benchmark and
 ``results/baseline``); the noisy results go to ``OUT/noise/<distance>-seed<seed>`` and a table is printed.
+``--adapters`` are trained adapters of that tracker: each tracks the split fused and the table gives the cosine
+distance of its own change on the split's frames (mean, median and largest per-sequence mean), the size to look up
+among the noise rows.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from fusion_adapter.errors import FusionAdapterError
@@ -49,6 +55,27 @@ def add_noise(
     return module.register_forward_hook(hook)
 
 
+def adapter_change(fused: nn.Module, sequences: list) -> list[float]:
+    """Per sequence, the mean cosine distance between the fused features and the frozen ones while ``fused``
+    tracks it (into a scratch folder, so that every sequence is tracked)."""
+    import fusion_adapter as fa
+
+    distances: list[float] = []
+
+    def record(module: nn.Module, inputs: tuple, output: torch.Tensor) -> None:
+        main = inputs[0].flatten(1).float()
+        distances.extend((1.0 - F.cosine_similarity(output.flatten(1).float(), main, dim=1)).tolist())
+
+    fused.adapter.register_forward_hook(record)
+    tracker, per_sequence = fused.online_tracker(), []
+    with tempfile.TemporaryDirectory() as scratch:
+        for sequence in sequences:
+            distances.clear()
+            fa.eval.run_tracker(tracker, [sequence], Path(scratch), workers=1, threads=1, progress=False)
+            per_sequence.append(statistics.mean(distances))
+    return per_sequence
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True, help="a benchmarks/results.py output folder")
@@ -56,6 +83,7 @@ def main() -> None:
     parser.add_argument("--split", default="opaque", help="the demo split to track (default: opaque)")
     parser.add_argument("--distances", type=float, nargs="+", default=[0.0003, 0.001])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--adapters", type=Path, nargs="*", default=[], help="adapter folders to measure the change of")
     args = parser.parse_args()
 
     import fusion_adapter as fa
@@ -95,6 +123,15 @@ def main() -> None:
     print(f"| cosine distance | noise seed | frozen {args.split} SUC | noisy SUC | dSUC | worst sequences |")
     print("|---:|---:|---:|---:|---:|---|")
     print("\n".join(rows))
+    if args.adapters:
+        print(f"\n| adapter | its change on {args.split} frames: mean | median | largest sequence |")
+        print("|---|---:|---:|---:|")
+    for adapter in args.adapters:
+        per_sequence = adapter_change(fa.load_fused(adapter, **spec.factory_kwargs()), sequences)
+        print(
+            f"| {adapter} | {statistics.mean(per_sequence):.4f} | {statistics.median(per_sequence):.4f} "
+            f"| {max(per_sequence):.4f} |"
+        )
 
 
 if __name__ == "__main__":
